@@ -1,0 +1,423 @@
+"""Typed, frozen configuration of B2-3Dnet: named presets, the paper's ablations, JSON round trip.
+
+Presets:
+
+- ``paper-rgbdv2`` / ``paper-7scenes``: the paper's setting on RGB-D Scenes V2 / 7-Scenes, with the numbers
+  of the 2D3D-MATR code B2-3Dnet is built on (DESIGN.md section 3). The paper gives neither the
+  uncertainty threshold gamma nor the GRL lambda (only the range 0.001-0.1 for lambda); the values here
+  (gamma 10 / 15, lambda 0.003 / 0.01) are those of the authors' released code.
+- ``synth-small``: a narrow network on 240x320 images and <= 8k points, sized for a CPU training step of
+  about half a second; for the synthetic scenes, tests and the debugger.
+
+Ablations (the paper's Figure 4a): ``BL`` (2D3D-MATR: no interaction stage, no uncertainty, no AMAM),
+``M1`` (interaction stage), ``M2`` (interaction + uncertainty = UHMM), ``M3`` (interaction + AMAM) and
+``full``; ``custom`` accepts any combination of the three switches.
+
+Where the authors' released code departs from the paper (DESIGN.md section 4) a switch reproduces it,
+but the defaults always follow the paper: ``UHMMConfig.score_reduce="min_similarity"``,
+``UHMMConfig.uncertainty_scales=(0, 1)``, ``UHMMConfig.mean_mode="global"``,
+``UHMMConfig.entropy_with_e=False`` and ``LossConfig.domain_weight=0.0``.
+
+Overrides address nested fields as ``section__field`` keyword arguments (``transformer__hidden=64``) or
+dotted keys (``{"transformer.hidden": 64}``), e.g. ``get_config("synth-small", image_size=(120, 160))``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import typing
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from typing import Any
+
+from b23d.model.image_patches import ImagePatchLayout
+
+
+@dataclass(frozen=True)
+class ImageBackboneConfig:
+    """ResNet-FPN on the grayscale image (GroupNorm + LeakyReLU)."""
+
+    in_channels: int = 1
+    channels: tuple[int, ...] = (128, 256, 512)  # encoder stages at 1/2, 1/4, 1/8 (after a stride-2 stem)
+    output_channels: int = 128  # full-resolution fine features
+    norm_groups: int = 32
+
+    @property
+    def coarse_channels(self) -> int:
+        """Channels of the coarse map (the 1/8 stage, resized to the coarse patch grid)."""
+        return self.channels[-1]
+
+
+@dataclass(frozen=True)
+class PointBackboneConfig:
+    """KPConv-FPN and its point pyramid (radii and voxels double per stage)."""
+
+    in_channels: int = 1  # a constant-1 feature: geometry only
+    num_stages: int = 4
+    voxel_size: float = 0.05  # first subsampling; level 0 is the raw points, the last level the nodes
+    init_radius: float = 0.0625  # neighbour search / kernel radius at level 0
+    init_sigma: float = 0.05  # kernel point influence at level 0
+    kernel_size: int = 15
+    max_points: int = 30000  # a larger input cloud is subsampled to this many points
+    # Per-level neighbour caps; calibrate on the data (calibrate_neighbor_limits) and override.
+    neighbor_limits: tuple[int, ...] = (40, 36, 36, 36)
+    widths: tuple[int, ...] = (128, 256, 512, 1024)  # encoder channels per stage
+    output_channels: int = 128  # fine features on the level-0 points
+    norm_groups: int = 32
+
+    @property
+    def coarse_channels(self) -> int:
+        return self.widths[-1]
+
+
+@dataclass(frozen=True)
+class TransformerConfig:
+    """Fourier positional encoding and self/cross attention on coarse image and point features."""
+
+    hidden: int = 256
+    heads: int = 4
+    blocks: tuple[str, ...] = ("self", "cross") * 3
+    pe_frequencies: int = 10  # L in sin/cos(2^l pi x), l < L
+    ffn_ratio: int = 2
+    dropout: float = 0.0
+
+
+@dataclass(frozen=True)
+class UHMMConfig:
+    """Uncertainty-aware Hierarchical Matching Module."""
+
+    patch_size: int = 20  # scale-s patches are patch_size * 2^s pixels wide
+    num_scales: int = 3
+    use_interaction: bool = True
+    use_uncertainty: bool = True
+    gamma: float = 10.0  # L_sig threshold; not in the paper, the released code's value
+    variance_eps: float = 1e-6  # added after the softplus so variances never reach zero
+    heads: int = 4  # interaction-stage cross-attention heads
+    score_reduce: str = "max_similarity"  # paper; "min_similarity" is the released code's max distance
+    uncertainty_scales: tuple[int, ...] = (0, 1, 2)  # paper: every scale; released code: (0, 1)
+    mean_mode: str = "patch"  # paper reading: per patch; "global": one averaged vector (released code)
+    entropy_with_e: bool = True  # q = 0.5 log det(2 pi e Sigma); the released code omits the e
+
+
+@dataclass(frozen=True)
+class AMAMConfig:
+    """Adversarial Modal Alignment Module: GRL then a {hidden..., 2} domain classifier (training only)."""
+
+    enabled: bool = True
+    grl_lambda: float = 0.003  # not in the paper (range 0.001-0.1 only); the released code's value
+    hidden: tuple[int, ...] = (128, 64)
+
+
+@dataclass(frozen=True)
+class MatchingConfig:
+    """Test-time coarse (patch) and fine (pixel-point) matching."""
+
+    coarse_topk: int = 5
+    coarse_max_distance: float = 0.85  # on sqrt(2 - 2 cos)
+    coarse_min_matches: int = 96  # the best mutual candidates kept even above the distance threshold
+    fine_topk: int = 2
+    fine_min_similarity: float = 0.75
+    node_max_points: int = 128  # points per node patch (point-to-node partition)
+    node_min_points: int = 5  # a node is valid when it holds MORE than this many points
+
+
+@dataclass(frozen=True)
+class CircleLossConfig:
+    positive_margin: float = 0.1
+    negative_margin: float = 1.4
+    positive_optimal: float = 0.1
+    negative_optimal: float = 1.4
+    log_scale: float = 40.0
+
+
+@dataclass(frozen=True)
+class LossConfig:
+    """Weights of L = L_coarse + L_fine + L_sig + L_d and the circle-loss settings (DESIGN.md 3)."""
+
+    coarse_weight: float = 1.0
+    fine_weight: float = 1.0
+    sigma_weight: float = 1.0
+    domain_weight: float = 1.0  # 0.0 reproduces the released code (L_d logged, never backpropagated)
+    coarse: CircleLossConfig = field(default_factory=CircleLossConfig)
+    # Fine circle loss on squared L2 distance; margins not published, assumed equal to the coarse ones.
+    fine: CircleLossConfig = field(default_factory=lambda: CircleLossConfig(log_scale=24.0))
+    # Ground-truth overlap of pixel and point: both radii must hold.
+    overlap_radius_3d: float = 0.0375
+    overlap_radius_2d: float = 8.0
+    coarse_positive_overlap: float = 0.3  # positives weighted by sqrt(overlap)
+    coarse_negative_overlap: float = 0.2
+    fine_num_correspondences: int = 256
+    fine_positive_radius_3d: float = 0.0375
+    fine_positive_radius_2d: float = 8.0
+    fine_negative_radius_3d: float = 0.1
+    fine_negative_radius_2d: float = 12.0
+
+
+@dataclass(frozen=True)
+class PoseConfig:
+    """PnP + RANSAC (OpenCV, P3P minimal solver, refined on the inliers)."""
+
+    reprojection_error: float = 8.0  # pixels
+    iterations: int = 50000
+    confidence: float = 0.99
+    refine: bool = True
+    min_correspondences: int = 4
+
+
+# (use_interaction, use_uncertainty, amam.enabled) of the paper's Figure 4a.
+ABLATIONS: dict[str, tuple[bool, bool, bool]] = {
+    "BL": (False, False, False),
+    "M1": (True, False, False),
+    "M2": (True, True, False),
+    "M3": (True, False, True),
+    "full": (True, True, True),
+}
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    """Everything that defines a B2-3Dnet network, its losses and its test-time matching."""
+
+    name: str = "paper-rgbdv2"
+    image_size: tuple[int, int] = (480, 640)  # (H, W)
+    ablation: str = "full"  # a key of ABLATIONS, or "custom"
+    image_backbone: ImageBackboneConfig = field(default_factory=ImageBackboneConfig)
+    point_backbone: PointBackboneConfig = field(default_factory=PointBackboneConfig)
+    transformer: TransformerConfig = field(default_factory=TransformerConfig)
+    uhmm: UHMMConfig = field(default_factory=UHMMConfig)
+    amam: AMAMConfig = field(default_factory=AMAMConfig)
+    matching: MatchingConfig = field(default_factory=MatchingConfig)
+    loss: LossConfig = field(default_factory=LossConfig)
+    pose: PoseConfig = field(default_factory=PoseConfig)
+    estimate_pose: bool = True  # run PnP + RANSAC in eval mode (never in training)
+
+    def __post_init__(self) -> None:
+        _validate(self)
+
+    @property
+    def layout(self) -> ImagePatchLayout:
+        """The three-scale image patch tiling of ``image_size``."""
+        height, width = self.image_size
+        return ImagePatchLayout(height, width, self.uhmm.patch_size, self.uhmm.num_scales)
+
+    @property
+    def coarse_shape(self) -> tuple[int, int]:
+        """(h, w) of the finest patch grid, where the coarse image features live."""
+        return self.layout.grid_shapes[0]
+
+
+def _validate(config: ModelConfig) -> None:
+    def require(condition: bool, message: str) -> None:
+        if not condition:
+            raise ValueError(f"config {config.name!r}: {message}")
+
+    height, width = config.image_size
+    require(height > 0 and width > 0, f"image_size must be positive, got {config.image_size}")
+    try:
+        config.layout  # noqa: B018 -- raises when the size does not tile into the coarsest patches
+    except ValueError as error:
+        require(False, f"image_size: {error}")
+    flags = (config.uhmm.use_interaction, config.uhmm.use_uncertainty, config.amam.enabled)
+    if config.ablation != "custom":
+        require(
+            config.ablation in ABLATIONS,
+            f"unknown ablation {config.ablation!r}; valid: {', '.join([*ABLATIONS, 'custom'])}",
+        )
+        require(
+            flags == ABLATIONS[config.ablation],
+            f"ablation {config.ablation!r} means (use_interaction, use_uncertainty, amam.enabled) = "
+            f"{ABLATIONS[config.ablation]}, got {flags}; use ablation='custom' for other combinations",
+        )
+    pb = config.point_backbone
+    require(
+        len(pb.neighbor_limits) == pb.num_stages,
+        f"point_backbone.neighbor_limits needs {pb.num_stages} entries, got {pb.neighbor_limits}",
+    )
+    require(
+        len(pb.widths) == pb.num_stages,
+        f"point_backbone.widths needs {pb.num_stages} entries, got {pb.widths}",
+    )
+    tr = config.transformer
+    require(tr.hidden % tr.heads == 0, f"transformer.hidden {tr.hidden} not divisible by heads {tr.heads}")
+    require(
+        set(tr.blocks) <= {"self", "cross"}, f"transformer.blocks must be 'self'/'cross', got {tr.blocks}"
+    )
+    uh = config.uhmm
+    require(tr.hidden % uh.heads == 0, f"uhmm.heads {uh.heads} does not divide transformer.hidden")
+    require(
+        uh.score_reduce in ("max_similarity", "min_similarity"),
+        f"uhmm.score_reduce must be 'max_similarity' or 'min_similarity', got {uh.score_reduce!r}",
+    )
+    require(
+        uh.mean_mode in ("patch", "global"),
+        f"uhmm.mean_mode must be 'patch' or 'global', got {uh.mean_mode!r}",
+    )
+    require(
+        all(0 <= s < uh.num_scales for s in uh.uncertainty_scales),
+        f"uhmm.uncertainty_scales {uh.uncertainty_scales} outside 0..{uh.num_scales - 1}",
+    )
+    m = config.matching
+    require(m.coarse_topk >= 1 and m.fine_topk >= 1, "matching top-k values must be >= 1")
+    require(m.coarse_min_matches >= 0, "matching.coarse_min_matches must be >= 0")
+    require(m.node_max_points >= 1, "matching.node_max_points must be >= 1")
+    require(
+        config.pose.reprojection_error > 0 and config.pose.iterations > 0,
+        "pose.reprojection_error and pose.iterations must be positive",
+    )
+    require(0.0 < config.pose.confidence < 1.0, "pose.confidence must be in (0, 1)")
+
+
+# ----------------------------------------------------------------------------- presets
+
+
+def _paper_rgbdv2() -> ModelConfig:
+    return ModelConfig(name="paper-rgbdv2")
+
+
+def _paper_7scenes() -> ModelConfig:
+    return ModelConfig(
+        name="paper-7scenes",
+        uhmm=UHMMConfig(gamma=15.0),
+        amam=AMAMConfig(grl_lambda=0.01),
+        matching=MatchingConfig(coarse_topk=3, coarse_max_distance=0.75, fine_topk=1),
+    )
+
+
+def _synth_small() -> ModelConfig:
+    return ModelConfig(
+        name="synth-small",
+        image_size=(240, 320),  # patch grids 12x16, 6x8, 3x4 with 20 px patches
+        image_backbone=ImageBackboneConfig(channels=(32, 64, 128), output_channels=32, norm_groups=8),
+        point_backbone=PointBackboneConfig(
+            max_points=8000,
+            neighbor_limits=(24, 28, 28, 28),
+            widths=(32, 64, 128, 256),
+            output_channels=32,
+            norm_groups=8,
+        ),
+        transformer=TransformerConfig(hidden=64, heads=4),
+    )
+
+
+PRESETS: dict[str, typing.Callable[[], ModelConfig]] = {
+    "paper-rgbdv2": _paper_rgbdv2,
+    "paper-7scenes": _paper_7scenes,
+    "synth-small": _synth_small,
+}
+
+
+def get_config(preset: str, ablation: str = "full", **overrides: Any) -> ModelConfig:
+    """The named preset with an ablation applied, then ``overrides`` (``section__field=value``).
+
+    Raises ValueError naming the valid presets / ablations / fields when one is unknown.
+    """
+    if preset not in PRESETS:
+        raise ValueError(f"unknown preset {preset!r}; valid: {', '.join(PRESETS)}")
+    if ablation not in ABLATIONS and ablation != "custom":
+        raise ValueError(f"unknown ablation {ablation!r}; valid: {', '.join([*ABLATIONS, 'custom'])}")
+    config = PRESETS[preset]()
+    updates: dict[str, Any] = {"ablation": ablation}
+    if ablation in ABLATIONS:
+        interaction, uncertainty, amam = ABLATIONS[ablation]
+        updates |= {
+            "uhmm.use_interaction": interaction,
+            "uhmm.use_uncertainty": uncertainty,
+            "amam.enabled": amam,
+        }
+    updates |= {key.replace("__", "."): value for key, value in overrides.items()}
+    return replace_fields(config, updates)
+
+
+def replace_fields(config: ModelConfig, updates: Mapping[str, Any]) -> ModelConfig:
+    """Copy of ``config`` with dotted-path fields replaced (``{"matching.coarse_topk": 3}``), validated."""
+    as_dict = to_dict(config)
+    for path, value in updates.items():
+        node = as_dict
+        *parents, leaf = path.split(".")
+        for part in parents:
+            if not isinstance(node.get(part), dict):
+                raise ValueError(f"unknown config field {path!r}")
+            node = node[part]
+        if leaf not in node:
+            raise ValueError(f"unknown config field {path!r}")
+        if dataclasses.is_dataclass(value):
+            value = to_dict(value)
+        node[leaf] = value
+    return from_dict(as_dict)
+
+
+# ----------------------------------------------------------------------------- (de)serialisation
+
+
+def to_dict(config: Any) -> dict[str, Any]:
+    """JSON-able nested dict of a config dataclass (tuples become lists)."""
+    return json.loads(json.dumps(dataclasses.asdict(config)))
+
+
+def from_dict(data: Mapping[str, Any], cls: type = ModelConfig) -> Any:
+    """Inverse of :func:`to_dict`; missing fields take their defaults, unknown ones raise ValueError."""
+    return _from_dict(data, cls, prefix="")
+
+
+def _from_dict(data: Mapping[str, Any], cls: type, prefix: str) -> Any:
+    if not isinstance(data, Mapping):
+        raise ValueError(f"config field {prefix.rstrip('.') or '<root>'!r}: expected a mapping")
+    hints = typing.get_type_hints(cls)
+    names = {f.name for f in dataclasses.fields(cls)}
+    unknown = sorted(set(data) - names)
+    if unknown:
+        raise ValueError(f"unknown config field(s) {', '.join(prefix + k for k in unknown)}")
+    kwargs = {}
+    for name, value in data.items():
+        hint = hints[name]
+        if dataclasses.is_dataclass(hint):
+            kwargs[name] = _from_dict(value, hint, prefix=f"{prefix}{name}.")
+        elif typing.get_origin(hint) is tuple:
+            if not isinstance(value, list | tuple):
+                raise ValueError(f"config field {prefix}{name!s}: expected a list, got {value!r}")
+            kwargs[name] = tuple(value)
+        else:
+            kwargs[name] = value
+    return cls(**kwargs)
+
+
+def diff(a: Any, b: Any) -> list[str]:
+    """Fields where two configs differ, as ``"path: a_value != b_value"`` lines."""
+    flat_a, flat_b = _flatten(to_dict(a)), _flatten(to_dict(b))
+    return [
+        f"{key}: {flat_a.get(key, '<missing>')!r} != {flat_b.get(key, '<missing>')!r}"
+        for key in sorted(set(flat_a) | set(flat_b))
+        if flat_a.get(key, "<missing>") != flat_b.get(key, "<missing>")
+    ]
+
+
+def _flatten(data: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
+    flat: dict[str, Any] = {}
+    for key, value in data.items():
+        if isinstance(value, Mapping):
+            flat |= _flatten(value, f"{prefix}{key}.")
+        else:
+            flat[f"{prefix}{key}"] = value
+    return flat
+
+
+__all__ = [
+    "ABLATIONS",
+    "PRESETS",
+    "AMAMConfig",
+    "CircleLossConfig",
+    "ImageBackboneConfig",
+    "LossConfig",
+    "MatchingConfig",
+    "ModelConfig",
+    "PointBackboneConfig",
+    "PoseConfig",
+    "TransformerConfig",
+    "UHMMConfig",
+    "diff",
+    "from_dict",
+    "get_config",
+    "replace_fields",
+    "to_dict",
+]
