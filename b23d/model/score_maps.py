@@ -1,0 +1,57 @@
+"""Initial score maps (cosine similarity of the image pyramid with f_p1, f_p2, f_p3) and their reduction.
+
+Rows are the image tokens of all scales (the :class:`b23d.model.image_patches.ImagePatchLayout` order),
+columns the point patches (nodes). The paper's final map is the element-wise **max of similarities**;
+``reduce="released_max_distance"`` reproduces the released code, which takes the max of the distances
+``sqrt(2 - 2 cos)``, i.e. the *minimum* similarity (DESIGN.md section 4).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+REDUCTIONS = ("max_similarity", "released_max_distance")
+
+
+@dataclass
+class ScoreMapOutput:
+    image_tokens: torch.Tensor  # (T, D) L2-normalised image pyramid tokens, all scales
+    point_feats: list[torch.Tensor]  # K x (M, D) L2-normalised point features (f_p1, f_p2, f_p3)
+    initial: torch.Tensor  # (K, T, M) cosine similarities, one map per point feature set
+    final: torch.Tensor  # (T, M) element-wise reduction of ``initial``
+
+
+class ScoreMaps(nn.Module):
+    """Cosine-similarity score maps and their element-wise reduction (no parameters)."""
+
+    def __init__(self, reduce: str = "max_similarity") -> None:
+        super().__init__()
+        if reduce not in REDUCTIONS:
+            raise ValueError(f"reduce: expected one of {REDUCTIONS}, got {reduce!r}")
+        self.reduce = reduce
+
+    def forward(self, image_tokens: torch.Tensor, point_feats: Sequence[torch.Tensor]) -> ScoreMapOutput:
+        """Score every image token against every point patch.
+
+        Args:
+            image_tokens: (T, D) image pyramid tokens of all scales, concatenated.
+            point_feats: K >= 1 point feature sets (M, D), e.g. (f_p1, f_p2, f_p3).
+
+        Returns:
+            :class:`ScoreMapOutput`; with K = 1 ``final`` is the single initial map.
+        """
+        if len(point_feats) == 0:
+            raise ValueError("point_feats: need at least one point feature set")
+        image = F.normalize(image_tokens, dim=-1)  # (T, D)
+        points = [F.normalize(f, dim=-1) for f in point_feats]  # K x (M, D)
+        initial = torch.stack([image @ p.T for p in points])  # (K, T, M)
+        if self.reduce == "max_similarity":
+            final = initial.amax(dim=0)  # (T, M)
+        else:
+            final = initial.amin(dim=0)  # max distance sqrt(2 - 2 s) = min similarity s
+        return ScoreMapOutput(image, points, initial, final)
