@@ -13,7 +13,7 @@ import copy
 import dataclasses
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any, TypeVar
+from typing import TYPE_CHECKING, TypeVar
 
 import torch
 
@@ -165,18 +165,28 @@ class B23DOutput(TensorContainer):
 
     @property
     def initial_scores(self) -> tuple[torch.Tensor, ...]:
-        """Initial score maps (T, M), one per point feature f_p1, f_p2, f_p3 (one without interaction)."""
-        return tuple(self.uhmm.initial_scores)
+        """Initial score maps (T, M) for f_p1, f_p2, f_p3 (only f_p1 without the interaction stage)."""
+        return tuple(self.uhmm.initial_scores.unbind(0))
 
     @property
-    def patch_means(self) -> tuple[Any, ...]:
-        """Per scale s: (D, h_s, w_s) mean of the patch Gaussians (None where uncertainty is off)."""
+    def patch_means(self) -> tuple[torch.Tensor, ...]:
+        """Per scale s: (1, D, h_s, w_s) patch Gaussian means (the pyramid maps without uncertainty)."""
         return tuple(self.uhmm.means)
 
     @property
-    def patch_variances(self) -> tuple[Any, ...]:
-        """Per scale s: (D, h_s, w_s) diagonal variance of the patch Gaussians (None where off)."""
-        return tuple(self.uhmm.variances)
+    def patch_variances(self) -> tuple[torch.Tensor, ...] | None:
+        """Per scale s: (1, D, h_s, w_s) diagonal variances; None without uncertainty."""
+        return None if self.uhmm.variances is None else tuple(self.uhmm.variances)
+
+    @property
+    def variance_maps(self) -> tuple[torch.Tensor, ...] | None:
+        """Per scale s: (h_s, w_s) channel-mean variance, the per-patch uncertainty to display."""
+        return None if self.uhmm.variance_maps is None else tuple(self.uhmm.variance_maps)
+
+    @property
+    def entropies(self) -> torch.Tensor:
+        """(S,) per-scale entropy q^(x) (zeros without uncertainty); L_sig uses their sum."""
+        return self.uhmm.entropies
 
 
 __all__ = [
