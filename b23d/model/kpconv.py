@@ -1,0 +1,269 @@
+"""Rigid KPConv (Thomas et al., ICCV 2019) and the KPConv-FPN blocks built from it, in plain PyTorch.
+
+Blocks follow GeoTransformer's / 2D3D-MATR's KPConv-FPN: unary (linear + GroupNorm + LeakyReLU(0.1)),
+the simple KPConv block, the residual bottleneck block (strided: its shortcut max-pools the subsampling
+neighbourhood), and nearest upsampling. Neighbour index tensors come from
+:mod:`b23d.model.point_pyramid` and are padded with the shadow index ``len(support)``.
+
+Departures from the reference, on purpose:
+- kernel points are one deterministic disposition (no random rotation and jitter per layer);
+- the mean over neighbours divides by the number of *valid indices*; the reference counts neighbours
+  whose features sum to more than zero, which depends on the features' signs.
+"""
+
+from __future__ import annotations
+
+import math
+from functools import lru_cache
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+KERNEL_RATIO = 0.66  # KPConv: mean distance of the outer kernel points, as a fraction of the radius
+
+
+@lru_cache(maxsize=8)
+def _unit_kernel_disposition(num_points: int, candidates: int = 16, steps: int = 400) -> Tensor:
+    """KPConv's kernel optimisation, made deterministic: one centre point fixed at the origin, the others
+    repelling each other (1/d potential) and attracted to the centre (5 |x|^2), by clipped gradient
+    descent from seeded random starts; the lowest-energy candidate is rescaled so the outer points sit
+    at mean distance :data:`KERNEL_RATIO`. Returns (num_points, 3) float64."""
+    generator = torch.Generator().manual_seed(0)
+    x = torch.rand(candidates, num_points, 3, generator=generator, dtype=torch.float64) * 1.4 - 0.7
+    movable = torch.ones(1, num_points, 1, dtype=torch.float64)
+    movable[:, 0] = 0.0
+    x = x * movable  # (B, K, 3) centre point at the origin
+    eye = torch.eye(num_points, dtype=torch.float64)
+
+    def energy(points: Tensor) -> Tensor:  # (B, K, 3) -> (B,)
+        distances = torch.cdist(points, points) + eye  # eye keeps the diagonal finite
+        return 0.5 * ((1.0 - eye) / distances).sum(dim=(1, 2)) + 5.0 * points.square().sum(dim=(1, 2))
+
+    step_size = 0.05
+    for _ in range(steps):
+        x.requires_grad_(True)
+        (grad,) = torch.autograd.grad(energy(x).sum(), x)
+        with torch.no_grad():
+            norm = grad.norm(dim=-1, keepdim=True)
+            x = x - movable * torch.clamp(step_size * norm, max=0.05) * grad / (norm + 1e-12)
+        step_size *= 0.99
+    with torch.no_grad():
+        best = x[energy(x).argmin()]  # (K, 3)
+        return best * (KERNEL_RATIO / best[1:].norm(dim=-1).mean())
+
+
+def kernel_points(radius: float, num_points: int = 15) -> Tensor:
+    """(num_points, 3) float32 rigid-KPConv kernel disposition for ``radius``; row 0 is the centre."""
+    if num_points < 2:
+        raise ValueError(f"kernel_size must be >= 2 (a centre and one outer point), got {num_points}")
+    return (_unit_kernel_disposition(num_points) * radius).float()
+
+
+def _pad_shadow(x: Tensor, value: float = 0.0) -> Tensor:
+    """(N, C) -> (N + 1, C): append the shadow row indexed by N."""
+    return torch.cat([x, x.new_full((1, x.shape[1]), value)], dim=0)
+
+
+class KPConv(nn.Module):
+    """Rigid kernel point convolution with linear correlation ``max(0, 1 - d / sigma)``.
+
+    Args:
+        in_channels, out_channels: feature widths.
+        kernel_size: number of kernel points K (15).
+        radius: conv radius; kernel points sit at mean distance 0.66 * radius from the centre.
+        sigma: influence distance of a kernel point.
+        bias: add a learned bias (the blocks normalise right after, so they leave it off).
+    """
+
+    def __init__(
+        self,
+        in_channels: int,
+        out_channels: int,
+        kernel_size: int,
+        radius: float,
+        sigma: float,
+        bias: bool = False,
+    ) -> None:
+        super().__init__()
+        self.in_channels, self.out_channels = in_channels, out_channels
+        self.radius, self.sigma = radius, sigma
+        self.weights = nn.Parameter(torch.empty(kernel_size, in_channels, out_channels))  # (K, C_in, C_out)
+        self.bias = nn.Parameter(torch.zeros(out_channels)) if bias else None
+        self.register_buffer("kernel_points", kernel_points(radius, kernel_size))  # (K, 3)
+        nn.init.kaiming_uniform_(self.weights, a=math.sqrt(5))
+
+    @property
+    def kernel_size(self) -> int:
+        return self.weights.shape[0]
+
+    def forward(
+        self, s_feats: Tensor, q_points: Tensor, s_points: Tensor, neighbor_indices: Tensor
+    ) -> Tensor:
+        """
+        Args:
+            s_feats: (N, C_in) support features.
+            q_points: (M, 3) query points.
+            s_points: (N, 3) support points.
+            neighbor_indices: (M, H) int64 into the support, padded with N.
+
+        Returns:
+            (M, C_out) output features.
+        """
+        num_queries, num_neighbors = neighbor_indices.shape
+        # 1. Kernel point influence of every neighbour; the shadow point lies far away -> 0.
+        offsets = _pad_shadow(s_points, 1e6)[neighbor_indices] - q_points.unsqueeze(1)  # (M, H, 3)
+        sq_distances = (offsets.unsqueeze(2) - self.kernel_points).square().sum(-1)  # (M, H, K)
+        influence = torch.clamp(1.0 - sq_distances.sqrt() / self.sigma, min=0.0)  # (M, H, K)
+
+        # 2. Influence-weighted neighbour features per kernel point; the shadow row is zeros.
+        neighbor_feats = _pad_shadow(s_feats)[neighbor_indices]  # (M, H, C_in)
+        weighted = influence.transpose(1, 2) @ neighbor_feats  # (M, K, C_in)
+
+        # 3. One matmul over (kernel point, input channel) pairs.
+        out = weighted.reshape(num_queries, -1) @ self.weights.reshape(-1, self.out_channels)  # (M, C_out)
+
+        # 4. Mean over the valid neighbours.
+        num_valid = (neighbor_indices < len(s_feats)).sum(dim=1, keepdim=True).clamp(min=1)  # (M, 1)
+        out = out / num_valid.to(out.dtype)
+        if self.bias is not None:
+            out = out + self.bias
+        return out
+
+    def extra_repr(self) -> str:
+        return (
+            f"{self.in_channels}, {self.out_channels}, kernel_size={self.kernel_size}, "
+            f"radius={self.radius:g}, sigma={self.sigma:g}"
+        )
+
+
+class PointGroupNorm(nn.GroupNorm):
+    """GroupNorm over the points of one cloud: (N, C) in and out.
+
+    The group count is ``gcd(num_groups, num_channels)`` so narrow presets stay valid (32 groups on
+    16 channels becomes 16 groups).
+    """
+
+    def __init__(self, num_groups: int, num_channels: int) -> None:
+        super().__init__(math.gcd(num_groups, num_channels), num_channels)
+
+    def forward(self, x: Tensor) -> Tensor:
+        """(N, C) -> (N, C)."""
+        out = F.group_norm(x.t().unsqueeze(0), self.num_groups, self.weight, self.bias, self.eps)  # (1, C, N)
+        return out.squeeze(0).t()
+
+
+class UnaryBlock(nn.Module):
+    """Linear -> GroupNorm -> LeakyReLU(0.1) (the activation optional): (N, C_in) -> (N, C_out)."""
+
+    def __init__(self, in_channels: int, out_channels: int, group_norm: int, has_relu: bool = True) -> None:
+        super().__init__()
+        self.mlp = nn.Linear(in_channels, out_channels)
+        self.norm = PointGroupNorm(group_norm, out_channels)
+        self.leaky_relu = nn.LeakyReLU(0.1) if has_relu else nn.Identity()
+
+    def forward(self, x: Tensor) -> Tensor:
+        """(N, C_in) -> (N, C_out)."""
+        return self.leaky_relu(self.norm(self.mlp(x)))
+
+
+class LastUnaryBlock(nn.Module):
+    """The output projection: a plain linear layer, (N, C_in) -> (N, C_out)."""
+
+    def __init__(self, in_channels: int, out_channels: int) -> None:
+        super().__init__()
+        self.mlp = nn.Linear(in_channels, out_channels)
+
+    def forward(self, x: Tensor) -> Tensor:
+        """(N, C_in) -> (N, C_out)."""
+        return self.mlp(x)
+
+
+class ConvBlock(nn.Module):
+    """The simple KPConv block: KPConv -> GroupNorm -> LeakyReLU(0.1)."""
+
+    def __init__(
+        self,
+        in_channels: int,
+        out_channels: int,
+        kernel_size: int,
+        radius: float,
+        sigma: float,
+        group_norm: int,
+    ) -> None:
+        super().__init__()
+        self.kpconv = KPConv(in_channels, out_channels, kernel_size, radius, sigma)
+        self.norm = PointGroupNorm(group_norm, out_channels)
+        self.leaky_relu = nn.LeakyReLU(0.1)
+
+    def forward(
+        self, s_feats: Tensor, q_points: Tensor, s_points: Tensor, neighbor_indices: Tensor
+    ) -> Tensor:
+        """(N, C_in) support features -> (M, C_out) query features; arguments as :meth:`KPConv.forward`."""
+        return self.leaky_relu(self.norm(self.kpconv(s_feats, q_points, s_points, neighbor_indices)))
+
+
+def maxpool(feats: Tensor, neighbor_indices: Tensor) -> Tensor:
+    """Max over each neighbourhood, the shadow row counting as zeros: (N, C), (M, H) -> (M, C)."""
+    return _pad_shadow(feats)[neighbor_indices].max(dim=1).values
+
+
+def nearest_upsample(feats: Tensor, upsample_indices: Tensor) -> Tensor:
+    """Copy each fine point the features of its nearest coarse point; zeros where it has none.
+
+    Args:
+        feats: (N_coarse, C).
+        upsample_indices: (N_fine, H) int64 into the coarse level, nearest first, padded with N_coarse.
+
+    Returns:
+        (N_fine, C).
+    """
+    return _pad_shadow(feats)[upsample_indices[:, 0]]
+
+
+class ResidualBlock(nn.Module):
+    """KPConv bottleneck: unary (C_in -> C_out / 4) -> KPConv -> GroupNorm -> LeakyReLU -> unary
+    (-> C_out, no activation), plus the shortcut (max-pooled over the neighbourhood when ``strided``,
+    projected when the widths differ), then LeakyReLU."""
+
+    def __init__(
+        self,
+        in_channels: int,
+        out_channels: int,
+        kernel_size: int,
+        radius: float,
+        sigma: float,
+        group_norm: int,
+        strided: bool = False,
+    ) -> None:
+        super().__init__()
+        mid_channels = out_channels // 4
+        if mid_channels < 1:
+            raise ValueError(f"ResidualBlock: out_channels must be >= 4, got {out_channels}")
+        self.strided = strided
+        self.unary1 = (
+            UnaryBlock(in_channels, mid_channels, group_norm)
+            if in_channels != mid_channels
+            else nn.Identity()
+        )
+        self.kpconv = KPConv(mid_channels, mid_channels, kernel_size, radius, sigma)
+        self.norm_conv = PointGroupNorm(group_norm, mid_channels)
+        self.unary2 = UnaryBlock(mid_channels, out_channels, group_norm, has_relu=False)
+        self.unary_shortcut = (
+            UnaryBlock(in_channels, out_channels, group_norm, has_relu=False)
+            if in_channels != out_channels
+            else nn.Identity()
+        )
+        self.leaky_relu = nn.LeakyReLU(0.1)
+
+    def forward(
+        self, s_feats: Tensor, q_points: Tensor, s_points: Tensor, neighbor_indices: Tensor
+    ) -> Tensor:
+        """(N, C_in) support features -> (M, C_out) query features; arguments as :meth:`KPConv.forward`
+        (for a strided block the queries are the next, coarser level and the neighbours its subsampling
+        neighbourhoods)."""
+        x = self.unary1(s_feats)  # (N, C_mid)
+        x = self.kpconv(x, q_points, s_points, neighbor_indices)  # (M, C_mid)
+        x = self.unary2(self.leaky_relu(self.norm_conv(x)))  # (M, C_out)
+        shortcut = maxpool(s_feats, neighbor_indices) if self.strided else s_feats  # (M, C_in)
+        return self.leaky_relu(x + self.unary_shortcut(shortcut))  # (M, C_out)
