@@ -14,9 +14,10 @@ Ablations (the paper's Figure 4a): ``BL`` (2D3D-MATR: no interaction stage, no u
 ``full``; ``custom`` accepts any combination of the three switches.
 
 Where the authors' released code departs from the paper (DESIGN.md section 4) a switch reproduces it,
-but the defaults always follow the paper: ``UHMMConfig.score_reduce="released_max_distance"`` (the
-minimum similarity) and ``LossConfig.domain_weight=0.0`` (L_d logged, not backpropagated). The released
-uncertainty layer (global mean, map-sized conv, only two levels, no ``e``) has no switch.
+but the defaults always follow the paper: ``UHMMConfig.score_reduce="min_similarity"`` (the max of
+distances), ``UHMMConfig.uncertainty_scales=(0, 1)``, ``UHMMConfig.mean_mode="global"``,
+``UHMMConfig.entropy_with_e=False`` and ``LossConfig.domain_weight=0.0`` (L_d logged, not
+backpropagated).
 
 Overrides address nested fields as ``section__field`` keyword arguments (``transformer__hidden=64``) or
 dotted keys (``{"transformer.hidden": 64}``), e.g. ``get_config("synth-small", image_size=(120, 160))``.
@@ -39,14 +40,15 @@ class ImageBackboneConfig:
     """ResNet-FPN on the grayscale image (GroupNorm + LeakyReLU), :class:`ImageBackbone`."""
 
     in_channels: int = 1
-    base_channels: int = 128  # the 1/2 stage; the 1/4 and 1/8 stages have 2x and 4x
+    channels: tuple[int, int, int] = (128, 256, 512)  # stages at 1/2, 1/4, 1/8 (after a stride-2 stem)
     output_channels: int = 128  # full-resolution fine features
+    norm_groups: int = 32
     num_blocks: tuple[int, int, int] = (1, 2, 2)  # residual blocks per stage
 
     @property
     def coarse_channels(self) -> int:
         """Channels of the coarse map (the 1/8 stage, resized to the coarse patch grid)."""
-        return 4 * self.base_channels
+        return self.channels[-1]
 
 
 @dataclass(frozen=True)
@@ -62,6 +64,7 @@ class PointBackboneConfig:
     max_points: int = 30000  # a larger input cloud is subsampled to this many points
     # Per-level neighbour caps; calibrate on the data (calibrate_neighbor_limits) and override.
     neighbor_limits: tuple[int, ...] = (40, 36, 36, 36)
+    init_channels: int = 64  # width of the first KPConv block
     widths: tuple[int, ...] = (128, 256, 512, 1024)  # encoder channels per stage
     output_channels: int = 128  # fine features on the level-0 points
     norm_groups: int = 32
@@ -96,8 +99,11 @@ class UHMMConfig:
     variance_kernel: int = 3  # conv predicting the variance
     mean_kernel: int = 1  # 1: the mean is the patch feature itself; k: its k x k local average
     heads: int = 4  # interaction-stage cross-attention heads
-    # "max_similarity" (paper) or "released_max_distance" (released code: the minimum similarity).
-    score_reduce: str = "max_similarity"
+    norm_groups: int = 32  # GroupNorm groups of the patch pyramid CNN
+    score_reduce: str = "max_similarity"  # paper; "min_similarity" is the released code's max distance
+    uncertainty_scales: tuple[int, ...] = (0, 1, 2)  # paper: every scale; released code: (0, 1)
+    mean_mode: str = "patch"  # paper reading: per patch; "global": one averaged vector (released code)
+    entropy_with_e: bool = True  # q = 0.5 log det(2 pi e Sigma); the released code omits the e
 
 
 @dataclass(frozen=True)
@@ -246,10 +252,18 @@ def _validate(config: ModelConfig) -> None:
     uh = config.uhmm
     require(tr.hidden % uh.heads == 0, f"uhmm.heads {uh.heads} does not divide transformer.hidden")
     require(
-        uh.score_reduce in ("max_similarity", "released_max_distance"),
-        f"uhmm.score_reduce must be 'max_similarity' or 'released_max_distance', got {uh.score_reduce!r}",
+        uh.score_reduce in ("max_similarity", "min_similarity"),
+        f"uhmm.score_reduce must be 'max_similarity' or 'min_similarity', got {uh.score_reduce!r}",
     )
     require(uh.num_scales == 3, f"uhmm.num_scales: the image patch pyramid has 3 scales, got {uh.num_scales}")
+    require(
+        uh.mean_mode in ("patch", "global"),
+        f"uhmm.mean_mode must be 'patch' or 'global', got {uh.mean_mode!r}",
+    )
+    require(
+        all(0 <= s < uh.num_scales for s in uh.uncertainty_scales),
+        f"uhmm.uncertainty_scales {uh.uncertainty_scales} outside 0..{uh.num_scales - 1}",
+    )
     require(
         uh.variance_kernel % 2 == 1 and uh.mean_kernel % 2 == 1,
         "uhmm.variance_kernel and uhmm.mean_kernel must be odd",
@@ -285,10 +299,11 @@ def _synth_small() -> ModelConfig:
     return ModelConfig(
         name="synth-small",
         image_size=(240, 320),  # patch grids 12x16, 6x8, 3x4 with 20 px patches
-        image_backbone=ImageBackboneConfig(base_channels=32, output_channels=32),
+        image_backbone=ImageBackboneConfig(channels=(32, 64, 128), output_channels=32, norm_groups=8),
         point_backbone=PointBackboneConfig(
             max_points=8000,
             neighbor_limits=(24, 28, 28, 28),
+            init_channels=16,
             widths=(32, 64, 128, 256),
             output_channels=32,
             norm_groups=8,

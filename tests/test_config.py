@@ -26,7 +26,7 @@ def test_paper_presets_carry_the_reference_numbers():
     for config in (rgbd, seven):
         assert config.image_size == (480, 640)
         assert config.point_backbone.max_points == 30000
-        assert config.image_backbone.base_channels == 128
+        assert config.image_backbone.channels == (128, 256, 512)
         assert config.transformer.hidden == 256
         assert config.transformer.blocks == ("self", "cross") * 3
         assert config.layout.grid_shapes == ((24, 32), (12, 16), (6, 8))
@@ -53,7 +53,7 @@ def test_synth_small_is_smaller():
     assert small.coarse_shape == (12, 16)
     assert small.point_backbone.max_points <= 8000
     assert small.transformer.hidden < paper.transformer.hidden
-    assert small.image_backbone.base_channels < paper.image_backbone.base_channels
+    assert small.image_backbone.coarse_channels < paper.image_backbone.coarse_channels
 
 
 def test_paper_defaults_not_the_released_code():

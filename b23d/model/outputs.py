@@ -169,19 +169,19 @@ class B23DOutput(TensorContainer):
         return tuple(self.uhmm.initial_scores.unbind(0))
 
     @property
-    def patch_means(self) -> tuple[torch.Tensor, ...]:
-        """Per scale s: (1, D, h_s, w_s) patch Gaussian means (the pyramid maps without uncertainty)."""
+    def patch_means(self) -> tuple[torch.Tensor | None, ...]:
+        """Per scale s: (1, D, h_s, w_s) patch Gaussian means; None at scales without uncertainty."""
         return tuple(self.uhmm.means)
 
     @property
-    def patch_variances(self) -> tuple[torch.Tensor, ...] | None:
-        """Per scale s: (1, D, h_s, w_s) diagonal variances; None without uncertainty."""
-        return None if self.uhmm.variances is None else tuple(self.uhmm.variances)
+    def patch_variances(self) -> tuple[torch.Tensor | None, ...]:
+        """Per scale s: (1, D, h_s, w_s) diagonal variances; None at scales without uncertainty."""
+        return tuple(self.uhmm.variances)
 
     @property
-    def variance_maps(self) -> tuple[torch.Tensor, ...] | None:
+    def variance_maps(self) -> tuple[torch.Tensor | None, ...]:
         """Per scale s: (h_s, w_s) channel-mean variance, the per-patch uncertainty to display."""
-        return None if self.uhmm.variance_maps is None else tuple(self.uhmm.variance_maps)
+        return tuple(self.uhmm.variance_maps)
 
     @property
     def entropies(self) -> torch.Tensor:
