@@ -414,6 +414,11 @@ def _flatten(data: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
     return flat
 
 
+# Longer names for importers that want them unambiguous (b23d.checkpoint).
+config_to_dict = to_dict
+config_from_dict = from_dict
+config_diff = diff
+
 __all__ = [
     "ABLATIONS",
     "PRESETS",
@@ -427,6 +432,9 @@ __all__ = [
     "PoseConfig",
     "TransformerConfig",
     "UHMMConfig",
+    "config_diff",
+    "config_from_dict",
+    "config_to_dict",
     "diff",
     "from_dict",
     "get_config",
