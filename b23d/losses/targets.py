@@ -1,0 +1,318 @@
+"""Ground-truth patch pairs and pixel-point correspondences, computed from a sample's ground truth.
+
+Computed *outside* the model's forward (the network never sees ground truth). Everything runs on CPU
+NumPy copies; the results are tensors on the points' device.
+
+Pixel-point rule (2D3D-MATR): pixel ``x`` (with valid depth) and point ``p`` correspond when the pixel
+back-projected with its depth lies within ``radius_3d`` (3.75 cm) of ``p`` moved into the camera frame
+AND ``p`` projects within ``radius_2d`` (8 px) of the pixel centre (:mod:`b23d.geometry` convention).
+
+Patch-pair overlap of image token ``i`` (any scale) and point patch ``j``::
+
+    image_ratio = |{x in i, valid depth : some p in j corresponds to x}| / |{x in i, valid depth}|
+    point_ratio = |{p in j : some x in i corresponds to p}| / |{p in j}|
+    overlap     = min(image_ratio, point_ratio)
+
+These are the two directional ratios of 2D3D-MATR's ground truth, whose loss takes their min for the
+positives. Two differences, both deliberate: 2D3D-MATR tests each pixel (point) only against its nearest
+point (pixel) in 3D inside the candidate patch; we ask whether *any* member corresponds, which is the rule
+as stated and costs nothing extra here. As in 2D3D-MATR, pixels are sampled on a stride grid
+(``pixel_stride`` 2: pixels with even ``u`` and ``v``) for the patch ratios; a token's "pixels" are its
+grid pixels. Fine correspondences use full resolution.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Protocol
+
+import numpy as np
+import torch
+
+from b23d.data.sample import PairSample
+from b23d.geometry import apply_transform, backproject, project
+from b23d.model.image_patches import ImagePatchLayout
+from b23d.model.outputs import TensorContainer
+
+
+class PointPatchesLike(Protocol):
+    """What the targets need of :class:`b23d.model.point_patches.PointPatches`."""
+
+    knn_indices: torch.Tensor  # (M, K) int64 into the points, padded with N
+    knn_masks: torch.Tensor  # (M, K) bool
+    node_masks: torch.Tensor  # (M,) bool
+
+
+@dataclass
+class PatchTargets(TensorContainer):
+    """Sparse ground-truth patch pairs: every (image token, point node) pair with overlap > 0."""
+
+    image_indices: torch.Tensor  # (P,) int64 image token (all scales, layout order)
+    node_indices: torch.Tensor  # (P,) int64 point node
+    overlaps: torch.Tensor  # (P,) float32 min(image_ratio, point_ratio), in (0, 1]
+    image_ratios: torch.Tensor  # (P,) float32 share of the token's valid-depth pixels covered by the node
+    point_ratios: torch.Tensor  # (P,) float32 share of the node's points covered by the token
+    num_tokens: int  # T
+    num_nodes: int  # M
+
+    def __len__(self) -> int:
+        return int(self.image_indices.shape[0])
+
+    @property
+    def max_overlaps(self) -> torch.Tensor:
+        """(P,) max(image_ratio, point_ratio)."""
+        return torch.maximum(self.image_ratios, self.point_ratios)
+
+    def dense(self, values: torch.Tensor | None = None) -> torch.Tensor:
+        """(T, M) matrix holding ``values`` (default: :attr:`overlaps`) at the pairs, 0 elsewhere."""
+        values = self.overlaps if values is None else values
+        matrix = values.new_zeros(self.num_tokens, self.num_nodes)
+        matrix[self.image_indices, self.node_indices] = values
+        return matrix
+
+
+@dataclass
+class FineTargets(TensorContainer):
+    """Ground-truth pixel-point correspondences at full resolution, for the fine loss.
+
+    One per point that is visible: its projection's nearest pixel has valid depth whose back-projection
+    lies within ``radius_3d`` of the point (the 2D distance is then at most 0.71 px).
+    """
+
+    pixels: torch.Tensor  # (C, 2) int64 (u, v) pixel
+    point_indices: torch.Tensor  # (C,) int64 into the points
+    pixel_points: torch.Tensor  # (C, 3) float32 the pixel back-projected with its depth (camera frame)
+    point_points: torch.Tensor  # (C, 3) float32 the point in the camera frame
+    point_pixels: torch.Tensor  # (C, 2) float32 the point's projection
+    image_width: int
+
+    def __len__(self) -> int:
+        return int(self.point_indices.shape[0])
+
+    @property
+    def flat_pixels(self) -> torch.Tensor:
+        """(C,) int64 row-major pixel index ``v * W + u``."""
+        return self.pixels[:, 1] * self.image_width + self.pixels[:, 0]
+
+
+def _numpy(x: torch.Tensor | np.ndarray, dtype: type) -> np.ndarray:
+    if isinstance(x, torch.Tensor):
+        x = x.detach().cpu().numpy()
+    return np.asarray(x, dtype=dtype)
+
+
+def _camera_points(sample: PairSample, points: torch.Tensor) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Points in the camera frame (N, 3), their projections (N, 2) and depths (N,), float64."""
+    transform = _numpy(sample.cloud_to_image, np.float64)
+    intrinsics = _numpy(sample.intrinsics, np.float64)
+    camera = apply_transform(transform, _numpy(points, np.float64))
+    uv, z = project(camera, intrinsics)
+    return camera, uv, z
+
+
+def _point_to_node(patches: PointPatchesLike, num_points: int) -> tuple[np.ndarray, np.ndarray]:
+    """(N,) node of each point (-1: in no valid patch) and (M,) point count of each valid patch."""
+    knn_indices = _numpy(patches.knn_indices, np.int64)
+    knn_masks = _numpy(patches.knn_masks, bool)
+    node_masks = _numpy(patches.node_masks, bool)
+    if (
+        knn_indices.ndim != 2
+        or knn_indices.shape != knn_masks.shape
+        or node_masks.shape != knn_indices[:, 0].shape
+    ):
+        raise ValueError(
+            f"point patches: knn_indices {knn_indices.shape}, knn_masks {knn_masks.shape} and node_masks "
+            f"{node_masks.shape} must be (M, K), (M, K) and (M,)"
+        )
+    members = knn_masks & node_masks[:, None] & (knn_indices < num_points)
+    node, slot = np.nonzero(members)
+    point = knn_indices[node, slot]
+    point_node = np.full(num_points, -1, dtype=np.int64)
+    point_node[point] = node
+    if np.count_nonzero(point_node >= 0) != point.size:
+        raise ValueError(
+            "point patches: a point belongs to several patches; expected a point-to-node partition"
+        )
+    return point_node, members.sum(axis=1)
+
+
+def build_patch_targets(
+    sample: PairSample,
+    points: torch.Tensor,
+    patches: PointPatchesLike,
+    layout: ImagePatchLayout,
+    *,
+    radius_3d: float = 0.0375,
+    radius_2d: float = 8.0,
+    pixel_stride: int = 2,
+) -> PatchTargets:
+    """Overlap of every image token with every point patch (see the module docstring).
+
+    Args:
+        sample: the pair (depth, intrinsics and ground-truth ``cloud_to_image`` are used).
+        points: (N, 3) cloud-frame points the patches index (``B23DOutput.points``).
+        patches: the point-to-node partition of ``points`` (M nodes, at most K points each).
+        layout: the image's three-scale patch tiling (T tokens).
+        pixel_stride: sample pixels every ``pixel_stride`` px for the ratios (must divide the patch size).
+
+    Returns:
+        :class:`PatchTargets` with every pair of overlap > 0, sorted by (token, node).
+    """
+    depth = _numpy(sample.depth, np.float64)
+    height, width = depth.shape
+    if (height, width) != (layout.height, layout.width):
+        raise ValueError(
+            f"sample depth is {height}x{width} but the patch layout is {layout.height}x{layout.width}"
+        )
+    if pixel_stride < 1 or layout.patch_size % pixel_stride:
+        raise ValueError(
+            f"pixel_stride {pixel_stride} must be >= 1 and divide the patch size {layout.patch_size}"
+        )
+    # Offsets of the grid cells a point's 2D disc can reach; they must span fewer cells than the finest
+    # patch, so that each point touches at most 2x2 tokens per scale (checked below).
+    reach = math.ceil(radius_2d / pixel_stride)
+    if 2 * reach >= layout.patch_size // pixel_stride:
+        raise ValueError(f"radius_2d {radius_2d} px must be below half the patch size {layout.patch_size} px")
+
+    num_nodes = int(patches.knn_indices.shape[0])
+    num_points = int(points.shape[0])
+    point_node, node_sizes = _point_to_node(patches, num_points)
+    camera, uv, z = _camera_points(sample, points)
+    intrinsics = _numpy(sample.intrinsics, np.float64)
+
+    # 1. Pixel grid with depth, back-projected to the camera frame.
+    s = pixel_stride
+    grid_h, grid_w = height // s, width // s
+    grid_depth = depth[::s, ::s][:grid_h, :grid_w]  # (gh, gw)
+    grid_valid = (np.isfinite(grid_depth) & (grid_depth > 0)).ravel()  # (G,)
+    grid_uv = np.stack(np.meshgrid(np.arange(grid_w) * s, np.arange(grid_h) * s), -1).reshape(-1, 2)
+    grid_points = backproject(grid_uv.astype(np.float64), np.nan_to_num(grid_depth.ravel()), intrinsics)
+    grid_points = grid_points.astype(np.float32)  # (G, 3)
+
+    # 2. Candidate points: in a valid patch, in front of the camera, projecting near the image.
+    near = (
+        (point_node >= 0)
+        & (z > 1e-6)
+        & (uv[:, 0] > -radius_2d)
+        & (uv[:, 0] < width - 1 + radius_2d)
+        & (uv[:, 1] > -radius_2d)
+        & (uv[:, 1] < height - 1 + radius_2d)
+    )
+    candidates = np.flatnonzero(near)  # (Nc,)
+    cell = uv[candidates] / s  # (Nc, 2) projection in grid units
+    base = np.floor(cell).astype(np.int64)
+    frac = (cell - base).astype(np.float32)
+
+    # 3. Stencil of grid offsets whose nearest possible distance is inside the 2D radius.
+    offsets = np.arange(-reach, reach + 1)
+    nearest = np.maximum(np.maximum(-offsets, offsets - 1), 0)
+    ox, oy = np.meshgrid(offsets, offsets)
+    keep = (nearest[ox + reach] ** 2 + nearest[oy + reach] ** 2) * s * s < radius_2d**2
+    ox, oy = ox[keep], oy[keep]  # (S,)
+
+    cx = base[:, :1] + ox  # (Nc, S) grid column
+    cy = base[:, 1:] + oy  # (Nc, S) grid row
+    inside = (cx >= 0) & (cx < grid_w) & (cy >= 0) & (cy < grid_h)
+    flat = np.where(inside, cy * grid_w + cx, 0)  # (Nc, S)
+    dist_2d = ((ox - frac[:, :1]) ** 2 + (oy - frac[:, 1:]) ** 2) * (s * s)  # (Nc, S) squared px
+    diff = grid_points[flat] - camera[candidates, None, :].astype(np.float32)  # (Nc, S, 3)
+    corresponds = (
+        inside
+        & grid_valid[flat]
+        & (dist_2d < radius_2d**2)
+        & (np.einsum("nsc,nsc->ns", diff, diff) < radius_3d**2)
+    )  # (Nc, S)
+    cand_node = point_node[candidates]  # (Nc,)
+
+    # 4. Point side: the tokens of each scale in which a point has a corresponding pixel. A point's
+    # stencil spans at most 2x2 tokens, so a 4-bit mask per point and scale records them.
+    num_pairs = layout.num_tokens * num_nodes
+    point_keys = []
+    valid_pixels = np.zeros(layout.num_tokens, dtype=np.int64)
+    for scale in range(layout.num_scales):
+        cells = layout.patch_pixels(scale) // s
+        cols = layout.grid_shapes[scale][1]
+        col_lo = (base[:, 0] - reach) // cells  # (Nc,)
+        row_lo = (base[:, 1] - reach) // cells
+        code = (cx // cells - col_lo[:, None]) + 2 * (cy // cells - row_lo[:, None])  # (Nc, S) in 0..3
+        bits = np.bitwise_or.reduce(np.where(corresponds, 1 << code, 0), axis=1)  # (Nc,)
+        for k in range(4):
+            hit = ((bits >> k) & 1) == 1
+            token = layout.offsets[scale] + (row_lo[hit] + k // 2) * cols + col_lo[hit] + k % 2
+            point_keys.append(token * num_nodes + cand_node[hit])
+
+        grid_token = (
+            layout.offsets[scale]
+            + (np.arange(grid_h)[:, None] // cells) * cols
+            + (np.arange(grid_w)[None, :] // cells)
+        )
+        valid_pixels += np.bincount(grid_token.ravel()[grid_valid], minlength=layout.num_tokens)
+
+    # 5. Pixel side: distinct (grid pixel, node) pairs, deduplicated with a bitmap over the nodes hit.
+    entry_point, entry_slot = np.nonzero(corresponds)
+    entry_pixel = flat[entry_point, entry_slot]
+    active, entry_node = np.unique(cand_node[entry_point], return_inverse=True)
+    bitmap = np.zeros(active.size * grid_h * grid_w, dtype=bool)
+    bitmap[entry_node * (grid_h * grid_w) + entry_pixel] = True
+    pair = np.flatnonzero(bitmap)
+    pair_node = active[pair // (grid_h * grid_w)]
+    pair_pixel = pair % (grid_h * grid_w)
+    pair_row, pair_col = pair_pixel // grid_w, pair_pixel % grid_w
+    pixel_keys = []
+    for scale in range(layout.num_scales):
+        cells = layout.patch_pixels(scale) // s
+        cols = layout.grid_shapes[scale][1]
+        token = layout.offsets[scale] + (pair_row // cells) * cols + pair_col // cells
+        pixel_keys.append(token * num_nodes + pair_node)
+    point_hits = np.bincount(np.concatenate(point_keys), minlength=num_pairs).reshape(-1, num_nodes)
+    pixel_hits = np.bincount(np.concatenate(pixel_keys), minlength=num_pairs).reshape(-1, num_nodes)
+
+    # 6. Ratios; pairs where both are positive.
+    token_index, node_index = np.nonzero((point_hits > 0) & (pixel_hits > 0))
+    image_ratio = pixel_hits[token_index, node_index] / valid_pixels[token_index]
+    point_ratio = point_hits[token_index, node_index] / node_sizes[node_index]
+
+    device = points.device
+    as_long = lambda a: torch.as_tensor(a, dtype=torch.long, device=device)  # noqa: E731
+    as_float = lambda a: torch.as_tensor(a, dtype=torch.float32, device=device)  # noqa: E731
+    return PatchTargets(
+        image_indices=as_long(token_index),
+        node_indices=as_long(node_index),
+        overlaps=as_float(np.minimum(image_ratio, point_ratio)),
+        image_ratios=as_float(image_ratio),
+        point_ratios=as_float(point_ratio),
+        num_tokens=layout.num_tokens,
+        num_nodes=num_nodes,
+    )
+
+
+def build_fine_targets(sample: PairSample, points: torch.Tensor, *, radius_3d: float = 0.0375) -> FineTargets:
+    """Full-resolution ground-truth correspondences of the (N, 3) cloud-frame ``points`` (one per visible
+    point, see :class:`FineTargets`)."""
+    depth = _numpy(sample.depth, np.float64)
+    height, width = depth.shape
+    intrinsics = _numpy(sample.intrinsics, np.float64)
+    camera, uv, z = _camera_points(sample, points)
+    pixel = np.floor(uv + 0.5).astype(np.int64)  # nearest pixel centre
+    inside = (
+        (z > 1e-6) & (pixel[:, 0] >= 0) & (pixel[:, 0] < width) & (pixel[:, 1] >= 0) & (pixel[:, 1] < height)
+    )
+    index = np.flatnonzero(inside)
+    pixel, uv, camera = pixel[index], uv[index], camera[index]
+    d = depth[pixel[:, 1], pixel[:, 0]]
+    lifted = backproject(pixel.astype(np.float64), np.nan_to_num(d), intrinsics)
+    keep = np.isfinite(d) & (d > 0) & (np.linalg.norm(lifted - camera, axis=1) < radius_3d)
+
+    device = points.device
+    return FineTargets(
+        pixels=torch.as_tensor(pixel[keep], dtype=torch.long, device=device),
+        point_indices=torch.as_tensor(index[keep], dtype=torch.long, device=device),
+        pixel_points=torch.as_tensor(lifted[keep], dtype=torch.float32, device=device),
+        point_points=torch.as_tensor(camera[keep], dtype=torch.float32, device=device),
+        point_pixels=torch.as_tensor(uv[keep], dtype=torch.float32, device=device),
+        image_width=width,
+    )
+
+
+__all__ = ["FineTargets", "PatchTargets", "PointPatchesLike", "build_fine_targets", "build_patch_targets"]
