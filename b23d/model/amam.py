@@ -10,11 +10,15 @@ binary cross-entropy on ``d = softmax(logits)[1]``.
 
 from __future__ import annotations
 
+import itertools
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import torch
 import torch.nn.functional as F
 from torch import nn
+
+from b23d.model.outputs import TensorContainer
 
 IMAGE_LABEL = 1
 POINT_LABEL = 0
@@ -52,20 +56,18 @@ class GradientReversal(nn.Module):
 
 
 class DomainClassifier(nn.Sequential):
-    """Three linear layers input_dim -> 128 -> 64 -> 2 with ReLU between: (N, C) -> (N, 2) logits."""
+    """Linear layers input_dim -> *hidden_dims -> 2, ReLU between (paper: 128, 64, 2): (N, C) -> (N, 2)."""
 
-    def __init__(self, input_dim: int, hidden_dims: tuple[int, int] = (128, 64)) -> None:
-        super().__init__(
-            nn.Linear(input_dim, hidden_dims[0]),
-            nn.ReLU(),
-            nn.Linear(hidden_dims[0], hidden_dims[1]),
-            nn.ReLU(),
-            nn.Linear(hidden_dims[1], 2),
-        )
+    def __init__(self, input_dim: int, hidden_dims: Sequence[int] = (128, 64)) -> None:
+        widths = [input_dim, *hidden_dims]
+        layers: list[nn.Module] = []
+        for w_in, w_out in itertools.pairwise(widths):
+            layers += [nn.Linear(w_in, w_out), nn.ReLU()]
+        super().__init__(*layers, nn.Linear(widths[-1], 2))
 
 
 @dataclass
-class AMAMOutput:
+class AMAMOutput(TensorContainer):
     logits: torch.Tensor  # (Ni + Np, 2) image tokens first, then point nodes
     labels: torch.Tensor  # (Ni + Np,) int64: 1 = image, 0 = point
     accuracy: torch.Tensor  # () float, fraction classified correctly (no gradient)
@@ -86,7 +88,7 @@ class AMAM(nn.Module):
     """
 
     def __init__(
-        self, input_dim: int, grl_lambda: float = 0.01, hidden_dims: tuple[int, int] = (128, 64)
+        self, input_dim: int, grl_lambda: float = 0.01, hidden_dims: Sequence[int] = (128, 64)
     ) -> None:
         super().__init__()
         self.grl = GradientReversal(grl_lambda)

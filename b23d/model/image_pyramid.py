@@ -17,11 +17,11 @@ class ImagePatchPyramid(nn.Module):
 
     num_scales = 3
 
-    def __init__(self, dim: int) -> None:
+    def __init__(self, dim: int, norm_groups: int = 32) -> None:
         super().__init__()
-        self.stage0 = ConvNormAct(dim, dim, kernel_size=1)
-        self.stage1 = BasicBlock(dim, dim, stride=2)
-        self.stage2 = BasicBlock(dim, dim, stride=2)
+        self.stage0 = ConvNormAct(dim, dim, kernel_size=1, norm_groups=norm_groups)
+        self.stage1 = BasicBlock(dim, dim, stride=2, norm_groups=norm_groups)
+        self.stage2 = BasicBlock(dim, dim, stride=2, norm_groups=norm_groups)
 
     def forward(self, x: torch.Tensor) -> list[torch.Tensor]:
         """(1, D, h, w) with h, w multiples of 4 -> three maps (1, D, h / 2^s, w / 2^s), s = 0, 1, 2."""

@@ -2,8 +2,8 @@
 
 Rows are the image tokens of all scales (the :class:`b23d.model.image_patches.ImagePatchLayout` order),
 columns the point patches (nodes). The paper's final map is the element-wise **max of similarities**;
-``reduce="released_max_distance"`` reproduces the released code, which takes the max of the distances
-``sqrt(2 - 2 cos)``, i.e. the *minimum* similarity (DESIGN.md section 4).
+``reduce="min_similarity"`` reproduces the released code, which takes the max of the distances
+``sqrt(2 - 2 cos)``, i.e. the minimum similarity (DESIGN.md section 4).
 """
 
 from __future__ import annotations
@@ -15,11 +15,13 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-REDUCTIONS = ("max_similarity", "released_max_distance")
+from b23d.model.outputs import TensorContainer
+
+REDUCTIONS = ("max_similarity", "min_similarity")
 
 
 @dataclass
-class ScoreMapOutput:
+class ScoreMapOutput(TensorContainer):
     image_tokens: torch.Tensor  # (T, D) L2-normalised image pyramid tokens, all scales
     point_feats: list[torch.Tensor]  # K x (M, D) L2-normalised point features (f_p1, f_p2, f_p3)
     initial: torch.Tensor  # (K, T, M) cosine similarities, one map per point feature set
@@ -53,5 +55,5 @@ class ScoreMaps(nn.Module):
         if self.reduce == "max_similarity":
             final = initial.amax(dim=0)  # (T, M)
         else:
-            final = initial.amin(dim=0)  # max distance sqrt(2 - 2 s) = min similarity s
+            final = initial.amin(dim=0)  # = max of the distances sqrt(2 - 2 s)
         return ScoreMapOutput(image, points, initial, final)

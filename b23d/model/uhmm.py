@@ -8,10 +8,12 @@
 
 Ablations (paper Figure 4a): ``use_interaction=False`` is the baseline (2D3D-MATR: one map from f_p1);
 ``use_uncertainty=False`` uses the pyramid features as they are (no variance, entropy 0).
+``uncertainty_scales=(0, 1)`` models uncertainty on the two finest scales only, as the released code does.
 """
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import torch
@@ -19,34 +21,44 @@ from torch import nn
 
 from b23d.model.image_pyramid import ImagePatchPyramid
 from b23d.model.interaction import InteractionStage
+from b23d.model.outputs import TensorContainer
 from b23d.model.score_maps import ScoreMaps
 from b23d.model.uncertainty import ZERO_ENTROPY_VARIANCE, UncertaintyEstimation
 
 
 @dataclass
-class UHMMOutput:
-    """Everything the coarse matcher, the losses and the viewers need. S = 3 scales, K = 3 (or 1)."""
+class UHMMOutput(TensorContainer):
+    """Everything the coarse matcher, the losses and the viewers need.
 
-    means: list[
-        torch.Tensor
-    ]  # S x (1, D, h_s, w_s) per-patch Gaussian means (= pyramid maps if no uncertainty)
-    variances: list[torch.Tensor] | None  # S x (1, D, h_s, w_s); None without uncertainty
-    variance_maps: list[torch.Tensor] | None  # S x (h_s, w_s) channel-mean variance, for the viewers
-    entropies: torch.Tensor  # (S,) per-layer entropy q^(x); zeros without uncertainty
-    image_tokens: torch.Tensor  # (T, D) L2-normalised pyramid tokens (sample in training, mean in eval)
+    S = 3 scales; K = 3 point feature sets (1 without interaction); T = sum_s h_s w_s image tokens in
+    :class:`b23d.model.image_patches.ImagePatchLayout` order; M point patches (nodes). Per-scale lists hold
+    None at scales without an uncertainty estimation layer.
+    """
+
+    pyramid: list[torch.Tensor]  # S x (1, D, h_s, w_s) patch pyramid maps, before uncertainty modelling
+    means: list[torch.Tensor | None]  # S x (1, D, h_s, w_s) per-patch Gaussian means
+    variances: list[torch.Tensor | None]  # S x (1, D, h_s, w_s) per-patch diagonal variances
+    variance_maps: list[torch.Tensor | None]  # S x (h_s, w_s) channel-mean variance, for the viewers
+    entropies: torch.Tensor  # (S,) per-layer entropy q^(x); 0 at scales without uncertainty
+    image_tokens: torch.Tensor  # (T, D) L2-normalised pyramid tokens (sampled in training, mean in eval)
     point_feats: list[torch.Tensor]  # K x (M, D) L2-normalised f_p1, f_p2, f_p3
     initial_scores: torch.Tensor  # (K, T, M) initial score maps (cosine similarities)
-    scores: torch.Tensor  # (T, M) final score map
+    scores: torch.Tensor  # (T, M) final score map (element-wise max of the initial maps)
 
 
 class UHMM(nn.Module):
-    """Args:
-    dim: feature width D (the transformer's hidden width).
-    num_heads: heads of the interaction stage's cross-attention.
-    use_interaction: False = baseline, a single score map from f_p1.
-    use_uncertainty: False = no uncertainty estimation layers.
-    reduce: "max_similarity" (paper) or "released_max_distance" (released code), see score_maps.
-    variance_kernel, mean_kernel, init_variance: passed to each :class:`UncertaintyEstimation`.
+    """Uncertainty-aware Hierarchical Matching Module.
+
+    Args:
+        dim: feature width D (the transformer's hidden width).
+        num_heads: heads of the interaction stage's cross-attention.
+        use_interaction: False = baseline, a single score map from f_p1.
+        use_uncertainty: False = no uncertainty estimation layer at any scale.
+        uncertainty_scales: scales that get an uncertainty estimation layer (paper: all).
+        reduce: "max_similarity" (paper) or "min_similarity" (released code), see :mod:`score_maps`.
+        mean_mode, mean_kernel, variance_kernel, init_variance, variance_eps, entropy_with_e:
+            passed to each :class:`b23d.model.uncertainty.UncertaintyEstimation`.
+        norm_groups: GroupNorm groups of the patch pyramid CNN.
     """
 
     def __init__(
@@ -55,23 +67,30 @@ class UHMM(nn.Module):
         num_heads: int = 4,
         use_interaction: bool = True,
         use_uncertainty: bool = True,
+        uncertainty_scales: Sequence[int] = (0, 1, 2),
         reduce: str = "max_similarity",
-        variance_kernel: int = 3,
+        mean_mode: str = "patch",
         mean_kernel: int = 1,
+        variance_kernel: int = 3,
         init_variance: float = ZERO_ENTROPY_VARIANCE,
+        variance_eps: float = 1e-6,
+        entropy_with_e: bool = True,
+        norm_groups: int = 32,
     ) -> None:
         super().__init__()
-        self.use_interaction = use_interaction
-        self.use_uncertainty = use_uncertainty
-        self.pyramid = ImagePatchPyramid(dim)
+        self.pyramid = ImagePatchPyramid(dim, norm_groups)
         num_scales = self.pyramid.num_scales
-        self.uncertainty = (
-            nn.ModuleList(
-                UncertaintyEstimation(dim, variance_kernel, mean_kernel, init_variance)
-                for _ in range(num_scales)
-            )
-            if use_uncertainty
-            else None
+        bad = [s for s in uncertainty_scales if not 0 <= s < num_scales]
+        if bad:
+            raise ValueError(f"uncertainty_scales: {bad} outside 0..{num_scales - 1}")
+        scales = sorted(set(uncertainty_scales)) if use_uncertainty else []
+        self.uncertainty = nn.ModuleDict(
+            {
+                str(s): UncertaintyEstimation(
+                    dim, variance_kernel, mean_mode, mean_kernel, init_variance, variance_eps, entropy_with_e
+                )
+                for s in scales
+            }
         )
         self.interaction = (
             InteractionStage(dim, num_heads, num_steps=num_scales - 1) if use_interaction else None
@@ -92,50 +111,53 @@ class UHMM(nn.Module):
             grid_shape: (h, w) of the patch grid; required when ``image_tokens`` is (h * w, D).
 
         Returns:
-            :class:`UHMMOutput`, with T = h w (1 + 1/4 + 1/16) tokens in layout order.
+            :class:`UHMMOutput`.
         """
-        image_map = self._as_map(image_tokens, grid_shape)  # (1, D, h, w)
+        image_map = _as_map(image_tokens, grid_shape)  # (1, D, h, w)
         # 1. Three-scale image patch pyramid.
         pyramid = self.pyramid(image_map)  # S x (1, D, h_s, w_s)
         # 2. Uncertainty estimation per scale.
-        if self.uncertainty is not None:
-            gaussians = [layer(x) for layer, x in zip(self.uncertainty, pyramid, strict=True)]
-            means = [g.mean for g in gaussians]
-            variances = [g.variance for g in gaussians]
-            variance_maps = [v[0].mean(dim=0) for v in variances]  # S x (h_s, w_s)
-            entropies = torch.stack([g.entropy for g in gaussians])  # (S,)
-            features = [g.features for g in gaussians]
-        else:
-            means, features, variances, variance_maps = pyramid, pyramid, None, None
-            entropies = image_map.new_zeros(len(pyramid))
+        num_scales = len(pyramid)
+        means: list[torch.Tensor | None] = [None] * num_scales
+        variances: list[torch.Tensor | None] = [None] * num_scales
+        variance_maps: list[torch.Tensor | None] = [None] * num_scales
+        entropies = [image_map.new_zeros(())] * num_scales
+        features = list(pyramid)
+        for key, layer in self.uncertainty.items():
+            s = int(key)
+            gaussian = layer(pyramid[s])
+            means[s], variances[s], features[s] = gaussian.mean, gaussian.variance, gaussian.features
+            variance_maps[s] = gaussian.variance[0].mean(dim=0)  # (h_s, w_s)
+            entropies[s] = gaussian.entropy
         tokens = [f[0].flatten(1).T for f in features]  # S x (h_s w_s, D), row-major
         # 3. Interaction stage.
-        point_sets = [point_feats]
+        point_sets = [point_feats]  # f_p1: (M, D)
         if self.interaction is not None:
-            point_sets += list(self.interaction(point_feats, tokens))  # f_p2, f_p3: (M, D)
+            point_sets += self.interaction(point_feats, tokens)  # f_p2, f_p3: (M, D)
         # 4. Initial and final score maps.
         scores = self.score_maps(torch.cat(tokens), point_sets)  # (K, T, M), (T, M)
         return UHMMOutput(
+            pyramid=pyramid,
             means=means,
             variances=variances,
             variance_maps=variance_maps,
-            entropies=entropies,
+            entropies=torch.stack(entropies),
             image_tokens=scores.image_tokens,
             point_feats=scores.point_feats,
             initial_scores=scores.initial,
             scores=scores.final,
         )
 
-    @staticmethod
-    def _as_map(image_tokens: torch.Tensor, grid_shape: tuple[int, int] | None) -> torch.Tensor:
-        if image_tokens.dim() == 4:
-            return image_tokens
-        if image_tokens.dim() != 2 or grid_shape is None:
-            raise ValueError(
-                f"image_tokens: expected (1, D, h, w), or (h * w, D) with grid_shape; "
-                f"got {tuple(image_tokens.shape)} and grid_shape={grid_shape}"
-            )
-        h, w = grid_shape
-        if image_tokens.shape[0] != h * w:
-            raise ValueError(f"image_tokens: {image_tokens.shape[0]} tokens do not fill the {h}x{w} grid")
-        return image_tokens.T.reshape(1, -1, h, w)
+
+def _as_map(image_tokens: torch.Tensor, grid_shape: tuple[int, int] | None) -> torch.Tensor:
+    if image_tokens.dim() == 4:
+        return image_tokens
+    if image_tokens.dim() != 2 or grid_shape is None:
+        raise ValueError(
+            f"image_tokens: expected (1, D, h, w), or (h * w, D) with grid_shape; "
+            f"got {tuple(image_tokens.shape)} and grid_shape={grid_shape}"
+        )
+    h, w = grid_shape
+    if image_tokens.shape[0] != h * w:
+        raise ValueError(f"image_tokens: {image_tokens.shape[0]} tokens do not fill the {h}x{w} grid")
+    return image_tokens.T.reshape(1, -1, h, w)

@@ -1,16 +1,20 @@
 """Uncertainty estimation layer: a diagonal Gaussian per image patch, and the entropy loss L_sig.
 
 How we read the paper (DESIGN.md section 2): each patch token of a pyramid scale gets its own Gaussian
-``N(mu, diag(sigma^2))``. ``mu`` is the patch feature (optionally averaged over a ``mean_kernel`` x
-``mean_kernel`` neighbourhood); ``sigma^2 = softplus(conv(x)) + eps``. In training the layer outputs the
+``N(mu, diag(sigma^2))``. ``mu`` is the patch feature (``mean_kernel > 1``: its local average over a
+``k x k`` neighbourhood); ``sigma^2 = softplus(conv(x)) + eps``. In training the layer outputs the
 reparameterised sample ``mu + eps * sigma`` with ``eps ~ N(0, I)``: the paper writes ``mu + eps Sigma``,
-which we read as the standard deviation (the square root of the diagonal covariance), the only reading
-for which the sample follows ``N(mu, Sigma)``. In eval mode it outputs ``mu`` (deterministic).
+which we read with ``Sigma`` as the standard deviation (the square root of the diagonal covariance), the
+only reading under which the sample follows ``N(mu, Sigma)``. In eval mode it outputs ``mu``
+(deterministic).
 
 Entropy of one patch: ``q = 0.5 * log det(2 pi e Sigma) = 0.5 * sum_d log(2 pi e sigma_d^2)``. A layer's
 ``q^(x)`` is the *mean* over its patches, so the threshold gamma of ``L_sig = max(0, gamma - sum_x q^(x))``
-does not depend on the image size. (The released code averages features globally, uses a map-sized conv
-and drops the ``e``; see DESIGN.md section 4.)
+does not depend on the image size.
+
+Released-code switches (DESIGN.md section 4): ``mean_mode="global"`` (one averaged vector per layer) and
+``entropy_with_e=False`` (the ``e`` dropped). Its dropout at inference and map-sized variance conv are
+not reproduced.
 """
 
 from __future__ import annotations
@@ -23,26 +27,31 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from b23d.model.outputs import TensorContainer
+
+MEAN_MODES = ("patch", "global")
 # A variance of 1 / (2 pi e) has zero entropy per channel: the default start sits at the hinge's knee.
 ZERO_ENTROPY_VARIANCE = 1.0 / (2.0 * math.pi * math.e)
 
 
-def gaussian_entropy(variance: torch.Tensor, dim: int = 1) -> torch.Tensor:
+def gaussian_entropy(variance: torch.Tensor, dim: int = 1, with_e: bool = True) -> torch.Tensor:
     """Differential entropy of diagonal Gaussians, ``0.5 * sum_d log(2 pi e sigma_d^2)`` over ``dim``.
 
     (1, D, h, w) variance maps give (1, h, w) per-patch entropies; (N, D) with ``dim=-1`` gives (N,).
+    ``with_e=False`` drops the ``e`` as the released code does.
     """
-    return 0.5 * (math.log(2.0 * math.pi * math.e) + variance.log()).sum(dim=dim)
+    constant = math.log(2.0 * math.pi * (math.e if with_e else 1.0))
+    return 0.5 * (constant + variance.log()).sum(dim=dim)
 
 
-def layer_entropy(variance: torch.Tensor) -> torch.Tensor:
+def layer_entropy(variance: torch.Tensor, with_e: bool = True) -> torch.Tensor:
     """``q^(x)`` of one layer: the mean per-patch entropy of a (1, D, h, w) variance map -> scalar."""
-    return gaussian_entropy(variance, dim=1).mean()
+    return gaussian_entropy(variance, dim=1, with_e=with_e).mean()
 
 
-def total_entropy(variances: Sequence[torch.Tensor]) -> torch.Tensor:
+def total_entropy(variances: Sequence[torch.Tensor], with_e: bool = True) -> torch.Tensor:
     """``sum_x q^(x)`` over the layers' (1, D, h_x, w_x) variance maps -> scalar."""
-    return torch.stack([layer_entropy(v) for v in variances]).sum()
+    return torch.stack([layer_entropy(v, with_e) for v in variances]).sum()
 
 
 def uncertainty_loss(entropies: torch.Tensor | Sequence[torch.Tensor], gamma: float) -> torch.Tensor:
@@ -53,8 +62,8 @@ def uncertainty_loss(entropies: torch.Tensor | Sequence[torch.Tensor], gamma: fl
 
 
 @dataclass
-class UncertaintyOutput:
-    """Per-patch Gaussian of one pyramid scale; all maps (1, D, h, w)."""
+class UncertaintyOutput(TensorContainer):
+    """Per-patch Gaussian of one pyramid scale; maps (1, D, h, w)."""
 
     mean: torch.Tensor
     variance: torch.Tensor
@@ -72,39 +81,52 @@ class UncertaintyEstimation(nn.Module):
     Args:
         dim: feature channels D.
         kernel_size: kernel of the variance convolution (odd).
-        mean_kernel: 1 = the mean is the patch feature itself; k > 1 (odd) = its k x k local average.
-        init_variance: variance at initialisation (bias of the conv; the weights start small).
+        mean_mode: "patch" (per-patch mean, the paper) or "global" (one averaged vector, released code).
+        mean_kernel: with "patch": 1 = the patch feature itself, k > 1 (odd) = its k x k local average.
+        init_variance: variance at initialisation (the conv's bias; its weights start near zero).
         eps: floor added after the softplus so the variance never reaches zero.
+        entropy_with_e: False drops the ``e`` from the entropy (released code).
     """
 
     def __init__(
         self,
         dim: int,
         kernel_size: int = 3,
+        mean_mode: str = "patch",
         mean_kernel: int = 1,
         init_variance: float = ZERO_ENTROPY_VARIANCE,
         eps: float = 1e-6,
+        entropy_with_e: bool = True,
     ) -> None:
         super().__init__()
+        if mean_mode not in MEAN_MODES:
+            raise ValueError(f"mean_mode: expected one of {MEAN_MODES}, got {mean_mode!r}")
         if kernel_size % 2 == 0 or mean_kernel % 2 == 0:
             raise ValueError(f"kernel_size ({kernel_size}) and mean_kernel ({mean_kernel}) must be odd")
         if init_variance <= eps:
             raise ValueError(f"init_variance: must exceed eps ({eps}), got {init_variance}")
+        self.mean_mode = mean_mode
         self.mean_kernel = mean_kernel
         self.eps = eps
+        self.entropy_with_e = entropy_with_e
         self.variance_conv = nn.Conv2d(dim, dim, kernel_size, padding=kernel_size // 2)
         nn.init.normal_(self.variance_conv.weight, std=1e-3)
         nn.init.constant_(self.variance_conv.bias, _inverse_softplus(init_variance - eps))
 
     def forward(self, x: torch.Tensor) -> UncertaintyOutput:
-        """(1, D, h, w) patch features -> their Gaussian and its (sampled or mean) features."""
-        if self.mean_kernel > 1:
+        """(1, D, h, w) patch features -> their Gaussians and sampled (training) or mean (eval) features."""
+        # 1. Mean.
+        if self.mean_mode == "global":
+            mean = x.mean(dim=(-2, -1), keepdim=True).expand_as(x)  # (1, D, h, w)
+        elif self.mean_kernel > 1:
             mean = F.avg_pool2d(x, self.mean_kernel, 1, self.mean_kernel // 2, count_include_pad=False)
         else:
             mean = x  # (1, D, h, w)
+        # 2. Diagonal variance.
         variance = F.softplus(self.variance_conv(x)) + self.eps  # (1, D, h, w)
+        # 3. Reparameterised sample.
         if self.training:
-            features = mean + torch.randn_like(mean) * variance.sqrt()  # reparameterisation trick
+            features = mean + torch.randn_like(mean) * variance.sqrt()  # (1, D, h, w)
         else:
             features = mean
-        return UncertaintyOutput(mean, variance, features, layer_entropy(variance))
+        return UncertaintyOutput(mean, variance, features, layer_entropy(variance, self.entropy_with_e))
