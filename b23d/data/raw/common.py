@@ -81,7 +81,7 @@ class RawFrame:
     """One decoded frame."""
 
     index: int
-    color: np.ndarray  # (H, W, 3) uint8 RGB
+    color: np.ndarray | None  # (H, W, 3) uint8 RGB; None when loaded without colour
     depth: np.ndarray  # (H, W) float32 metres, 0 where invalid
     camera_to_world: np.ndarray  # (4, 4) float64
     color_path: Path
@@ -100,13 +100,17 @@ class RawSequence:
     frames: tuple[FrameRef, ...]
     invalid_depth: int | None = None  # raw value that marks a missing measurement besides 0
 
-    def load(self, ref: FrameRef) -> RawFrame:
-        """Decode ``ref``; raise :class:`BadFrameError` naming the file if the frame is unusable."""
-        color = read_color(ref.color_path)
+    def load(self, ref: FrameRef, with_color: bool = True) -> RawFrame:
+        """Decode ``ref``; raise :class:`BadFrameError` naming the file if the frame is unusable.
+
+        ``with_color=False`` checks the colour file's size from its header without decoding it.
+        """
+        color = read_color(ref.color_path) if with_color else None
+        color_size = color.shape[:2] if color is not None else read_image_size(ref.color_path)
         raw_depth = read_depth_raw(ref.depth_path)
-        if color.shape[:2] != raw_depth.shape:
+        if color_size != raw_depth.shape:
             raise BadFrameError(
-                f"{ref.color_path} is {color.shape[1]}x{color.shape[0]} but {ref.depth_path} is "
+                f"{ref.color_path} is {color_size[1]}x{color_size[0]} but {ref.depth_path} is "
                 f"{raw_depth.shape[1]}x{raw_depth.shape[0]}: colour and depth must be the same size"
             )
         if raw_depth.shape != (self.intrinsics.height, self.intrinsics.width):
@@ -131,6 +135,20 @@ def read_color(path: Path) -> np.ndarray:
     if image is None:
         raise BadFrameError(f"{path}: not a readable image")
     return cv2.cvtColor(image, cv2.COLOR_BGR2RGB)
+
+
+def read_image_size(path: Path) -> tuple[int, int]:
+    """(H, W) of an image file, read from its header only."""
+    from PIL import Image, UnidentifiedImageError
+
+    if not Path(path).is_file():
+        raise BadFrameError(f"{path}: colour image not found")
+    try:
+        with Image.open(path) as image:
+            width, height = image.size
+    except (UnidentifiedImageError, OSError):
+        raise BadFrameError(f"{path}: not a readable image") from None
+    return height, width
 
 
 def read_depth_raw(path: Path) -> np.ndarray:

@@ -42,7 +42,7 @@ CANDIDATE_DEPTH_SCALES = (1000.0, 10000.0)
 OFFICIAL_SPLITS = {"train": range(1, 9), "val": range(9, 11), "test": range(11, 15)}
 
 _SCENE = re.compile(r"^scene_(\d+)$")
-_FRAME = re.compile(r"^(\d+)-depth\.png$")
+_FRAME = re.compile(r"^(\d+)-(?:color|depth)\.png$")
 
 
 def scene_number(scene: str) -> int:
@@ -100,8 +100,8 @@ def read_pose_file(path: Path) -> list[np.ndarray | str]:
 def read_sequence(root: Path, scene: str, depth_scale: float = DEFAULT_DEPTH_SCALE) -> RawSequence:
     """List the frames of ``imgs/<scene>`` with their poses from ``pc/XX.pose``.
 
-    Frame ``NNNNN`` takes pose line ``NNNNN`` (0-based); a frame without a pose line is reported as bad
-    on load, as is a bad pose line.
+    A frame is listed when its colour or depth PNG exists (a missing one surfaces on load). Frame
+    ``NNNNN`` takes pose line ``NNNNN`` (0-based); a missing or bad pose line is reported on load.
     """
     scene_dir = Path(root) / "imgs" / scene
     if not scene_dir.is_dir():
@@ -109,10 +109,10 @@ def read_sequence(root: Path, scene: str, depth_scale: float = DEFAULT_DEPTH_SCA
     pose_path = _pc_path(root, scene, ".pose")
     poses = read_pose_file(pose_path)
     numbered = sorted(
-        (int(m.group(1)), m.group(1)) for p in scene_dir.iterdir() if (m := _FRAME.match(p.name))
+        {(int(m.group(1)), m.group(1)) for p in scene_dir.iterdir() if (m := _FRAME.match(p.name))}
     )
     if not numbered:
-        raise ValueError(f"{scene_dir}: no NNNNN-depth.png files")
+        raise ValueError(f"{scene_dir}: no NNNNN-color.png / NNNNN-depth.png files")
     frames = []
     for number, digits in numbered:
         entry = poses[number] if number < len(poses) else f"{pose_path}: no pose line for frame {digits}"

@@ -24,7 +24,7 @@ DEPTH_SCALE = 1000.0  # millimetres
 INVALID_DEPTH = 65535
 
 _SEQUENCE = re.compile(r"^\s*sequence\s*(\d+)\s*$", re.IGNORECASE)
-_FRAME = re.compile(r"^frame-(\d+)\.depth\.png$")
+_FRAME = re.compile(r"^frame-(\d+)\.(?:color\.png|depth\.png|pose\.txt)$")
 
 
 def sequence_dir_name(split_entry: str, source: Path) -> str:
@@ -77,19 +77,15 @@ def list_scenes(root: Path) -> list[str]:
 def read_sequence(root: Path, scene: str, sequence: str, depth_scale: float = DEPTH_SCALE) -> RawSequence:
     """List the frames of ``<root>/<scene>/<sequence>`` in frame-number order.
 
-    A frame is listed when its depth PNG exists; a missing colour or pose file surfaces on load.
+    A frame is listed when any of its three files exists; a missing one surfaces on load.
     """
     scene_dir = Path(root) / scene
     seq_dir = scene_dir / sequence
     if not seq_dir.is_dir():
         raise FileNotFoundError(f"{seq_dir}: sequence folder not found")
-    numbered = []
-    for path in seq_dir.iterdir():
-        match = _FRAME.match(path.name)
-        if match:
-            numbered.append((int(match.group(1)), match.group(1)))
+    numbered = {(int(m.group(1)), m.group(1)) for path in seq_dir.iterdir() if (m := _FRAME.match(path.name))}
     if not numbered:
-        raise ValueError(f"{seq_dir}: no frame-XXXXXX.depth.png files")
+        raise ValueError(f"{seq_dir}: no frame-XXXXXX.{{color.png,depth.png,pose.txt}} files")
     frames = tuple(
         FrameRef(
             index=number,
