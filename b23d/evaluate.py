@@ -1,0 +1,144 @@
+"""``b23d eval``: a checkpoint on a prepared split, measured as the paper measures (see b23d.metrics).
+
+Per pair: eval-mode inference, the ground-truth patch overlaps for the patch inlier ratio, and the
+paper's metrics; then per-scene means and their macro average. With ``--cache DIR`` every pair's
+correspondences, pose and RANSAC inliers are kept as one ``.npz`` under ``DIR/<checkpoint digest>/``, so
+the viewers and later audits reuse them without the model.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from b23d.checkpoint import CheckpointError, atomic_write, file_digest, model_from_checkpoint
+from b23d.metrics import MetricsSummary, PairMetrics, aggregate, evaluate_output, format_table
+
+
+@dataclass
+class EvaluationResult:
+    summary: MetricsSummary
+    pairs: list[tuple[str, PairMetrics]]
+    checkpoint: str
+    split: str
+
+    def to_dict(self) -> dict[str, Any]:
+        """The JSON written by ``--json``: ``{"scenes", "mean", "checkpoint", "split", "pairs"}``."""
+        pairs = [{"scene": scene, **_finite(asdict(m))} for scene, m in self.pairs]
+        return {**self.summary.to_dict(), "checkpoint": self.checkpoint, "split": self.split, "pairs": pairs}
+
+
+def _finite(values: dict[str, Any]) -> dict[str, Any]:
+    # JSON has no NaN / inf: undefined values (RRE of a failed pair) become null.
+    return {k: (None if isinstance(v, float) and not math.isfinite(v) else v) for k, v in values.items()}
+
+
+def _cache_arrays(output, metrics: PairMetrics) -> dict[str, np.ndarray]:
+    inliers = output.pose_estimate.inliers if output.pose_estimate is not None else None
+    return {
+        "fine_pixels": output.fine.pixels.cpu().numpy().astype(np.float32),
+        "fine_points": output.fine.points.cpu().numpy().astype(np.float32),
+        "fine_scores": output.fine.scores.cpu().numpy().astype(np.float32),
+        "coarse_image_indices": output.coarse.image_indices.cpu().numpy(),
+        "coarse_node_indices": output.coarse.node_indices.cpu().numpy(),
+        "coarse_scores": output.coarse.scores.cpu().numpy().astype(np.float32),
+        "inliers": (np.zeros(0, bool) if inliers is None else inliers.cpu().numpy().astype(bool)),
+        "pose": (np.full((4, 4), np.nan) if output.pose is None else output.pose.cpu().numpy()),
+        "metrics": np.array(json.dumps(_finite(asdict(metrics)))),
+    }
+
+
+def evaluate(
+    checkpoint: str | Path,
+    data: str | Path,
+    split: str = "test",
+    *,
+    device: str = "cpu",
+    cache: str | Path | None = None,
+    limit: int | None = None,
+    progress: bool = True,
+) -> EvaluationResult:
+    """Evaluate ``checkpoint`` on ``split`` of the prepared root ``data``."""
+    from tqdm import tqdm
+
+    from b23d.data import PairDataset
+    from b23d.losses.targets import build_patch_targets
+
+    model, ckpt = model_from_checkpoint(checkpoint, device)
+    config = ckpt.config
+    dataset = PairDataset(
+        data, split, image_size=config.image_size, max_points=config.point_backbone.max_points
+    )
+    if len(dataset) == 0:
+        raise ValueError(f"{data}: split {split!r} has no pairs")
+    cache_dir = Path(cache) / file_digest(checkpoint) if cache is not None else None
+    count = len(dataset) if limit is None else min(limit, len(dataset))
+    per_pair: list[tuple[str, PairMetrics]] = []
+    for index in tqdm(range(count), desc=f"eval {split}", disable=not progress, dynamic_ncols=True):
+        sample = dataset[index]
+        output = model.predict(sample)
+        patch_targets = build_patch_targets(
+            sample.to(output.points.device),
+            output.points,
+            output.point_patches,
+            output.layout,
+            radius_3d=config.loss.overlap_radius_3d,
+            radius_2d=config.loss.overlap_radius_2d,
+        )
+        metrics = evaluate_output(sample, output.cpu(), patch_targets=patch_targets.cpu())
+        per_pair.append((sample.scene_name, metrics))
+        if cache_dir is not None:
+            path = cache_dir / split / f"{index:05d}.npz"
+            arrays = _cache_arrays(output, metrics)
+            atomic_write(path, lambda tmp, arrays=arrays: _save_npz(tmp, arrays))
+    return EvaluationResult(aggregate(per_pair), per_pair, str(checkpoint), split)
+
+
+def _save_npz(path: Path, arrays: dict[str, np.ndarray]) -> None:
+    with open(path, "wb") as handle:
+        np.savez_compressed(handle, **arrays)
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "--checkpoint", required=True, type=Path, help=".pt training checkpoint or .safetensors"
+    )
+    parser.add_argument("--data", required=True, type=Path, help="prepared data root (metadata/, data/)")
+    parser.add_argument("--split", default="test", choices=["train", "val", "test"])
+    parser.add_argument("--json", type=Path, default=None, metavar="OUT", help="write the results as JSON")
+    parser.add_argument("--cache", type=Path, default=None, metavar="DIR", help="keep one npz per pair")
+    parser.add_argument("--device", default="cpu")
+    parser.add_argument("--limit", type=int, default=None, help="evaluate only the first N pairs")
+    parser.add_argument("--no-progress", action="store_true")
+
+
+def main(args: argparse.Namespace) -> int:
+    if args.limit is not None and args.limit <= 0:
+        raise ValueError(f"--limit must be positive, got {args.limit}")
+    torch.set_grad_enabled(False)
+    try:
+        result = evaluate(
+            args.checkpoint,
+            args.data,
+            args.split,
+            device=args.device,
+            cache=args.cache,
+            limit=args.limit,
+            progress=not args.no_progress,
+        )
+    except CheckpointError as error:
+        raise ValueError(str(error)) from None
+    print(f"{args.checkpoint} on {args.data} ({args.split}, {len(result.pairs)} pairs)")
+    print(format_table({Path(args.checkpoint).stem: result.summary}))
+    if args.json is not None:
+        text = json.dumps(result.to_dict(), indent=2)
+        atomic_write(args.json, lambda tmp: tmp.write_text(text))
+        print(f"wrote {args.json}")
+    return 0

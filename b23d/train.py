@@ -1,0 +1,442 @@
+"""``b23d train``: training on one process or many (``torchrun``), resumable bit-for-bit.
+
+Reproducibility: the epoch's sample order comes from a seeded ``DistributedSampler`` (one replica when
+not distributed), the dataset's augmentation is seeded per (seed, epoch, index), and the checkpoint keeps
+the model's RNG state (the uncertainty layer samples in training), so ``--resume`` after a kill continues
+with the losses the uninterrupted run would have had.
+
+Distributed: under ``torchrun`` the same command trains with DistributedDataParallel (gloo on CPU, nccl
+on GPU); every rank sees its shard of the epoch; only rank 0 logs and writes checkpoints.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import json
+import os
+import random
+import time
+import warnings
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any, Protocol
+
+import numpy as np
+import torch
+import torch.distributed as dist
+from torch.utils.data import DistributedSampler
+
+from b23d.checkpoint import Checkpoint, CheckpointError, check_compatible, load_checkpoint, save_checkpoint
+from b23d.config import ModelConfig, get_config
+
+CHECKPOINT_GLOB = "step-*.pt"
+
+
+@dataclass(frozen=True)
+class OptimConfig:
+    """Optimiser and schedule. The reference: Adam 1e-4, weight decay 1e-6, x0.95 per epoch, 20 epochs."""
+
+    lr: float = 1e-4
+    weight_decay: float = 1e-6
+    lr_decay: float = 0.95  # StepLR gamma, applied once per epoch
+    epochs: int = 20
+    grad_clip: float = 0.0  # 0: off (the reference does not clip)
+
+
+# Per-preset optimiser defaults. synth-small trains from scratch in about an hour on a CPU, which the
+# reference learning rate is too slow for.
+OPTIM_PRESETS: dict[str, OptimConfig] = {
+    "paper-rgbdv2": OptimConfig(),
+    "paper-7scenes": OptimConfig(),
+    "synth-small": OptimConfig(lr=5e-4, lr_decay=0.9, epochs=100, grad_clip=10.0),
+}
+
+
+@dataclass
+class TrainConfig:
+    preset: str
+    data: Path
+    out: Path
+    ablation: str = "full"
+    max_steps: int | None = None
+    resume: bool = False
+    seed: int = 0
+    checkpoint_every: int = 500
+    device: str = "auto"
+    optim: OptimConfig = field(default_factory=OptimConfig)
+    max_bad_steps: int = 20  # consecutive non-finite losses before training stops
+    callbacks: tuple[str, ...] = ()  # "module:factory" specs, e.g. the viz package's Rerun logger
+    progress: bool = True
+    model_overrides: dict[str, Any] = field(default_factory=dict)
+
+
+class TrainCallback(Protocol):
+    """Hooks through which outside code (the viz package) observes training; every method is optional."""
+
+    def on_start(self, trainer: Trainer) -> None: ...
+    def on_step(self, trainer: Trainer, record: dict[str, float], output: Any, sample: Any) -> None: ...
+    def on_checkpoint(self, trainer: Trainer, path: Path) -> None: ...
+    def on_end(self, trainer: Trainer) -> None: ...
+
+
+class TrainingError(RuntimeError):
+    """Training cannot go on (persistent non-finite losses, an incompatible checkpoint, ...)."""
+
+
+def _distributed_env() -> tuple[int, int, int]:
+    return (
+        int(os.environ.get("RANK", 0)),
+        int(os.environ.get("WORLD_SIZE", 1)),
+        int(os.environ.get("LOCAL_RANK", 0)),
+    )
+
+
+def _pick_device(name: str, local_rank: int) -> torch.device:
+    if name != "auto":
+        return torch.device(name)
+    if torch.cuda.is_available():
+        return torch.device("cuda", local_rank)
+    return torch.device("cpu")
+
+
+def _rng_state() -> dict[str, Any]:
+    state = {"torch": torch.get_rng_state(), "python": list(random.getstate()[1]), "numpy": None}
+    np_state = np.random.get_state()  # noqa: NPY002 - libraries may draw from the global stream
+    state["numpy"] = {"keys": torch.from_numpy(np_state[1].astype(np.int64)), "pos": int(np_state[2])}
+    if torch.cuda.is_available():
+        state["cuda"] = torch.cuda.get_rng_state_all()
+    return state
+
+
+def _set_rng_state(state: dict[str, Any]) -> None:
+    torch.set_rng_state(state["torch"])
+    random.setstate((3, tuple(int(x) for x in state["python"]), None))
+    keys = state["numpy"]["keys"].numpy().astype(np.uint32)
+    np.random.set_state(("MT19937", keys, state["numpy"]["pos"], 0, 0.0))  # noqa: NPY002
+    if "cuda" in state and torch.cuda.is_available():
+        torch.cuda.set_rng_state_all(state["cuda"])
+
+
+def latest_checkpoint(run_dir: Path) -> Path | None:
+    """The newest ``step-*.pt`` in ``run_dir/checkpoints`` (by step number), or None."""
+    candidates = sorted(
+        (run_dir / "checkpoints").glob(CHECKPOINT_GLOB), key=lambda p: int(p.stem.split("-")[1])
+    )
+    return candidates[-1] if candidates else None
+
+
+def _load_callbacks(specs: tuple[str, ...], run_dir: Path) -> list[Any]:
+    callbacks = []
+    for spec in specs:
+        module_name, _, attr = spec.partition(":")
+        if not attr:
+            raise ValueError(f"--callback {spec!r}: expected 'module:factory'")
+        try:
+            factory = getattr(importlib.import_module(module_name), attr)
+        except (ImportError, AttributeError) as error:
+            raise ValueError(f"--callback {spec!r}: cannot load ({error})") from None
+        callbacks.append(factory(run_dir))
+    return callbacks
+
+
+class Trainer:
+    """Owns the model, the optimiser, the data order and the checkpoints of one training run."""
+
+    def __init__(self, config: TrainConfig) -> None:
+        from b23d.data import PairDataset
+        from b23d.losses.total import B23DLoss
+        from b23d.model.b23dnet import B23DNet
+
+        self.config = config
+        self.rank, self.world_size, local_rank = _distributed_env()
+        self.distributed = self.world_size > 1
+        self.device = _pick_device(config.device, local_rank)
+        if self.distributed and not dist.is_initialized():
+            dist.init_process_group("nccl" if self.device.type == "cuda" else "gloo")
+        self.is_main = self.rank == 0
+        self.run_dir = Path(config.out)
+
+        self.model_config: ModelConfig = get_config(config.preset, config.ablation, **config.model_overrides)
+        torch.manual_seed(config.seed)
+        random.seed(config.seed)
+        np.random.seed(config.seed)  # noqa: NPY002 - seeds the global stream libraries may use
+        self.model = B23DNet(self.model_config).to(self.device)
+        self.criterion = B23DLoss(self.model_config)
+        self.optimizer = torch.optim.Adam(
+            self.model.parameters(), lr=config.optim.lr, weight_decay=config.optim.weight_decay
+        )
+        self.scheduler = torch.optim.lr_scheduler.StepLR(
+            self.optimizer, step_size=1, gamma=config.optim.lr_decay
+        )
+        self.dataset = PairDataset(
+            config.data,
+            "train",
+            image_size=self.model_config.image_size,
+            augment=True,
+            max_points=self.model_config.point_backbone.max_points,
+            seed=config.seed,
+        )
+        self.sampler = DistributedSampler(
+            self.dataset, num_replicas=self.world_size, rank=self.rank, shuffle=True, seed=config.seed
+        )
+        self.step = 0
+        self.epoch = 0
+        self.bad_steps_total = 0
+        self._bad_streak = 0
+        if config.resume:
+            self._resume()
+        self.ddp_model: torch.nn.Module = self.model
+        if self.distributed:
+            self.ddp_model = torch.nn.parallel.DistributedDataParallel(
+                self.model, device_ids=[self.device.index] if self.device.type == "cuda" else None
+            )
+        self.callbacks = _load_callbacks(config.callbacks, self.run_dir) if self.is_main else []
+
+    # ----------------------------------------------------------------------------------------------
+    def _resume(self) -> None:
+        path = latest_checkpoint(self.run_dir)
+        if path is None:
+            if self.is_main:
+                print(f"--resume: no checkpoint in {self.run_dir / 'checkpoints'}; starting from scratch")
+            return
+        checkpoint: Checkpoint = load_checkpoint(path, map_location=self.device)
+        check_compatible(checkpoint, self.model_config)
+        self.model.load_state_dict(checkpoint.model_state)
+        self.optimizer.load_state_dict(checkpoint.extra["optimizer"])
+        self.scheduler.load_state_dict(checkpoint.extra["scheduler"])
+        # Each rank restores its own RNG stream when one was saved for it.
+        rng = checkpoint.extra.get("rng", {}).get(str(self.rank))
+        if rng is not None:
+            _set_rng_state(rng)
+        self.step = checkpoint.step
+        self.epoch = int(checkpoint.extra["epoch"])
+        self.bad_steps_total = int(checkpoint.extra.get("bad_steps", 0))
+        if self.is_main:
+            print(f"resumed from {path} (step {self.step}, epoch {self.epoch})")
+
+    def save(self) -> Path | None:
+        """Write ``checkpoints/step-XXXXXXX.pt`` (rank 0 only) with everything needed to resume."""
+        rng = {str(self.rank): _rng_state()}
+        if self.distributed:
+            gathered: list[Any] = [None] * self.world_size
+            dist.all_gather_object(gathered, rng)
+            rng = {k: v for part in gathered for k, v in part.items()}
+        if not self.is_main:
+            return None
+        path = self.run_dir / "checkpoints" / f"step-{self.step:07d}.pt"
+        save_checkpoint(
+            path,
+            config=self.model_config,
+            model_state=self.model.state_dict(),
+            step=self.step,
+            epoch=self.epoch,
+            optimizer=self.optimizer.state_dict(),
+            scheduler=self.scheduler.state_dict(),
+            rng=rng,
+            bad_steps=self.bad_steps_total,
+            train_config=json.loads(json.dumps(asdict(self.config), default=str)),
+        )
+        for callback in self.callbacks:
+            if hasattr(callback, "on_checkpoint"):
+                callback.on_checkpoint(self, path)
+        return path
+
+    def _log(self, record: dict[str, float]) -> None:
+        path = self.run_dir / "metrics.jsonl"
+        with open(path, "a", encoding="utf-8") as handle:
+            handle.write(json.dumps(record) + "\n")
+
+    # ----------------------------------------------------------------------------------------------
+    def train_step(self, sample) -> tuple[dict[str, float] | None, Any]:
+        """One optimiser step on one pair; None when the loss was not finite (step skipped)."""
+        self.ddp_model.train()
+        start = time.perf_counter()
+        sample = sample.to(self.device)
+        output = self.ddp_model(sample)
+        terms = self.criterion(output, sample)
+        total = terms.total
+        finite = torch.isfinite(total)
+        if self.distributed:  # every rank must skip together, or DDP's all-reduce would hang
+            flag = finite.to(torch.float32).reshape(1)
+            dist.all_reduce(flag, op=dist.ReduceOp.MIN)
+            finite = flag[0] > 0
+        if not bool(finite):
+            return None, output
+        self.optimizer.zero_grad(set_to_none=True)
+        total.backward()
+        if self.config.optim.grad_clip > 0:
+            torch.nn.utils.clip_grad_norm_(self.model.parameters(), self.config.optim.grad_clip)
+        self.optimizer.step()
+        record = {name: float(value) for name, value in terms.scalars().items()}
+        record["step_time"] = time.perf_counter() - start
+        return record, output
+
+    def fit(self) -> Path | None:
+        """Train until ``max_steps`` or the last epoch; returns the final checkpoint's path."""
+        from tqdm import tqdm
+
+        config = self.config
+        if self.is_main:
+            self.run_dir.mkdir(parents=True, exist_ok=True)
+            (self.run_dir / "config.json").write_text(
+                json.dumps(
+                    {"train": asdict(config), "model": _model_dict(self.model_config)}, indent=2, default=str
+                )
+            )
+        steps_per_epoch = len(self.sampler)
+        total_steps = config.max_steps or steps_per_epoch * config.optim.epochs
+        for callback in self.callbacks:
+            if hasattr(callback, "on_start"):
+                callback.on_start(self)
+        bar = tqdm(
+            total=total_steps,
+            initial=self.step,
+            disable=not (self.is_main and config.progress),
+            desc="train",
+            dynamic_ncols=True,
+        )
+        last_saved: Path | None = None
+        while self.step < total_steps and self.epoch < config.optim.epochs:
+            self.sampler.set_epoch(self.epoch)
+            if hasattr(self.dataset, "set_epoch"):
+                self.dataset.set_epoch(self.epoch)
+            order = list(self.sampler)
+            done_in_epoch = self.step - self.epoch * steps_per_epoch  # > 0 only right after a resume
+            for index in order[max(done_in_epoch, 0) :]:
+                sample = self.dataset[index]
+                record, output = self.train_step(sample)
+                if record is None:
+                    self._skip_bad_step(index)
+                    continue
+                self._bad_streak = 0
+                self.step += 1
+                record.update(
+                    step=self.step,
+                    epoch=self.epoch,
+                    lr=self.optimizer.param_groups[0]["lr"],
+                    bad_steps=self.bad_steps_total,
+                )
+                if self.is_main:
+                    self._log(record)
+                    bar.update(1)
+                    bar.set_postfix(
+                        {k: f"{record[k]:.3f}" for k in ("loss", "coarse", "fine") if k in record}
+                    )
+                    for callback in self.callbacks:
+                        if hasattr(callback, "on_step"):
+                            callback.on_step(self, record, output, sample)
+                if self.step % config.checkpoint_every == 0:
+                    last_saved = self.save()
+                if self.step >= total_steps:
+                    break
+            else:
+                self.epoch += 1
+                self.scheduler.step()
+                continue
+            break
+        bar.close()
+        if last_saved is None or not str(last_saved).endswith(f"{self.step:07d}.pt"):
+            last_saved = self.save()
+        for callback in self.callbacks:
+            if hasattr(callback, "on_end"):
+                callback.on_end(self)
+        return last_saved
+
+    def _skip_bad_step(self, index: int) -> None:
+        self.bad_steps_total += 1
+        self._bad_streak += 1
+        sample_name = getattr(self.dataset, "describe", lambda i: f"pair {i}")(index)
+        warnings.warn(f"non-finite loss at step {self.step + 1} ({sample_name}); step skipped", stacklevel=2)
+        if self._bad_streak >= self.config.max_bad_steps:
+            raise TrainingError(
+                f"{self._bad_streak} consecutive non-finite losses (last at {sample_name}); stopping. "
+                f"The last good checkpoint is in {self.run_dir / 'checkpoints'}"
+            )
+
+
+def _model_dict(config: ModelConfig) -> dict[str, Any]:
+    from b23d.config import to_dict
+
+    return to_dict(config)
+
+
+# --------------------------------------------------------------------------------------------------
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--preset", required=True, help="model preset (b23d.config.PRESETS)")
+    parser.add_argument("--data", required=True, type=Path, help="prepared data root (metadata/, data/)")
+    parser.add_argument("--out", required=True, type=Path, help="run folder: metrics.jsonl, checkpoints/")
+    parser.add_argument("--ablation", default="full", choices=["BL", "M1", "M2", "M3", "full"])
+    parser.add_argument("--max-steps", type=int, default=None, help="stop after this many optimiser steps")
+    parser.add_argument("--epochs", type=int, default=None, help="override the preset's number of epochs")
+    parser.add_argument("--lr", type=float, default=None, help="override the preset's learning rate")
+    parser.add_argument("--resume", action="store_true", help="continue from the newest checkpoint in --out")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--checkpoint-every", type=int, default=500, metavar="N")
+    parser.add_argument("--device", default="auto", help="auto | cpu | cuda | cuda:N")
+    parser.add_argument(
+        "--callback",
+        action="append",
+        default=[],
+        metavar="MODULE:FACTORY",
+        help="observer called during training, e.g. viz.train_log:RerunTrainLogger",
+    )
+    parser.add_argument("--no-progress", action="store_true")
+
+
+def main(args: argparse.Namespace) -> int:
+    from dataclasses import replace
+
+    optim = OPTIM_PRESETS.get(args.preset, OptimConfig())
+    if args.epochs is not None:
+        optim = replace(optim, epochs=args.epochs)
+    if args.lr is not None:
+        optim = replace(optim, lr=args.lr)
+    for name, value in (("--max-steps", args.max_steps), ("--checkpoint-every", args.checkpoint_every)):
+        if value is not None and value <= 0:
+            raise ValueError(f"{name} must be positive, got {value}")
+    config = TrainConfig(
+        preset=args.preset,
+        data=args.data,
+        out=args.out,
+        ablation=args.ablation,
+        max_steps=args.max_steps,
+        resume=args.resume,
+        seed=args.seed,
+        checkpoint_every=args.checkpoint_every,
+        device=args.device,
+        optim=optim,
+        callbacks=tuple(args.callback),
+        progress=not args.no_progress,
+    )
+    try:
+        trainer = Trainer(config)
+        final = trainer.fit()
+    except CheckpointError as error:
+        raise ValueError(str(error)) from None
+    finally:
+        if dist.is_initialized():
+            dist.destroy_process_group()
+    if final is not None:
+        print(f"final checkpoint: {final}")
+    return 0
+
+
+def run(config: TrainConfig, on_trainer: Callable[[Trainer], None] | None = None) -> Path | None:
+    """Python entry point used by tests and notebooks."""
+    trainer = Trainer(config)
+    if on_trainer is not None:
+        on_trainer(trainer)
+    return trainer.fit()
+
+
+__all__ = [
+    "OptimConfig",
+    "TrainConfig",
+    "Trainer",
+    "TrainCallback",
+    "TrainingError",
+    "latest_checkpoint",
+    "run",
+]
