@@ -16,6 +16,7 @@ from __future__ import annotations
 import math
 from functools import lru_cache
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
@@ -24,40 +25,44 @@ KERNEL_RATIO = 0.66  # KPConv: mean distance of the outer kernel points, as a fr
 
 
 @lru_cache(maxsize=8)
-def _unit_kernel_disposition(num_points: int, candidates: int = 16, steps: int = 400) -> Tensor:
+def _unit_kernel_disposition(num_points: int, candidates: int = 8, steps: int = 300) -> np.ndarray:
     """KPConv's kernel optimisation, made deterministic: one centre point fixed at the origin, the others
-    repelling each other (1/d potential) and attracted to the centre (5 |x|^2), by clipped gradient
-    descent from seeded random starts; the lowest-energy candidate is rescaled so the outer points sit
-    at mean distance :data:`KERNEL_RATIO`. Returns (num_points, 3) float64."""
-    generator = torch.Generator().manual_seed(0)
-    x = torch.rand(candidates, num_points, 3, generator=generator, dtype=torch.float64) * 1.4 - 0.7
-    movable = torch.ones(1, num_points, 1, dtype=torch.float64)
-    movable[:, 0] = 0.0
-    x = x * movable  # (B, K, 3) centre point at the origin
-    eye = torch.eye(num_points, dtype=torch.float64)
+    repelling each other (potential 1/d) and attracted to the centre (5 |x|^2), by clipped gradient
+    descent from seeded random starts; the lowest-energy candidate is rescaled so that the outer points
+    sit at mean distance :data:`KERNEL_RATIO`. Returns (num_points, 3) float64, read-only.
 
-    def energy(points: Tensor) -> Tensor:  # (B, K, 3) -> (B,)
-        distances = torch.cdist(points, points) + eye  # eye keeps the diagonal finite
-        return 0.5 * ((1.0 - eye) / distances).sum(dim=(1, 2)) + 5.0 * points.square().sum(dim=(1, 2))
+    NumPy rather than torch: a few thousand tiny operations, which torch's thread pool slows down badly
+    on a busy machine."""
+    x = np.random.default_rng(0).uniform(-0.7, 0.7, (candidates, num_points, 3))
+    x[:, 0] = 0.0
+    off_diagonal = ~np.eye(num_points, dtype=bool)
+
+    def distances(points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        diff = points[:, :, None] - points[:, None]  # (B, K, K, 3) x_i - x_j
+        return diff, np.sqrt(np.square(diff).sum(-1)) + ~off_diagonal  # diagonal set to 1, masked below
 
     step_size = 0.05
     for _ in range(steps):
-        x.requires_grad_(True)
-        (grad,) = torch.autograd.grad(energy(x).sum(), x)
-        with torch.no_grad():
-            norm = grad.norm(dim=-1, keepdim=True)
-            x = x - movable * torch.clamp(step_size * norm, max=0.05) * grad / (norm + 1e-12)
+        diff, dist = distances(x)
+        grad = -(diff / dist[..., None] ** 3 * off_diagonal[..., None]).sum(2) + 10.0 * x  # dE/dx
+        norm = np.linalg.norm(grad, axis=-1, keepdims=True)
+        move = np.minimum(step_size * norm, 0.05) * grad / (norm + 1e-12)
+        move[:, 0] = 0.0  # the centre point stays
+        x = x - move
         step_size *= 0.99
-    with torch.no_grad():
-        best = x[energy(x).argmin()]  # (K, 3)
-        return best * (KERNEL_RATIO / best[1:].norm(dim=-1).mean())
+    _, dist = distances(x)
+    energy = 0.5 * (off_diagonal / dist).sum((1, 2)) + 5.0 * np.square(x).sum((1, 2))
+    best = x[np.argmin(energy)]  # (K, 3)
+    best = best * (KERNEL_RATIO / np.linalg.norm(best[1:], axis=-1).mean())
+    best.flags.writeable = False
+    return best
 
 
 def kernel_points(radius: float, num_points: int = 15) -> Tensor:
     """(num_points, 3) float32 rigid-KPConv kernel disposition for ``radius``; row 0 is the centre."""
     if num_points < 2:
         raise ValueError(f"kernel_size must be >= 2 (a centre and one outer point), got {num_points}")
-    return (_unit_kernel_disposition(num_points) * radius).float()
+    return torch.from_numpy(_unit_kernel_disposition(num_points) * radius).float()
 
 
 def _pad_shadow(x: Tensor, value: float = 0.0) -> Tensor:
