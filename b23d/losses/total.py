@@ -1,0 +1,157 @@
+"""The total training loss L = w_c L_coarse + w_f L_fine + w_sig L_sig + w_d L_d (paper, Model Training).
+
+:class:`B23DLoss` turns a training-mode :class:`b23d.model.outputs.B23DOutput` and its
+:class:`b23d.data.sample.PairSample` into :class:`LossTerms`. Ground truth is built here, from the sample,
+never inside the model's forward. A term whose module is off (no uncertainty layer, no AMAM, eval mode)
+is a zero tensor, not missing, so logs keep one schema across ablations.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch import nn
+
+from b23d.config import ModelConfig
+from b23d.data.sample import PairSample
+from b23d.losses.coarse_loss import coarse_loss
+from b23d.losses.fine_loss import fine_loss
+from b23d.losses.targets import FineTargets, PatchTargets, build_fine_targets, build_patch_targets
+from b23d.model.amam import domain_loss
+from b23d.model.outputs import B23DOutput
+from b23d.model.uncertainty import uncertainty_loss
+
+
+@dataclass
+class LossTerms:
+    """Every term as a () tensor (unweighted; ``total`` applies the weights) plus diagnostics for logs."""
+
+    total: torch.Tensor
+    coarse: torch.Tensor
+    fine: torch.Tensor
+    sigma: torch.Tensor  # L_sig
+    domain: torch.Tensor  # L_d
+    num_patch_pairs: int  # ground-truth patch pairs with overlap > 0
+    num_positive_patch_pairs: int  # ... above the positive overlap (coarse positives)
+    num_fine_correspondences: int  # ground-truth pixel-point correspondences of the pair
+    num_fine_sampled: int  # of which the fine loss used
+    fine_recall: float  # nan when the sample held no positive
+    domain_accuracy: float  # nan without AMAM
+
+    def scalars(self) -> dict[str, float]:
+        """Plain floats for logging; the total is under ``"loss"``."""
+        terms = {"loss": self.total, "coarse": self.coarse, "fine": self.fine, "sigma": self.sigma}
+        return {
+            **{name: float(value.detach()) for name, value in (terms | {"domain": self.domain}).items()},
+            "patch_pairs": float(self.num_patch_pairs),
+            "positive_patch_pairs": float(self.num_positive_patch_pairs),
+            "fine_correspondences": float(self.num_fine_correspondences),
+            "fine_sampled": float(self.num_fine_sampled),
+            "fine_recall": self.fine_recall,
+            "domain_accuracy": self.domain_accuracy,
+        }
+
+
+class B23DLoss(nn.Module):
+    """Args:
+    config: the model's configuration (``loss`` section, ``uhmm.gamma``, the image layout).
+    pixel_stride: pixel grid of the patch-overlap ground truth (see :mod:`b23d.losses.targets`).
+    negatives_from_min, reference_padding: 2D3D-MATR's code behaviour, see the coarse / circle losses.
+    """
+
+    def __init__(
+        self,
+        config: ModelConfig,
+        *,
+        pixel_stride: int = 2,
+        negatives_from_min: bool = False,
+        reference_padding: bool = False,
+    ) -> None:
+        super().__init__()
+        self.config = config.loss
+        self.gamma = config.uhmm.gamma
+        self.pixel_stride = pixel_stride
+        self.negatives_from_min = negatives_from_min
+        self.reference_padding = reference_padding
+
+    @torch.no_grad()
+    def targets(self, output: B23DOutput, sample: PairSample) -> tuple[PatchTargets, FineTargets]:
+        """Ground truth of the points the network saw (``output.points``) and its patches."""
+        patch = build_patch_targets(
+            sample,
+            output.points,
+            output.point_patches,
+            output.layout,
+            radius_3d=self.config.overlap_radius_3d,
+            radius_2d=self.config.overlap_radius_2d,
+            pixel_stride=self.pixel_stride,
+        )
+        fine = build_fine_targets(sample, output.points, radius_3d=self.config.fine_positive_radius_3d)
+        return patch, fine
+
+    def forward(
+        self,
+        output: B23DOutput,
+        sample: PairSample,
+        targets: tuple[PatchTargets, FineTargets] | None = None,
+        generator: torch.Generator | None = None,
+    ) -> LossTerms:
+        """Args:
+        output: a forward pass on ``sample`` (training mode for L_sig sampling and L_d).
+        sample: the pair, with its ground truth.
+        targets: precomputed :meth:`targets` (built here when None).
+        generator: CPU generator for the fine loss's correspondence sampling.
+        """
+        config = self.config
+        patch_targets, fine_targets = self.targets(output, sample) if targets is None else targets
+        zero = output.scores.new_zeros(())
+
+        # 1. L_coarse on the final (T, M) score map.
+        coarse = coarse_loss(
+            output.scores,
+            patch_targets,
+            config,
+            negatives_from_min=self.negatives_from_min,
+            reference_padding=self.reference_padding,
+        )
+        # 2. L_fine on the full-resolution features of sampled ground-truth correspondences.
+        fine = fine_loss(
+            output.backbone.image_fine,
+            output.backbone.point_fine,
+            fine_targets,
+            config,
+            generator=generator,
+            reference_padding=self.reference_padding,
+        )
+        # 3. L_sig = max(0, gamma - sum_x q^(x)) over the scales with an uncertainty layer, if any.
+        with_uncertainty = any(v is not None for v in output.uhmm.variances)
+        sigma = uncertainty_loss(output.uhmm.entropies, self.gamma) if with_uncertainty else zero
+        # 4. L_d, training mode with AMAM only.
+        domain, accuracy = zero, float("nan")
+        if output.amam is not None:
+            domain = domain_loss(output.amam.logits, output.amam.labels)
+            accuracy = float(output.amam.accuracy)
+
+        total = (
+            config.coarse_weight * coarse.loss
+            + config.fine_weight * fine.loss
+            + config.sigma_weight * sigma
+            + config.domain_weight * domain
+        )
+        return LossTerms(
+            total=total,
+            coarse=coarse.loss,
+            fine=fine.loss,
+            sigma=sigma,
+            domain=domain,
+            num_patch_pairs=len(patch_targets),
+            num_positive_patch_pairs=coarse.num_positives,
+            num_fine_correspondences=len(fine_targets),
+            num_fine_sampled=fine.num_sampled,
+            fine_recall=fine.recall,
+            domain_accuracy=accuracy,
+        )
+
+
+__all__ = ["B23DLoss", "LossTerms"]
