@@ -4,7 +4,9 @@ Every image patch is represented by the same ``P x P`` pixels (``P = patch_size`
 is ``P * 2^s`` pixels wide, so it is sampled on a stride-``2^s`` grid, taking the pixel at offset
 ``2^s // 2`` of each stride cell (scale 0: every pixel). This keeps one dense (K, P^2, points) block for
 all matches regardless of scale, and costs large patches nothing in spirit: their fine features are at
-full resolution, only the candidate pixels are thinned.
+full resolution, only the candidate pixels are thinned. Mutual top-k keeps a pixel-point pair when the
+point is among the pixel's k most similar points and the pixel's similarity is at least the point's
+k-th best (so exact ties, e.g. identical features at the image border, may keep a few more).
 """
 
 from __future__ import annotations
@@ -14,7 +16,6 @@ import torch.nn.functional as F
 from torch import nn
 
 from b23d.config import MatchingConfig
-from b23d.model.coarse_matching import mutual_topk_mask
 from b23d.model.image_patches import ImagePatchLayout
 from b23d.model.outputs import CoarseMatches, FineMatches
 
@@ -85,24 +86,31 @@ class FineMatching(nn.Module):
         num_points = point_fine.shape[0]
         if len(coarse) == 0:
             return FineMatches.empty(device)
-        pixel_feats = F.normalize(image_fine[0].flatten(1).T, dim=1)  # (H*W, C)
-        point_feats = F.normalize(point_fine, dim=1)
-        point_feats = torch.cat([point_feats, point_feats.new_zeros(1, point_feats.shape[1])])  # (N0+1, C)
+        image_flat = image_fine[0].flatten(1)  # (C, H*W)
         found = []
         for start in range(0, len(coarse), self.chunk_size):
             chunk = slice(start, start + self.chunk_size)
+            nodes = coarse.node_indices[chunk]  # (k,)
             pixel_idx = self.token_pixels[coarse.image_indices[chunk]]  # (k, P^2)
-            point_idx = knn_indices[coarse.node_indices[chunk]]  # (k, Kp)
-            point_mask = knn_masks[coarse.node_indices[chunk]]  # (k, Kp)
-            similarity = pixel_feats[pixel_idx] @ point_feats[point_idx].transpose(1, 2)  # (k, P^2, Kp)
-            masked = similarity.masked_fill(~point_mask[:, None, :], float("-inf"))
-            mutual = mutual_topk_mask(masked, self.topk, self.topk) & (masked >= self.min_similarity)
-            match, pixel_slot, point_slot = torch.nonzero(mutual, as_tuple=True)  # (f,) each
+            point_idx = knn_indices[nodes]  # (k, Kp)
+            # Normalising only the gathered features is cheaper than the whole image.
+            pixel_feats = F.normalize(image_flat[:, pixel_idx].permute(1, 2, 0), dim=-1)  # (k, P^2, C)
+            point_feats = F.normalize(point_fine[point_idx.clamp_max(num_points - 1)], dim=-1)  # (k, Kp, C)
+            similarity = torch.bmm(pixel_feats, point_feats.transpose(1, 2))  # (k, P^2, Kp)
+            similarity.masked_fill_(~knn_masks[nodes][:, None, :], float("-inf"))
+            # Mutual top-k without full-size masks: each pixel's k best points, kept when the pixel is
+            # also among that point's k best pixels (at least its k-th best similarity).
+            row_scores, row_slots = similarity.topk(min(self.topk, similarity.shape[2]), dim=2)  # (k, P^2, t)
+            col_kth = similarity.topk(min(self.topk, similarity.shape[1]), dim=1).values[:, -1]  # (k, Kp)
+            col_needed = col_kth.gather(1, row_slots.flatten(1)).view_as(row_scores)  # (k, P^2, t)
+            mutual = (row_scores >= col_needed) & (row_scores >= self.min_similarity)
+            match, pixel_slot, rank = torch.nonzero(mutual, as_tuple=True)  # (f,) each
+            point_slot = row_slots[match, pixel_slot, rank]
             found.append(
                 (
                     pixel_idx[match, pixel_slot],
                     point_idx[match, point_slot],
-                    similarity[match, pixel_slot, point_slot],
+                    row_scores[match, pixel_slot, rank],
                     match + start,
                 )
             )

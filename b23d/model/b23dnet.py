@@ -1,0 +1,237 @@
+"""B2-3Dnet (AAAI 2025): image-to-point-cloud registration with uncertainty-aware hierarchical matching.
+
+The network, step by step as in the paper's Method section:
+
+1. Backbones: ResNet-FPN on the grayscale image, KPConv-FPN on the point pyramid (constant-1 features).
+2. Positional encoding + self/cross attention on coarse image patches and point nodes (f_i', f_p').
+3. AMAM on the transformer outputs: gradient reversal + domain classifier (training only).
+4. UHMM: three-scale image patch pyramid, per-scale uncertainty, interaction stage, score maps.
+5. Coarse matching: mutual top-k on the final score map.
+6. Fine matching inside the matched patch pairs, duplicates across scales removed.
+7. PnP + RANSAC on the fine matches (eval mode only, when ``config.estimate_pose``).
+
+Ground truth is never read here; :mod:`b23d.losses` combines the output with the sample's. Each stage is
+a named submodule (``image_backbone``, ``point_backbone``, ``transformer``, ``amam``, ``uhmm``,
+``coarse_matching``, ``fine_matching``, ``pose_estimator``), and :class:`B23DOutput` holds exactly what each
+returns, so forward hooks see the same objects as the output.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import torch
+from torch import nn
+
+from b23d.config import ModelConfig, get_config
+from b23d.data.sample import PairSample
+from b23d.model.amam import AMAM
+from b23d.model.coarse_matching import CoarseMatching
+from b23d.model.fine_matching import FineMatching
+from b23d.model.image_backbone import ImageBackbone
+from b23d.model.outputs import B23DOutput, BackboneFeatures, TransformerFeatures
+from b23d.model.point_backbone import KPConvFPN
+from b23d.model.point_patches import point_to_node_partition
+from b23d.model.point_pyramid import build_point_pyramid
+from b23d.model.pose import PnPRansac
+from b23d.model.positional_encoding import normalize_pixel_coordinates
+from b23d.model.transformer import CrossModalTransformer
+from b23d.model.uhmm import UHMM
+
+
+class B23DNet(nn.Module):
+    """B2-3Dnet for one image / point-cloud pair at a time (batch size 1, as the reference trains).
+
+    Runs on whatever device its parameters are on; the sample is moved there.
+    """
+
+    def __init__(self, config: ModelConfig) -> None:
+        super().__init__()
+        self.config = config
+        layout = config.layout
+        ib, pb, tr, uh = config.image_backbone, config.point_backbone, config.transformer, config.uhmm
+        self.image_backbone = ImageBackbone(
+            in_channels=ib.in_channels,
+            channels=ib.channels,
+            output_channels=ib.output_channels,
+            norm_groups=ib.norm_groups,
+            num_blocks=ib.num_blocks,
+        )
+        self.point_backbone = KPConvFPN(
+            input_dim=pb.in_channels,
+            output_dim=pb.output_channels,
+            init_dim=pb.init_channels,
+            kernel_size=pb.kernel_size,
+            init_radius=pb.init_radius,
+            init_sigma=pb.init_sigma,
+            group_norm=pb.norm_groups,
+            num_stages=pb.num_stages,
+            stage_dims=pb.widths,
+        )
+        self.transformer = CrossModalTransformer(
+            image_input_dim=ib.coarse_channels,
+            point_input_dim=pb.coarse_channels,
+            hidden_dim=tr.hidden,
+            num_heads=tr.heads,
+            blocks=tr.blocks,
+            ffn_ratio=tr.ffn_ratio,
+            dropout=tr.dropout,
+            num_frequencies=tr.pe_frequencies,
+        )
+        self.amam = (
+            AMAM(tr.hidden, grl_lambda=config.amam.grl_lambda, hidden_dims=config.amam.hidden)
+            if config.amam.enabled
+            else None
+        )
+        self.uhmm = UHMM(
+            tr.hidden,
+            num_heads=uh.heads,
+            use_interaction=uh.use_interaction,
+            use_uncertainty=uh.use_uncertainty,
+            uncertainty_scales=uh.uncertainty_scales,
+            reduce=uh.score_reduce,
+            mean_mode=uh.mean_mode,
+            mean_kernel=uh.mean_kernel,
+            variance_kernel=uh.variance_kernel,
+            variance_eps=uh.variance_eps,
+            entropy_with_e=uh.entropy_with_e,
+            norm_groups=uh.norm_groups,
+        )
+        self.coarse_matching = CoarseMatching(config.matching)
+        self.fine_matching = FineMatching(config.matching, layout)
+        self.pose_estimator = PnPRansac(
+            reprojection_error=config.pose.reprojection_error,
+            iterations=config.pose.iterations,
+            confidence=config.pose.confidence,
+            refine=config.pose.refine,
+            min_correspondences=config.pose.min_correspondences,
+        )
+        # Patch-grid constants, as buffers so they follow the model to its device.
+        height, width = config.image_size
+        centres = torch.from_numpy(layout.token_centers[: layout.offsets[1]]).float()  # (h*w, 2)
+        self.register_buffer(
+            "token_coords", normalize_pixel_coordinates(centres, height, width), persistent=False
+        )
+        self.register_buffer("token_scales", torch.from_numpy(layout.token_scales), persistent=False)
+
+    @property
+    def device(self) -> torch.device:
+        return self.token_scales.device
+
+    def forward(self, sample: PairSample) -> B23DOutput:
+        """Register one pair.
+
+        Args:
+            sample: image (H, W) mean-subtracted grayscale with H, W = ``config.image_size``; points
+                (N, 3) in the cloud frame; intrinsics (3, 3) (used by the pose step only).
+
+        Returns:
+            :class:`B23DOutput`; ``amam`` only in training mode, ``pose`` only in eval mode.
+        """
+        config, layout = self.config, self.config.layout
+        sample = self._check(sample).to(self.device)
+        points, point_input_indices = self._subsample(sample.points)  # (N0, 3)
+        pb, m = config.point_backbone, config.matching
+
+        # 1. Backbones.
+        with torch.no_grad():
+            pyramid = build_point_pyramid(
+                points, pb.num_stages, pb.voxel_size, pb.init_radius, pb.neighbor_limits
+            )
+        nodes = pyramid.points[-1]  # (M, 3)
+        patches = point_to_node_partition(points, nodes, m.node_max_points, m.node_min_points)
+        image_coarse, image_fine = self.image_backbone(
+            sample.image[None, None], config.coarse_shape
+        )  # (1, Ci, h, w), (1, Cf, H, W)
+        point_feats = self.point_backbone(points.new_ones(len(points), pb.in_channels), pyramid)
+        backbone = BackboneFeatures(image_coarse, image_fine, point_feats.coarse, point_feats.fine)
+
+        # 2. Positional encoding + self / cross attention.
+        image_tokens = image_coarse[0].flatten(1).T  # (h*w, Ci), row-major like the layout
+        image_t, points_t = self.transformer(
+            image_tokens, self.token_coords, point_feats.coarse, nodes
+        )  # (h*w, D), (M, D)
+        transformer = TransformerFeatures(image_t, points_t)
+
+        # 3. AMAM (training only: inference does not need it).
+        amam = self.amam(image_t, points_t) if self.amam is not None and self.training else None
+
+        # 4. UHMM: patch pyramid, uncertainty, interaction, score maps.
+        uhmm = self.uhmm(image_t, points_t, grid_shape=config.coarse_shape)  # scores (T, M)
+
+        # 5. Coarse matching.
+        coarse = self.coarse_matching(uhmm.scores.detach(), self.token_scales, patches.node_masks)
+
+        # 6. Fine matching.
+        fine = self.fine_matching(
+            coarse,
+            image_fine.detach(),
+            point_feats.fine.detach(),
+            points,
+            patches.knn_indices,
+            patches.knn_masks,
+        )
+
+        # 7. Pose (eval only).
+        pose_estimate, pose = None, None
+        if config.estimate_pose and not self.training:
+            pose_estimate = self.pose_estimator(fine.pixels, fine.points, sample.intrinsics)
+            pose = pose_estimate.transform
+
+        return B23DOutput(
+            layout=layout,
+            points=points,
+            point_input_indices=point_input_indices,
+            point_pyramid=pyramid,
+            point_patches=patches,
+            backbone=backbone,
+            transformer=transformer,
+            amam=amam,
+            uhmm=uhmm,
+            coarse=coarse,
+            fine=fine,
+            pose_estimate=pose_estimate,
+            pose=pose,
+        )
+
+    @torch.no_grad()
+    def predict(self, sample: PairSample) -> B23DOutput:
+        """Eval-mode inference without the autograd graph (deterministic for a fixed input)."""
+        was_training = self.training
+        self.eval()
+        try:
+            return self(sample)
+        finally:
+            self.train(was_training)
+
+    def _check(self, sample: PairSample) -> PairSample:
+        height, width = self.config.image_size
+        if tuple(sample.image.shape) != (height, width):
+            raise ValueError(
+                f"sample {sample.image_file or '<unnamed>'}: image is {tuple(sample.image.shape)}, the model "
+                f"expects (H, W) = ({height}, {width}); resize it or build the model with that image_size"
+            )
+        if sample.points.ndim != 2 or sample.points.shape[1] != 3 or len(sample.points) == 0:
+            raise ValueError(
+                f"sample {sample.cloud_file or '<unnamed>'}: points must be a non-empty (N, 3) tensor, "
+                f"got {tuple(sample.points.shape)}"
+            )
+        return sample
+
+    def _subsample(self, points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """At most ``max_points`` points. The data code subsamples randomly already; this fallback is a
+        fixed-seed choice so that inference stays deterministic."""
+        limit = self.config.point_backbone.max_points
+        if len(points) <= limit:
+            return points, None
+        generator = torch.Generator().manual_seed(0)
+        keep = torch.randperm(len(points), generator=generator)[:limit].sort().values.to(points.device)
+        return points[keep], keep
+
+
+def build_model(preset: str = "synth-small", ablation: str = "full", **overrides: Any) -> B23DNet:
+    """B2-3Dnet for a named preset and ablation, with overrides (see :func:`b23d.config.get_config`)."""
+    return B23DNet(get_config(preset, ablation, **overrides))
+
+
+__all__ = ["B23DNet", "build_model"]
