@@ -1,0 +1,170 @@
+"""CPU ray-cast renderer: open3d's ``RaycastingScene`` on rays built with the project's pixel convention.
+
+Rays are ``R @ K^-1 (u, v, 1)`` for integer pixel centres ``(u, v)`` (not open3d's ``create_rays_pinhole``,
+which shoots through ``u + 0.5``). The direction's camera-frame z component is 1, so the hit distance
+``t_hit`` is directly the z-depth a depth camera reports.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import open3d as o3d
+
+from b23d.data.synth.config import CameraIntrinsics
+from b23d.data.synth.scene import Scene
+from b23d.data.synth.shading import irradiance, shade
+from b23d.data.synth.textures import TextureLibrary
+from b23d.geometry import backproject, pixel_grid
+
+SURFACE_OFFSET = 2e-3  # metres: secondary rays start this far off the surface to miss it
+
+
+@dataclass(frozen=True)
+class RenderedFrame:
+    """One noise-free view; pixels without a surface have depth 0."""
+
+    colour: np.ndarray  # (H, W, 3) float32 sRGB in [0, 255]
+    depth: np.ndarray  # (H, W) float32 z-depth in metres, 0 where the ray hit nothing
+    incidence: np.ndarray  # (H, W) float32 |cos| of the angle between the ray and the surface normal
+    projector_visible: np.ndarray | None  # (H, W) bool: the surface point sees the IR projector
+
+
+class Renderer:
+    """Renders colour and depth of one scene for a fixed camera."""
+
+    def __init__(self, scene: Scene, library: TextureLibrary, camera: CameraIntrinsics, shadows: bool = True):
+        self.scene = scene
+        self.library = library
+        self.camera = camera
+        self.shadows = shadows
+        mesh = scene.mesh
+        self._raycaster = o3d.t.geometry.RaycastingScene()
+        vertices = mesh.corners.reshape(-1, 3)
+        triangles = np.arange(len(vertices), dtype=np.uint32).reshape(-1, 3)
+        self._raycaster.add_triangles(o3d.core.Tensor(vertices), o3d.core.Tensor(triangles))
+        uv = pixel_grid(camera.height, camera.width)  # (H*W, 2) pixel centres
+        # Component-major (3, H*W) so per-pixel vector maths runs on contiguous rows.
+        self._directions = np.ascontiguousarray(
+            backproject(uv, np.ones(len(uv)), camera.matrix).T, np.float32
+        )
+        # One gather per pixel fetches everything a hit needs: corner-0 attributes and the two edge
+        # differences for barycentric interpolation (normal xyz, texture uv), then tint, density, texture.
+        corner = np.concatenate([mesh.normals, mesh.texcoords], axis=2)  # (T, 3, 5)
+        table = [corner[:, 0], corner[:, 1] - corner[:, 0], corner[:, 2] - corner[:, 0], mesh.tint,
+                 mesh.texel_density[:, None], mesh.texture[:, None].astype(np.float32)]  # fmt: skip
+        self._table = np.ascontiguousarray(np.concatenate(table, axis=1).T, np.float32)  # (20, T)
+        # Shadow rays are cast for one pixel of every 2x2 block (light visibility varies slowly).
+        rows, cols = np.mgrid[0 : camera.height : 2, 0 : camera.width : 2]
+        self._block_pixels = (rows * camera.width + cols).ravel()  # (B,)
+        block = (np.arange(camera.height)[:, None] // 2) * ((camera.width + 1) // 2) + np.arange(
+            camera.width
+        ) // 2
+        self._pixel_block = block.ravel()  # (H*W,) index into the blocks
+
+    def render(self, camera_to_world: np.ndarray, projector_baseline: float | None = None) -> RenderedFrame:
+        """Render the view of a (4, 4) camera-to-world pose (OpenCV axes: x right, y down, z forward).
+
+        ``projector_baseline`` (metres along the camera's x axis) also finds the surface points that the
+        structured-light projector of a Kinect-like sensor cannot see (its shadows become depth holes).
+        """
+        h, w = self.camera.height, self.camera.width
+        rotation = camera_to_world[:3, :3].astype(np.float32)
+        origin = camera_to_world[:3, 3].astype(np.float32)
+        directions = rotation @ self._directions  # (3, N) world frame, camera z = 1
+        rays = np.empty((h * w, 6), np.float32)
+        rays[:, :3] = origin
+        rays[:, 3:] = directions.T
+        hits = self._raycaster.cast_rays(o3d.core.Tensor.from_numpy(rays))
+        t_hit = hits["t_hit"].numpy()  # (N,)
+        hit = np.isfinite(t_hit)
+        idx = np.flatnonzero(hit)  # (M,) pixels that hit a surface
+        tri = hits["primitive_ids"].numpy()[idx]  # (M,)
+        bary = hits["primitive_uvs"].numpy()[idx].T  # (2, M) weights of corners 1 and 2
+        depth = t_hit[idx]  # (M,)
+        ray = directions[:, idx]  # (3, M)
+        points = origin[:, None] + depth * ray  # (3, M)
+
+        # 1. Interpolate the triangle attributes at the hits.
+        row = np.take(self._table, tri, axis=1)  # (20, M)
+        attributes = row[0:5] + bary[0] * row[5:10] + bary[1] * row[10:15]  # (5, M)
+        normals = attributes[:3]  # (3, M)
+        ray_length = np.sqrt((ray * ray).sum(0))  # (M,)
+        cos = (normals * ray).sum(0)
+        # Unit length, on the side the camera sees.
+        normals *= np.where(cos > 0, -1.0, 1.0).astype(np.float32) / np.sqrt((normals * normals).sum(0))
+        geometric = hits["primitive_normals"].numpy()[idx]  # (M, 3) unit
+        incidence = np.abs((geometric * ray.T).sum(1)) / ray_length  # (M,)
+
+        # 2. Texture at the mip level log2(texels per pixel footprint); footprint ~ z / f, wider when grazing.
+        footprint = depth / self.camera.fx / np.maximum(incidence, 0.3)
+        level = np.log2(np.maximum(footprint * row[18], 1e-3))
+        albedo = self.library.sample(row[19].astype(np.int32), attributes[3:5], level)  # (M, 3)
+
+        # 3. Lambertian shading with point-light shadows.
+        lighting = self.scene.lighting
+        lit = None
+        if self.shadows and len(lighting.light_positions):
+            lit = self._light_visibility(hit, points, normals, idx)
+        colour = shade(albedo, row[15:18], irradiance(points, normals, lighting, lit))
+
+        depth_image = _scatter(idx, depth, (h, w))
+        visible = None
+        if projector_baseline is not None:
+            visible = projector_visibility(depth_image, self.camera.fx, projector_baseline)
+        return RenderedFrame(
+            colour=_scatter(idx, colour, (h, w, 3)),
+            depth=depth_image,
+            incidence=_scatter(idx, incidence.astype(np.float32), (h, w)),
+            projector_visible=visible,
+        )
+
+    def _light_visibility(self, hit: np.ndarray, points: np.ndarray, normals: np.ndarray, idx: np.ndarray):
+        """(L, M) bool: the hit points (3, M) see each point light (tested once per 2x2 pixel block)."""
+        positions = self.scene.lighting.light_positions
+        position_of = np.full(len(hit), -1)
+        position_of[idx] = np.arange(len(idx))
+        block_hit = position_of[self._block_pixels]  # (B,) column in `points`, -1 if the pixel missed
+        ok = np.flatnonzero(block_hit >= 0)
+        start = (points[:, block_hit[ok]] + SURFACE_OFFSET * normals[:, block_hit[ok]]).T  # (B', 3)
+        blocked = self._occluded(start, positions[:, None, :] - start[None])  # (L, B')
+        block_lit = np.ones((len(positions), len(self._block_pixels)), bool)
+        block_lit[:, ok] = ~blocked
+        return block_lit[:, self._pixel_block[idx]]
+
+    def _occluded(self, start: np.ndarray, towards: np.ndarray) -> np.ndarray:
+        """(K, M) bool: is the segment from ``start`` (M, 3) to ``start + towards[k]`` (K, M, 3) blocked?"""
+        k, m = towards.shape[:2]
+        rays = np.empty((k, m, 6), np.float32)
+        rays[:, :, :3] = start
+        rays[:, :, 3:] = towards
+        blocked = self._raycaster.test_occlusions(o3d.core.Tensor.from_numpy(rays.reshape(-1, 6)), tfar=1.0)
+        return blocked.numpy().reshape(k, m)
+
+    def surface_distance(self, points: np.ndarray) -> np.ndarray:
+        """(N,) distance from (N, 3) world points to the nearest triangle."""
+        query = o3d.core.Tensor(np.asarray(points, np.float32))
+        return self._raycaster.compute_distance(query).numpy()
+
+
+def projector_visibility(depth: np.ndarray, focal: float, baseline: float) -> np.ndarray:
+    """(H, W) bool: which pixels' surface points a projector ``baseline`` metres to the camera's right sees.
+
+    Camera and projector form a rectified pair, so a point's projector column is ``u - f b / z``. Along a
+    row, visible surfaces keep that column increasing; a pixel whose projector column is not below every
+    projector column to its right lies behind a nearer surface as the projector sees it: its shadow.
+    """
+    h, w = depth.shape
+    u = np.arange(w, dtype=np.float32)
+    with np.errstate(divide="ignore"):
+        column = np.where(depth > 0, u - focal * baseline / depth, np.inf).astype(np.float32)  # (H, W)
+    right_min = np.minimum.accumulate(column[:, ::-1], axis=1)[:, ::-1]  # min over u' >= u
+    right_min = np.concatenate([right_min[:, 1:], np.full((h, 1), np.inf, np.float32)], axis=1)  # u' > u
+    return (column < right_min) & (depth > 0)
+
+
+def _scatter(idx: np.ndarray, values: np.ndarray, shape: tuple[int, ...]) -> np.ndarray:
+    out = np.zeros((shape[0] * shape[1], *shape[2:]), np.float32)
+    out[idx] = values
+    return out.reshape(shape)
