@@ -183,7 +183,9 @@ def evaluate_output(
         intrinsics=sample.intrinsics,
         cloud_to_image=sample.cloud_to_image,
         estimated_transform=output.pose,
-        patch_matches=(output.coarse.image_indices, output.coarse.node_indices) if patch_targets else None,
+        patch_matches=None
+        if patch_targets is None
+        else (output.coarse.image_indices, output.coarse.node_indices),
         patch_targets=patch_targets,
         thresholds=thresholds,
     )

@@ -257,3 +257,14 @@ def test_point_in_two_patches_raises(plane_block):
     )
     with pytest.raises(ValueError, match="several patches"):
         build_patch_targets(sample, sample.points, patches, LAYOUT)
+
+
+def test_empty_cloud_and_no_nodes():
+    sample = make_sample(np.full((HEIGHT, WIDTH), 2.0), np.zeros((0, 3)))
+    none = torch.zeros(0, dtype=torch.long)
+    patches = PointPatches(
+        none, none, none.bool(), torch.zeros(0, 4, dtype=torch.long), torch.zeros(0, 4).bool()
+    )
+    targets = build_patch_targets(sample, sample.points, patches, LAYOUT)
+    assert len(targets) == 0 and targets.dense().shape == (LAYOUT.num_tokens, 0)
+    assert len(build_fine_targets(sample, sample.points)) == 0

@@ -265,8 +265,9 @@ def build_patch_targets(
         cols = layout.grid_shapes[scale][1]
         token = layout.offsets[scale] + (pair_row // cells) * cols + pair_col // cells
         pixel_keys.append(token * num_nodes + pair_node)
-    point_hits = np.bincount(np.concatenate(point_keys), minlength=num_pairs).reshape(-1, num_nodes)
-    pixel_hits = np.bincount(np.concatenate(pixel_keys), minlength=num_pairs).reshape(-1, num_nodes)
+    shape = (layout.num_tokens, num_nodes)
+    point_hits = np.bincount(np.concatenate(point_keys), minlength=num_pairs).reshape(shape)
+    pixel_hits = np.bincount(np.concatenate(pixel_keys), minlength=num_pairs).reshape(shape)
 
     # 6. Ratios; pairs where both are positive.
     token_index, node_index = np.nonzero((point_hits > 0) & (pixel_hits > 0))
