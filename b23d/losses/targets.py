@@ -169,11 +169,14 @@ def build_patch_targets(
         raise ValueError(
             f"pixel_stride {pixel_stride} must be >= 1 and divide the patch size {layout.patch_size}"
         )
-    # Offsets of the grid cells a point's 2D disc can reach; they must span fewer cells than the finest
-    # patch, so that each point touches at most 2x2 tokens per scale (checked below).
+    # Grid cells a point's 2D disc can reach each way; the disc must span fewer cells than the finest
+    # patch, so that each point touches at most 2x2 tokens per scale (step 4 relies on it).
     reach = math.ceil(radius_2d / pixel_stride)
     if 2 * reach >= layout.patch_size // pixel_stride:
-        raise ValueError(f"radius_2d {radius_2d} px must be below half the patch size {layout.patch_size} px")
+        raise ValueError(
+            f"radius_2d {radius_2d} px is too large for {layout.patch_size} px patches at pixel_stride "
+            f"{pixel_stride} (needs 2 * ceil(radius_2d / stride) < patch_size / stride)"
+        )
 
     num_nodes = int(patches.knn_indices.shape[0])
     num_points = int(points.shape[0])
