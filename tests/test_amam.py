@@ -123,3 +123,9 @@ def test_custom_hidden_widths() -> None:
 @pytest.mark.parametrize("lam", [0.001, 0.003, 0.01])
 def test_grl_lambda_is_kept(lam: float) -> None:
     assert AMAM(D, grl_lambda=lam).grl.lambda_ == lam
+
+
+def test_runs_on_the_inputs_device() -> None:
+    # The meta device fails on any tensor created on the CPU behind the input's back.
+    out = AMAM(D).to("meta")(*(x.to("meta") for x in _feats()))
+    assert out.labels.device.type == out.accuracy.device.type == "meta"

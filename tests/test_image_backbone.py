@@ -95,3 +95,13 @@ def test_rejects_unbatched_image(backbone: ImageBackbone) -> None:
 def test_rejects_bad_widths() -> None:
     with pytest.raises(ValueError, match="channels"):
         ImageBackbone(channels=(16, 32))
+
+
+# ----------------------------------------------------------------------------- devices
+
+
+def test_runs_on_the_inputs_device() -> None:
+    # The meta device fails on any tensor created on the CPU behind the input's back.
+    model = ImageBackbone(channels=(16, 32, 64), output_channels=8, norm_groups=8).to("meta")
+    coarse, fine = model(torch.randn(1, 1, 80, 160, device="meta"), (4, 8))
+    assert coarse.device.type == fine.device.type == "meta"

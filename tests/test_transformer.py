@@ -180,3 +180,12 @@ def test_rejects_unknown_block_kind() -> None:
 def test_rejects_heads_not_dividing_width() -> None:
     with pytest.raises(ValueError, match="num_heads"):
         CrossModalTransformer(8, 8, hidden_dim=30, num_heads=4)
+
+
+def test_runs_on_the_inputs_device(transformer: CrossModalTransformer) -> None:
+    # The meta device fails on any tensor created on the CPU behind the input's back.
+    model = copy.deepcopy(transformer).to("meta")
+    img, pts = model(*(x.to("meta") for x in _inputs()))
+    assert img.device.type == pts.device.type == "meta"
+    uv = normalize_pixel_coordinates(torch.zeros(3, 2, device="meta"), 80, 160)
+    assert uv.device.type == "meta"

@@ -319,3 +319,12 @@ def test_default_initial_variance_has_zero_entropy() -> None:
     out = _uhmm().eval()(*_tokens(), GRID)
     torch.testing.assert_close(out.entropies, torch.zeros(3), atol=0.05 * D, rtol=0)
     assert math.isclose(out.variances[0].mean().item(), ZERO_ENTROPY_VARIANCE, rel_tol=0.1)
+
+
+def test_uhmm_runs_on_the_inputs_device() -> None:
+    # The meta device fails on any tensor created on the CPU behind the input's back.
+    model = _uhmm(uncertainty_scales=(0, 1)).to("meta").train()
+    tokens, points = (x.to("meta") for x in _tokens())
+    out = model(tokens, points, GRID)
+    assert out.scores.device.type == out.entropies.device.type == "meta"
+    out.scores.sum().backward()

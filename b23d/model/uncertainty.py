@@ -117,7 +117,7 @@ class UncertaintyEstimation(nn.Module):
         """(1, D, h, w) patch features -> their Gaussians and sampled (training) or mean (eval) features."""
         # 1. Mean.
         if self.mean_mode == "global":
-            mean = x.mean(dim=(-2, -1), keepdim=True).expand_as(x)  # (1, D, h, w)
+            mean = x.mean(dim=(-2, -1), keepdim=True).expand_as(x).contiguous()  # (1, D, h, w)
         elif self.mean_kernel > 1:
             mean = F.avg_pool2d(x, self.mean_kernel, 1, self.mean_kernel // 2, count_include_pad=False)
         else:
