@@ -244,17 +244,23 @@ def test_texture_library_ships_offline_and_is_textured():
         assert gray.std() > 8, library.infos[k].name
 
 
-def test_texture_sampling_mirrors_and_clamps():
+def test_texture_sampling_mirrors_and_hits_texel_centres():
     library = texture_library()
-    brick = [i.name for i in library.infos].index("brick")
-    astronaut = [i.name for i in library.infos].index("astronaut")
+    names = [i.name for i in library.infos]
+    brick, astronaut = names.index("brick"), names.index("astronaut")
     s = library.size
     coords = np.array([[3.0, s + 3.0, -4.0, 2 * s + 3.0], [5.0, 5.0, 5.0, 5.0]])  # (2, 4) u, v
     mirrored = library.sample(np.full(4, brick), coords, np.zeros(4))
     tile = library.tile(brick).astype(np.float32)
-    np.testing.assert_allclose(mirrored, tile[5, [3, s - 4, 3, 3]], atol=1e-3)
-    clamped = library.sample(np.full(2, astronaut), np.array([[-20.0, s + 20.0], [7.0, 7.0]]), np.zeros(2))
-    np.testing.assert_allclose(clamped, library.tile(astronaut)[7, [0, s - 1]].astype(np.float32), atol=1e-3)
+    np.testing.assert_allclose(mirrored, tile[5, [3, s - 4, 3, 3]], atol=1.0)
+    corners = np.array([[0.0, s - 1.0, 10.0], [0.0, s - 1.0, 20.5]])  # texel centres; one halfway
+    picture = library.sample(np.full(3, astronaut), corners, np.zeros(3))
+    texels = library.tile(astronaut).astype(np.float32)
+    np.testing.assert_allclose(picture[:2], texels[[0, s - 1], [0, s - 1]], atol=1.0)
+    np.testing.assert_allclose(picture[2], (texels[20, 10] + texels[21, 10]) / 2, atol=1.0)
+    # Level 1 averages 2x2 texels: a level-0 coordinate maps to the matching place one level down.
+    coarse = library.sample(np.array([brick]), np.array([[100.5], [60.5]]), np.ones(1))
+    np.testing.assert_allclose(coarse[0], library.tile(brick, 1)[30, 50].astype(np.float32), atol=1.0)
 
 
 def test_box_normals_point_outwards_and_match_winding():

@@ -16,7 +16,7 @@ from b23d.data.synth.config import CameraIntrinsics
 from b23d.data.synth.scene import Scene
 from b23d.data.synth.shading import irradiance, shade
 from b23d.data.synth.textures import TextureLibrary
-from b23d.geometry import backproject, pixel_grid
+from b23d.geometry import pixel_grid
 
 SURFACE_OFFSET = 2e-3  # metres: secondary rays start this far off the surface to miss it
 
@@ -44,24 +44,16 @@ class Renderer:
         vertices = mesh.corners.reshape(-1, 3)
         triangles = np.arange(len(vertices), dtype=np.uint32).reshape(-1, 3)
         self._raycaster.add_triangles(o3d.core.Tensor(vertices), o3d.core.Tensor(triangles))
-        uv = pixel_grid(camera.height, camera.width)  # (H*W, 2) pixel centres
-        # Component-major (3, H*W) so per-pixel vector maths runs on contiguous rows.
-        self._directions = np.ascontiguousarray(
-            backproject(uv, np.ones(len(uv)), camera.matrix).T, np.float32
-        )
+        uv = pixel_grid(camera.height, camera.width).T.astype(np.float32)  # (2, H*W) pixel centres
+        # Camera-frame ray directions (x, y, 1), kept as contiguous rows for per-pixel maths.
+        self._ray_x = (uv[0] - np.float32(camera.cx)) / np.float32(camera.fx)  # (H*W,)
+        self._ray_y = (uv[1] - np.float32(camera.cy)) / np.float32(camera.fy)
         # One gather per pixel fetches everything a hit needs: corner-0 attributes and the two edge
         # differences for barycentric interpolation (normal xyz, texture uv), then tint, density, texture.
         corner = np.concatenate([mesh.normals, mesh.texcoords], axis=2)  # (T, 3, 5)
         table = [corner[:, 0], corner[:, 1] - corner[:, 0], corner[:, 2] - corner[:, 0], mesh.tint,
                  mesh.texel_density[:, None], mesh.texture[:, None].astype(np.float32)]  # fmt: skip
         self._table = np.ascontiguousarray(np.concatenate(table, axis=1).T, np.float32)  # (20, T)
-        # Shadow rays are cast for one pixel of every 2x2 block (light visibility varies slowly).
-        rows, cols = np.mgrid[0 : camera.height : 2, 0 : camera.width : 2]
-        self._block_pixels = (rows * camera.width + cols).ravel()  # (B,)
-        block = (np.arange(camera.height)[:, None] // 2) * ((camera.width + 1) // 2) + np.arange(
-            camera.width
-        ) // 2
-        self._pixel_block = block.ravel()  # (H*W,) index into the blocks
 
     def render(self, camera_to_world: np.ndarray, projector_baseline: float | None = None) -> RenderedFrame:
         """Render the view of a (4, 4) camera-to-world pose (OpenCV axes: x right, y down, z forward).
@@ -72,66 +64,65 @@ class Renderer:
         h, w = self.camera.height, self.camera.width
         rotation = camera_to_world[:3, :3].astype(np.float32)
         origin = camera_to_world[:3, 3].astype(np.float32)
-        directions = rotation @ self._directions  # (3, N) world frame, camera z = 1
+        ray = rotation[:, :1] * self._ray_x + rotation[:, 1:2] * self._ray_y + rotation[:, 2:]  # (3, N) world
         rays = np.empty((h * w, 6), np.float32)
         rays[:, :3] = origin
-        rays[:, 3:] = directions.T
+        rays[:, 3:] = ray.T
         hits = self._raycaster.cast_rays(o3d.core.Tensor.from_numpy(rays))
-        t_hit = hits["t_hit"].numpy()  # (N,)
-        hit = np.isfinite(t_hit)
-        idx = np.flatnonzero(hit)  # (M,) pixels that hit a surface
-        tri = hits["primitive_ids"].numpy()[idx]  # (M,)
-        bary = hits["primitive_uvs"].numpy()[idx].T  # (2, M) weights of corners 1 and 2
-        depth = t_hit[idx]  # (M,)
-        ray = directions[:, idx]  # (3, M)
-        points = origin[:, None] + depth * ray  # (3, M)
+        depth = hits["t_hit"].numpy()  # (N,) z-depth, inf where nothing was hit
+        miss = ~np.isfinite(depth)
+        # Closed rooms leave (almost) no misses: compute on every pixel, blank the misses at the end.
+        depth[miss] = 0.0
+        tri = hits["primitive_ids"].numpy()  # (N,)
+        tri[miss] = 0
+        bary = hits["primitive_uvs"].numpy().T  # (2, N) weights of corners 1 and 2
+        points = origin[:, None] + depth * ray  # (3, N)
 
         # 1. Interpolate the triangle attributes at the hits.
-        row = np.take(self._table, tri, axis=1)  # (20, M)
-        attributes = row[0:5] + bary[0] * row[5:10] + bary[1] * row[10:15]  # (5, M)
-        normals = attributes[:3]  # (3, M)
-        ray_length = np.sqrt((ray * ray).sum(0))  # (M,)
+        row = np.take(self._table, tri, axis=1)  # (20, N)
+        attributes = row[0:5] + bary[0] * row[5:10] + bary[1] * row[10:15]  # (5, N)
+        normals = attributes[:3]  # (3, N)
+        ray_length = np.sqrt((ray * ray).sum(0))  # (N,)
         cos = (normals * ray).sum(0)
         # Unit length, on the side the camera sees.
         normals *= np.where(cos > 0, -1.0, 1.0).astype(np.float32) / np.sqrt((normals * normals).sum(0))
-        geometric = hits["primitive_normals"].numpy()[idx]  # (M, 3) unit
-        incidence = np.abs((geometric * ray.T).sum(1)) / ray_length  # (M,)
+        geometric = hits["primitive_normals"].numpy().T  # (3, N) unit, 0 for misses
+        incidence = np.abs((geometric * ray).sum(0)) / ray_length  # (N,)
 
         # 2. Texture at the mip level log2(texels per pixel footprint); footprint ~ z / f, wider when grazing.
         footprint = depth / self.camera.fx / np.maximum(incidence, 0.3)
         level = np.log2(np.maximum(footprint * row[18], 1e-3))
-        albedo = self.library.sample(row[19].astype(np.int32), attributes[3:5], level)  # (M, 3)
+        albedo = self.library.sample(row[19].astype(np.int32), attributes[3:5], level)  # (N, 3)
 
         # 3. Lambertian shading with point-light shadows.
         lighting = self.scene.lighting
         lit = None
         if self.shadows and len(lighting.light_positions):
-            lit = self._light_visibility(hit, points, normals, idx)
-        colour = shade(albedo, row[15:18], irradiance(points, normals, lighting, lit))
+            lit = self._light_visibility(points, normals)
+        colour = shade(albedo, row[15:18], irradiance(points, normals, lighting, lit))  # (N, 3)
+        colour[miss] = 0.0
 
-        depth_image = _scatter(idx, depth, (h, w))
+        depth_image = depth.reshape(h, w)
         visible = None
         if projector_baseline is not None:
             visible = projector_visibility(depth_image, self.camera.fx, projector_baseline)
         return RenderedFrame(
-            colour=_scatter(idx, colour, (h, w, 3)),
+            colour=colour.reshape(h, w, 3),
             depth=depth_image,
-            incidence=_scatter(idx, incidence.astype(np.float32), (h, w)),
+            incidence=incidence.reshape(h, w),
             projector_visible=visible,
         )
 
-    def _light_visibility(self, hit: np.ndarray, points: np.ndarray, normals: np.ndarray, idx: np.ndarray):
-        """(L, M) bool: the hit points (3, M) see each point light (tested once per 2x2 pixel block)."""
+    def _light_visibility(self, points: np.ndarray, normals: np.ndarray) -> np.ndarray:
+        """(L, N) bool: the points (3, N) see each point light; tested for one pixel per 2x2 block, as
+        light visibility varies slowly across the image."""
+        h, w = self.camera.height, self.camera.width
         positions = self.scene.lighting.light_positions
-        position_of = np.full(len(hit), -1)
-        position_of[idx] = np.arange(len(idx))
-        block_hit = position_of[self._block_pixels]  # (B,) column in `points`, -1 if the pixel missed
-        ok = np.flatnonzero(block_hit >= 0)
-        start = (points[:, block_hit[ok]] + SURFACE_OFFSET * normals[:, block_hit[ok]]).T  # (B', 3)
-        blocked = self._occluded(start, positions[:, None, :] - start[None])  # (L, B')
-        block_lit = np.ones((len(positions), len(self._block_pixels)), bool)
-        block_lit[:, ok] = ~blocked
-        return block_lit[:, self._pixel_block[idx]]
+        start = points + SURFACE_OFFSET * normals
+        start = start.reshape(3, h, w)[:, ::2, ::2].reshape(3, -1).T  # (B, 3)
+        blocked = self._occluded(start, positions[:, None, :] - start[None])  # (L, B)
+        blocks = ~blocked.reshape(len(positions), (h + 1) // 2, (w + 1) // 2)
+        return blocks.repeat(2, axis=1).repeat(2, axis=2)[:, :h, :w].reshape(len(positions), -1)
 
     def _occluded(self, start: np.ndarray, towards: np.ndarray) -> np.ndarray:
         """(K, M) bool: is the segment from ``start`` (M, 3) to ``start + towards[k]`` (K, M, 3) blocked?"""
@@ -162,9 +153,3 @@ def projector_visibility(depth: np.ndarray, focal: float, baseline: float) -> np
     right_min = np.minimum.accumulate(column[:, ::-1], axis=1)[:, ::-1]  # min over u' >= u
     right_min = np.concatenate([right_min[:, 1:], np.full((h, 1), np.inf, np.float32)], axis=1)  # u' > u
     return (column < right_min) & (depth > 0)
-
-
-def _scatter(idx: np.ndarray, values: np.ndarray, shape: tuple[int, ...]) -> np.ndarray:
-    out = np.zeros((shape[0] * shape[1], *shape[2:]), np.float32)
-    out[idx] = values
-    return out.reshape(shape)

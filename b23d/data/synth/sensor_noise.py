@@ -10,6 +10,7 @@ foreground edges), grazing angles, depth discontinuities, random dropouts, and o
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import lru_cache
 
 import cv2
 import numpy as np
@@ -50,62 +51,61 @@ def kinect_depth(
         (H, W) float32 metres, 0 = invalid.
     """
     h, w = depth.shape
-    valid = depth > 0
     scale = focal / 585.0  # noise figures are per pixel of a 640x480 Kinect; keep them per metre
 
-    # 1. Lateral jitter: each pixel reads its depth from a slightly displaced position.
-    jitter = rng.normal(0.0, model.lateral_sigma * scale, size=(2, h, w)).astype(np.float32)
-    v, u = np.mgrid[0:h, 0:w].astype(np.float32)
-    z = cv2.remap(depth, u + jitter[0], v + jitter[1], cv2.INTER_NEAREST, borderMode=cv2.BORDER_REPLICATE)
-    near = cv2.remap(
-        valid.astype(np.uint8),
-        u + jitter[0],
-        v + jitter[1],
+    # 1. Lateral jitter: each pixel reads depth (and incidence) from a slightly displaced position.
+    jitter = rng.standard_normal((2, h, w), dtype=np.float32) * np.float32(model.lateral_sigma * scale)
+    jitter[0] += np.arange(w, dtype=np.float32)
+    jitter[1] += np.arange(h, dtype=np.float32)[:, None]
+    sampled = cv2.remap(
+        np.dstack([depth, incidence]),
+        jitter[0],
+        jitter[1],
         cv2.INTER_NEAREST,
         borderMode=cv2.BORDER_REPLICATE,
-    ).astype(bool)
-    incidence = cv2.remap(
-        incidence, u + jitter[0], v + jitter[1], cv2.INTER_NEAREST, borderMode=cv2.BORDER_REPLICATE
     )
+    z, incidence = sampled[:, :, 0], sampled[:, :, 1]
 
-    # 2. Disparity noise (correlated over a few pixels) and quantisation.
+    # 2. Disparity noise (correlated over a few pixels, as block matching is) and quantisation.
     bf = model.baseline * focal  # pixel metres
     sigma_d = model.axial_sigma * bf  # disparity sigma that gives axial_sigma at 1 m
-    coarse = rng.standard_normal((max(h // 4, 1), max(w // 4, 1))).astype(np.float32)
-    correlated = cv2.resize(coarse, (w, h), interpolation=cv2.INTER_LINEAR) * 1.6  # ~unit variance after blur
-    white = rng.standard_normal((h, w)).astype(np.float32)
-    disparity = bf / np.maximum(z, 1e-3) + sigma_d * (0.8 * correlated + 0.6 * white)
-    step = scale / model.subpixel  # a disparity step is 1/8 of a 640x480 pixel
-    disparity = np.round(disparity / step) * step
-    noisy = np.where(disparity > 0, bf / np.maximum(disparity, 1e-6), 0.0).astype(np.float32)
+    coarse = rng.standard_normal((max(h // 4, 1), max(w // 4, 1)), dtype=np.float32)
+    correlated = cv2.resize(coarse, (w, h), interpolation=cv2.INTER_LINEAR)  # std ~2/3 after interpolation
+    white = rng.standard_normal((h, w), dtype=np.float32)
+    disparity = bf / np.maximum(z, 1e-3) + np.float32(sigma_d) * (1.2 * correlated + 0.6 * white)
+    step = np.float32(scale / model.subpixel)  # a disparity step is 1/8 of a 640x480 pixel
+    disparity = np.maximum(np.round(disparity / step), 1.0) * step
+    noisy = np.float32(bf) / disparity
 
     # 3. Holes.
-    keep = near & (z >= model.min_depth) & (z <= model.max_depth) & (noisy <= model.max_depth)
+    uniform = rng.random((3, h, w), dtype=np.float32)
+    keep = (z >= model.min_depth) & (z <= model.max_depth) & (noisy <= model.max_depth)
     if projector_visible is not None:
         keep &= projector_visible
     lo, hi = model.grazing_cos
-    keep &= rng.random((h, w)) < np.clip((incidence - lo) / (hi - lo), 0.0, 1.0)
+    keep &= uniform[0] < (incidence - lo) / (hi - lo)
     jump = _neighbour_jump(depth)
-    keep &= ~((jump > model.edge_jump * np.maximum(depth, 0.5)) & (rng.random((h, w)) < model.edge_drop))
+    keep &= (jump <= model.edge_jump * np.maximum(depth, 0.5)) | (uniform[1] >= model.edge_drop)
     keep &= ~_blobs(rng, (h, w), model.dropout)
-    keep &= rng.random((h, w)) >= model.speckle + 0.01 * (np.minimum(z, 8.0) / 8.0) ** 2
+    keep &= uniform[2] >= model.speckle + 0.01 * (np.minimum(z, 8.0) / 8.0) ** 2
     return np.where(keep, noisy, 0.0).astype(np.float32)
-
-
-def exact_depth(depth: np.ndarray, max_depth: float = KinectModel.max_depth) -> np.ndarray:
-    """The noise-free model: exact depth, cut at the sensor's range (0 = invalid)."""
-    return np.where((depth > 0) & (depth <= max_depth), depth, 0.0).astype(np.float32)
 
 
 def colour_camera(colour: np.ndarray, rng: np.random.Generator, exposure: float = 1.0) -> np.ndarray:
     """(H, W, 3) float sRGB in [0, 255] -> (H, W, 3) uint8: lens blur, vignetting, shot-like noise."""
     h, w = colour.shape[:2]
     image = cv2.GaussianBlur(colour, (0, 0), sigmaX=0.6 * max(w / 640.0, 0.25))
+    image *= _vignette(h, w) * np.float32(exposure)
+    noise = rng.standard_normal(image.shape, dtype=np.float32)
+    image += noise * (1.0 + 0.1 * np.sqrt(image))
+    return np.clip(image + 0.5, 0, 255).astype(np.uint8)
+
+
+@lru_cache(maxsize=4)
+def _vignette(h: int, w: int) -> np.ndarray:
     y, x = np.ogrid[0:h, 0:w]
     r2 = ((x - (w - 1) / 2) / (w / 2)) ** 2 + ((y - (h - 1) / 2) / (h / 2)) ** 2
-    vignette = (1.0 - 0.12 * r2).astype(np.float32)[..., None]
-    noise = rng.normal(0.0, 1.0, size=image.shape).astype(np.float32) * (1.0 + 0.1 * np.sqrt(image))
-    return np.clip(image * exposure * vignette + noise, 0, 255).round().astype(np.uint8)
+    return (1.0 - 0.12 * r2).astype(np.float32)[..., None]
 
 
 def _neighbour_jump(depth: np.ndarray) -> np.ndarray:
@@ -128,7 +128,9 @@ def _neighbour_jump(depth: np.ndarray) -> np.ndarray:
 def _blobs(rng: np.random.Generator, shape: tuple[int, int], fraction: float) -> np.ndarray:
     """(H, W) bool: about ``fraction`` of the image in small irregular blobs."""
     h, w = shape
-    coarse = rng.random((max(h // 8, 1), max(w // 8, 1))).astype(np.float32)
+    coarse = rng.random((max(h // 8, 1), max(w // 8, 1)), dtype=np.float32)
     field = cv2.resize(coarse, (w, h), interpolation=cv2.INTER_CUBIC)
     field += 0.15 * rng.random((h, w), dtype=np.float32)
-    return field > np.quantile(field, 1.0 - fraction) if fraction > 0 else np.zeros(shape, bool)
+    if fraction <= 0:
+        return np.zeros(shape, bool)
+    return field > np.quantile(field[::3, ::3], 1.0 - fraction)  # a subsample estimates the quantile

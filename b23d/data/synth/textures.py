@@ -2,7 +2,7 @@
 
 Every texture is stored as a square RGB mip pyramid so one vectorised lookup serves a whole image.
 "Surface" textures tile by mirrored repetition (no seams), "picture" textures (photographs) are mapped
-once onto posters, screens and box faces and clamp at their border. Texture coordinates are in texels of
+once onto posters, screens and box faces. Texture coordinates are in texels of
 the finest level, with the pixel-centre convention of :mod:`b23d.geometry` (texel ``i`` is centred at
 ``i``). The library is fixed (fixed seeds): scenes differ in which textures they pick and how they tint them.
 """
@@ -45,7 +45,7 @@ SKIMAGE_PICTURES = (
 class TextureInfo:
     name: str
     group: str  # "wall", "floor", "ceiling", "wood", "fabric", "stone", "picture"
-    picture: bool  # clamped, mapped once; otherwise mirrored tiling
+    picture: bool  # mapped once onto a quad; otherwise tiled by mirrored repetition
     aspect: float  # width / height of the source image (pictures keep it on their quads)
 
 
@@ -53,7 +53,7 @@ class TextureLibrary:
     """Square RGB textures as mip pyramids, sampled bilinearly at a per-pixel level of detail.
 
     Each level is one atlas image of tiles with a one-texel reflected border, so OpenCV's ``remap`` does
-    the bilinear filtering (the border makes both mirrored tiling and clamping exact at tile edges).
+    the bilinear filtering and mirrored tiling stays exact across tile edges.
     """
 
     def __init__(self, images: list[np.ndarray], infos: list[TextureInfo]):
@@ -110,23 +110,19 @@ class TextureLibrary:
         n = len(texture)
         out = np.empty((n, 3), np.float32)
         lod = np.clip(np.rint(level), 0, MIP_LEVELS - 1).astype(np.int8)
+        tile = np.stack(np.divmod(texture.astype(np.int32), self._columns)[::-1]).astype(np.float32)  # (2, N)
         for lvl in range(MIP_LEVELS):
-            sel = np.flatnonzero(lod == lvl) if MIP_LEVELS > 1 else np.arange(n)
+            sel = np.flatnonzero(lod == lvl)
             if sel.size == 0:
                 continue
             size = self.size >> lvl
-            tex = texture[sel]
-            clamp = self.picture[tex]
-            # This level's texel coordinates, folded into the tile: [-0.5, S - 0.5].
-            xy = (texcoords[:, sel] + 0.5) * np.float32(1.0 / (1 << lvl)) - 0.5  # (2, M)
-            folded = np.mod(xy + 0.5, 2 * size)
-            folded = np.where(folded < size, folded, 2 * size - folded) - 0.5
-            xy = np.where(clamp, np.clip(xy, -0.5, size - 0.5), folded)
-            row, col = np.divmod(tex, self._columns)
-            stride = size + 2
-            map_x = (col * stride + 1 + xy[0]).astype(np.float32)
-            map_y = (row * stride + 1 + xy[1]).astype(np.float32)
-            out[sel] = _remap_points(self._atlases[lvl], map_x, map_y)
+            # Mirrored repetition: fold the edge coordinate x + 0.5 into [0, S] with period 2S. Pictures
+            # never leave [0, S - 1] (their quads span the tile exactly), so they need no clamping.
+            edge = (texcoords[:, sel] + 0.5) * np.float32(1.0 / (1 << lvl))  # (2, M)
+            edge -= np.floor(edge * np.float32(0.5 / size)) * np.float32(2 * size)
+            xy = size - np.abs(edge - size) + 0.5  # this level's texel coordinates + the 1-texel border
+            xy += tile[:, sel] * np.float32(size + 2)
+            out[sel] = _remap_points(self._atlases[lvl], xy[0], xy[1])
         return out
 
 
@@ -136,8 +132,8 @@ def _remap_points(image: np.ndarray, map_x: np.ndarray, map_y: np.ndarray) -> np
     width = 1024
     rows = -(-n // width)
     pad = rows * width - n
-    mx = np.pad(map_x, (0, pad)).reshape(rows, width)
-    my = np.pad(map_y, (0, pad)).reshape(rows, width)
+    mx = np.pad(map_x.astype(np.float32, copy=False), (0, pad)).reshape(rows, width)
+    my = np.pad(map_y.astype(np.float32, copy=False), (0, pad)).reshape(rows, width)
     sampled = cv2.remap(image, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
     return sampled.reshape(-1, 3)[:n].astype(np.float32)
 

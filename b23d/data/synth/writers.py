@@ -15,7 +15,8 @@ from b23d.data.synth.config import CameraIntrinsics
 from b23d.geometry import rotation_to_quaternion
 
 SEVEN_SCENES_INVALID = 65535  # 7-Scenes marks missing depth with 65535 (millimetres otherwise)
-PNG_FLAGS = [cv2.IMWRITE_PNG_COMPRESSION, 1]  # fast; lossless anyway
+# Huffman-only deflate: lossless, the fastest to encode here, and smaller than level 1 on noisy images.
+PNG_FLAGS = [cv2.IMWRITE_PNG_COMPRESSION, 1, cv2.IMWRITE_PNG_STRATEGY, cv2.IMWRITE_PNG_STRATEGY_HUFFMAN_ONLY]
 
 
 def atomic_write(path: Path, data: bytes) -> None:
