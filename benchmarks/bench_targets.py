@@ -2,7 +2,7 @@
 
 The scene is a wavy wall seen by a pinhole camera; the fragment is sampled from a wider view of the same
 surface (about half of it in the image), moved to its own frame, and partitioned around 0.2 m voxel nodes.
-Prints median wall times; run it alone:
+Prints median wall and CPU times (CPU time is the figure to read on a shared machine); run it alone:
 
     .venv/bin/python benchmarks/bench_targets.py
 """
@@ -72,24 +72,29 @@ def voxel_nodes(points: torch.Tensor, voxel: float) -> torch.Tensor:
     return sums / torch.bincount(inverse).unsqueeze(1)
 
 
+def timed(build, repeats: int = 7):
+    """(result, "median wall / CPU milliseconds") of ``repeats`` calls."""
+    wall, cpu = [], []
+    for _ in range(repeats):
+        start_wall, start_cpu = time.perf_counter(), time.process_time()
+        result = build()
+        wall.append(time.perf_counter() - start_wall)
+        cpu.append(time.process_time() - start_cpu)
+    return result, f"{statistics.median(wall) * 1e3:.1f} ms wall / {statistics.median(cpu) * 1e3:.1f} ms CPU"
+
+
 def main() -> None:
     for height, width, num_points in ((480, 640, 30000), (240, 320, 8000)):
         sample = synthetic_pair(height, width, num_points)
         layout = ImagePatchLayout(height, width)
         patches = point_to_node_partition(sample.points, voxel_nodes(sample.points, 0.2))
-        times_patch, times_fine = [], []
-        for _ in range(7):
-            start = time.perf_counter()
-            targets = build_patch_targets(sample, sample.points, patches, layout)
-            times_patch.append(time.perf_counter() - start)
-            start = time.perf_counter()
-            fine = build_fine_targets(sample, sample.points)
-            times_fine.append(time.perf_counter() - start)
+        targets, patch_time = timed(lambda: build_patch_targets(sample, sample.points, patches, layout))  # noqa: B023
+        fine, fine_time = timed(lambda: build_fine_targets(sample, sample.points))  # noqa: B023
         print(
             f"{height}x{width}, {num_points} points, {len(patches.node_masks)} nodes: "
-            f"patch targets {statistics.median(times_patch) * 1e3:.1f} ms ({len(targets)} pairs, "
-            f"{int((targets.overlaps > 0.3).sum())} > 0.3), "
-            f"fine targets {statistics.median(times_fine) * 1e3:.1f} ms ({len(fine)} correspondences)"
+            f"patch targets {patch_time} ({len(targets)} pairs, "
+            f"{int((targets.overlaps > 0.3).sum())} > 0.3); "
+            f"fine targets {fine_time} ({len(fine)} correspondences)"
         )
 
 

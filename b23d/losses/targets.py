@@ -255,7 +255,10 @@ def build_patch_targets(
     # 5. Pixel side: distinct (grid pixel, node) pairs, deduplicated with a bitmap over the nodes hit.
     entry_point, entry_slot = np.nonzero(corresponds)
     entry_pixel = flat[entry_point, entry_slot]
-    active, entry_node = np.unique(cand_node[entry_point], return_inverse=True)
+    hit_nodes = cand_node[entry_point]
+    used = np.bincount(hit_nodes, minlength=num_nodes) > 0  # (M,) nodes with any pair
+    active = np.flatnonzero(used)  # (A,)
+    entry_node = (np.cumsum(used) - 1)[hit_nodes]  # rank among the active nodes
     bitmap = np.zeros(active.size * grid_h * grid_w, dtype=bool)
     bitmap[entry_node * (grid_h * grid_w) + entry_pixel] = True
     pair = np.flatnonzero(bitmap)
