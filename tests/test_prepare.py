@@ -112,9 +112,13 @@ def test_overlap_tolerance_along_the_viewing_ray():
     rays = camera_points / np.linalg.norm(camera_points, axis=1, keepdims=True)
     near = camera_points + 0.03 * rays  # same pixel, 3 cm behind the surface
     far = camera_points + 0.045 * rays
-    assert visible_mask(near, np.eye(4), depth, k).all()
-    assert not visible_mask(far, np.eye(4), depth, k).any()
-    assert fragment_overlap(far, np.eye(4), depth, k, tolerance=0.05) == 1.0
+    fixed = {"relative_tolerance": 0.0}
+    assert visible_mask(near, np.eye(4), depth, k, **fixed).all()
+    assert not visible_mask(far, np.eye(4), depth, k, **fixed).any()
+    assert fragment_overlap(far, np.eye(4), depth, k, tolerance=0.05, **fixed) == 1.0
+    # The default also accepts 3 % of the depth: 6 cm at 2 m.
+    assert visible_mask(camera_points + 0.058 * rays, np.eye(4), depth, k).all()
+    assert not visible_mask(camera_points + 0.062 * rays, np.eye(4), depth, k).any()
 
 
 def test_occluded_outside_and_behind_points_do_not_count():
@@ -340,6 +344,7 @@ def test_failure_mid_run_leaves_no_metadata_and_no_temp_files(tmp_path):
         ({"voxel_size": 0.0}, "--voxel-size: must be positive"),
         ({"frames_per_fragment": 0}, "--frames-per-fragment: must be >= 1"),
         ({"depth_scale": -1.0}, "--depth-scale: must be a positive"),
+        ({"overlap_relative_tolerance": 1.0}, "--overlap-relative-tolerance: must be in"),
     ],
 )
 def test_bad_config_names_the_argument(tmp_path, overrides, message):

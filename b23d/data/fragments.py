@@ -7,10 +7,13 @@ saves time: at 2.5 cm voxels a 2-pixel step still puts several samples in every 
 
 Overlap of a fragment with an image (:func:`visible_mask`): the fraction of fragment points that, moved
 into the image's camera by the ground truth, project inside the image onto a pixel with valid depth
-whose back-projected point lies within ``tolerance`` (3.75 cm, the radius 2D3D-MATR uses for
-ground-truth correspondences) of the fragment point. Counting *points* rather than pixels makes the
-number "how much of the cloud could be matched in this image"; the depth test removes points the
-image sees occluded or outside its depth range.
+``d`` whose back-projected point lies within ``max(tolerance, relative_tolerance * d)`` of the fragment
+point (defaults 3.75 cm, the radius 2D3D-MATR uses for ground-truth correspondences, and 3 %).
+Counting *points* rather than pixels makes the number "how much of the cloud could be matched in this
+image"; the depth test removes points the image sees occluded or outside its depth range. The
+relative term is there because Kinect depth is quantised in disparity: its steps grow as d^2 (about
+2.6 cm at 3 m, 4.6 cm at 4 m), so a fixed 3.75 cm would call far but correct points occluded; on
+noisy synthetic frames it brings the overlap back to the noise-free value.
 """
 
 from __future__ import annotations
@@ -109,6 +112,7 @@ def visible_mask(
     intrinsics: np.ndarray,
     tolerance: float = 0.0375,
     max_depth: float = 6.0,
+    relative_tolerance: float = 0.03,
 ) -> np.ndarray:
     """(N,) bool: which cloud points the image sees, by the definition in the module docstring.
 
@@ -131,7 +135,8 @@ def visible_mask(
     has_depth = (d > 0) & (d <= max_depth)
     index, r, c, d = index[has_depth], r[has_depth], c[has_depth], d[has_depth]
     seen = backproject(np.stack([c, r], axis=-1).astype(np.float64), d, intrinsics)  # (K, 3)
-    mask[index] = np.linalg.norm(seen - camera_points[index], axis=1) <= tolerance
+    limit = np.maximum(tolerance, relative_tolerance * d)  # (K,)
+    mask[index] = np.linalg.norm(seen - camera_points[index], axis=1) <= limit
     return mask
 
 
@@ -142,8 +147,10 @@ def fragment_overlap(
     intrinsics: np.ndarray,
     tolerance: float = 0.0375,
     max_depth: float = 6.0,
+    relative_tolerance: float = 0.03,
 ) -> float:
     """Visible points / all points (0 for an empty cloud); see :func:`visible_mask`."""
     if len(points) == 0:
         return 0.0
-    return float(visible_mask(points, cloud_to_image, depth, intrinsics, tolerance, max_depth).mean())
+    mask = visible_mask(points, cloud_to_image, depth, intrinsics, tolerance, max_depth, relative_tolerance)
+    return float(mask.mean())

@@ -66,6 +66,7 @@ class PrepareConfig:
     voxel_size: float = 0.025  # metres
     depth_scale: float | None = None  # raw units per metre; None: 1000 (7scenes) / best fit (rgbdv2)
     overlap_tolerance: float = 0.0375  # metres, 2D3D-MATR's ground-truth matching radius
+    overlap_relative_tolerance: float = 0.03  # of the pixel's depth, for Kinect's d^2 quantisation
     max_depth: float = 6.0  # metres, where the reference cuts depth
     pixel_stride: int = 2
     pair_radius: int | None = None  # pair images with fragments at most this many groups away
@@ -88,6 +89,8 @@ class PrepareConfig:
         for name in ("voxel_size", "overlap_tolerance", "max_depth"):
             if not float(getattr(self, name)) > 0:
                 raise ValueError(f"--{name.replace('_', '-')}: must be positive")
+        if not 0.0 <= float(self.overlap_relative_tolerance) < 1.0:
+            raise ValueError("--overlap-relative-tolerance: must be in [0, 1)")
         if self.depth_scale is not None and not float(self.depth_scale) > 0:
             raise ValueError("--depth-scale: must be a positive number of raw units per metre")
         min_overlap = (
@@ -344,6 +347,7 @@ def _prepare_sequence(
                 intrinsics,
                 config.overlap_tolerance,
                 config.max_depth,
+                config.overlap_relative_tolerance,
             )
             if overlap < config.min_overlap:
                 continue
@@ -437,7 +441,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default=None,
         help="raw depth units per metre (default: 1000 for 7scenes, best fit to pc/XX.ply for rgbdv2)",
     )
-    parser.add_argument("--overlap-tolerance", type=float, default=0.0375, help="metres (overlap test)")
+    parser.add_argument(
+        "--overlap-tolerance", type=float, default=0.0375, help="overlap test: metres (default 0.0375)"
+    )
+    parser.add_argument(
+        "--overlap-relative-tolerance",
+        type=float,
+        default=0.03,
+        help="overlap test: fraction of the depth, when larger (default 0.03)",
+    )
     parser.add_argument(
         "--pair-radius", type=int, default=None, help="pair only groups this close (default all)"
     )
@@ -455,6 +467,7 @@ def main(args: argparse.Namespace) -> int:
         voxel_size=args.voxel_size,
         depth_scale=args.depth_scale,
         overlap_tolerance=args.overlap_tolerance,
+        overlap_relative_tolerance=args.overlap_relative_tolerance,
         pair_radius=args.pair_radius,
         min_points=args.min_points,
         progress=not args.no_progress,
