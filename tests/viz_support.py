@@ -1,0 +1,93 @@
+"""Fixtures shared by the viz tests: small checkpoints and one probed trace on the tiny dataset.
+
+Test modules load them with ``pytest_plugins = ["tests.viz_support"]``. They build on
+``tiny_prepared`` / ``tiny_model_overrides`` from ``tests/conftest.py``, with widths cut
+further so one probed forward pass takes well under a second.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+import torch
+
+SMALL_WIDTHS = {
+    "image_backbone__channels": (8, 16, 32),
+    "image_backbone__output_channels": 8,
+    "image_backbone__norm_groups": 4,
+    "image_backbone__num_blocks": (1, 1, 1),
+    "point_backbone__init_channels": 8,
+    "point_backbone__widths": (8, 16, 32, 64),
+    "point_backbone__output_channels": 8,
+    "point_backbone__norm_groups": 4,
+    "transformer__hidden": 16,
+    "transformer__heads": 2,
+    "uhmm__heads": 2,
+    "uhmm__norm_groups": 4,
+    "amam__hidden": (16, 8),
+    "pose__iterations": 200,
+}
+
+
+@pytest.fixture(scope="module", autouse=False)
+def single_thread():
+    """One intra-op thread: on a shared two-core machine torch's thread pool makes tiny models ~8x slower."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
+def small_model(overrides: dict, seed: int = 0):
+    from b23d.model.b23dnet import build_model
+
+    torch.manual_seed(seed)
+    return build_model("synth-small", **(overrides | SMALL_WIDTHS)).eval()
+
+
+@pytest.fixture(scope="module")
+def viz_model(tiny_model_overrides):
+    """A fresh small model in eval mode (seed 0), one per test module."""
+    return small_model(tiny_model_overrides)
+
+
+def save_small_checkpoint(path: Path, overrides: dict, seed: int, step: int) -> Path:
+    from b23d.checkpoint import save_checkpoint
+
+    model = small_model(overrides, seed)
+    return save_checkpoint(path, config=model.config, model_state=model.state_dict(), step=step)
+
+
+@pytest.fixture(scope="session")
+def viz_checkpoints(tiny_model_overrides, tmp_path_factory) -> list[Path]:
+    """Two checkpoints of one small config: ``run/checkpoints/step-0000000.pt`` and ``step-0000100.pt``."""
+    folder = tmp_path_factory.mktemp("viz_run") / "run" / "checkpoints"
+    return [
+        save_small_checkpoint(folder / f"step-{step:07d}.pt", tiny_model_overrides, seed, step)
+        for seed, step in ((0, 0), (1, 100))
+    ]
+
+
+@pytest.fixture(scope="session")
+def viz_trace(viz_checkpoints, tiny_prepared):
+    """The probe's trace of test pair 1 under the first checkpoint."""
+    from b23d.data import PairDataset
+    from viz.checkpoints import checkpoint_label, load_model
+    from viz.probe import Probe
+
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        model, checkpoint = load_model(viz_checkpoints[0])
+        config = model.config
+        dataset = PairDataset(
+            tiny_prepared, "test", image_size=config.image_size, max_points=config.point_backbone.max_points
+        )
+        with Probe(model) as probe:
+            probe.run(dataset[1])
+            return probe.trace(
+                checkpoint=checkpoint_label(checkpoint.path, checkpoint.step), step=checkpoint.step
+            )
+    finally:
+        torch.set_num_threads(before)
