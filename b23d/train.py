@@ -270,6 +270,12 @@ class Trainer:
             torch.nn.utils.clip_grad_norm_(self.model.parameters(), self.config.optim.grad_clip)
         self.optimizer.step()
         record = {name: float(value) for name, value in terms.scalars().items()}
+        for scale, (entropy, variance) in enumerate(
+            zip(output.uhmm.entropies, output.uhmm.variance_maps, strict=True)
+        ):
+            record[f"entropy_{scale}"] = float(entropy.detach())
+            if variance is not None:
+                record[f"mean_variance_{scale}"] = float(variance.detach().mean())
         record["step_time"] = time.perf_counter() - start
         return record, output
 
@@ -298,6 +304,7 @@ class Trainer:
             dynamic_ncols=True,
         )
         last_saved: Path | None = None
+        saved_step = -1  # every rank tracks it: saving is collective (the RNG states are gathered)
         while self.step < total_steps and self.epoch < config.optim.epochs:
             self.sampler.set_epoch(self.epoch)
             if hasattr(self.dataset, "set_epoch"):
@@ -316,6 +323,7 @@ class Trainer:
                     step=self.step,
                     epoch=self.epoch,
                     lr=self.optimizer.param_groups[0]["lr"],
+                    world_size=self.world_size,
                     bad_steps=self.bad_steps_total,
                 )
                 if self.is_main:
@@ -328,7 +336,7 @@ class Trainer:
                         if hasattr(callback, "on_step"):
                             callback.on_step(self, record, output, sample)
                 if self.step % config.checkpoint_every == 0:
-                    last_saved = self.save()
+                    last_saved, saved_step = self.save(), self.step
                 if self.step >= total_steps:
                     break
             else:
@@ -337,7 +345,7 @@ class Trainer:
                 continue
             break
         bar.close()
-        if last_saved is None or not str(last_saved).endswith(f"{self.step:07d}.pt"):
+        if saved_step != self.step:
             last_saved = self.save()
         for callback in self.callbacks:
             if hasattr(callback, "on_end"):
@@ -382,7 +390,28 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         metavar="MODULE:FACTORY",
         help="observer called during training, e.g. viz.train_log:RerunTrainLogger",
     )
+    parser.add_argument(
+        "--override",
+        action="append",
+        default=[],
+        metavar="SECTION__FIELD=VALUE",
+        help="change one model config field, e.g. loss__overlap_radius_2d=4 (JSON values)",
+    )
     parser.add_argument("--no-progress", action="store_true")
+
+
+def parse_overrides(items: list[str]) -> dict[str, Any]:
+    """``["a__b=4", "image_size=[120,160]"]`` -> ``{"a__b": 4, "image_size": [120, 160]}``."""
+    overrides: dict[str, Any] = {}
+    for item in items:
+        key, sep, text = item.partition("=")
+        if not sep or not key:
+            raise ValueError(f"--override {item!r}: expected SECTION__FIELD=VALUE")
+        try:
+            overrides[key] = json.loads(text)
+        except json.JSONDecodeError:
+            overrides[key] = text  # a bare string such as a mode name
+    return overrides
 
 
 def main(args: argparse.Namespace) -> int:
@@ -409,6 +438,7 @@ def main(args: argparse.Namespace) -> int:
         optim=optim,
         callbacks=tuple(args.callback),
         progress=not args.no_progress,
+        model_overrides=parse_overrides(args.override),
     )
     try:
         trainer = Trainer(config)

@@ -1,0 +1,150 @@
+"""Training: resume after a kill reproduces the uninterrupted losses, DDP on 2 CPU processes, bad steps."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+
+from b23d.checkpoint import load_checkpoint
+from b23d.train import TrainConfig, Trainer, TrainingError, latest_checkpoint, run
+from tests.conftest import TINY_MODEL_OVERRIDES
+
+REPO = Path(__file__).resolve().parents[1]
+KILL_AT_STEP = 3
+
+
+class _KillAfterStep:
+    """A training callback that SIGKILLs its own process right after step KILL_AT_STEP: a crash."""
+
+    def __init__(self, run_dir: Path) -> None:
+        self.run_dir = run_dir
+
+    def on_step(self, trainer, record, output, sample) -> None:
+        if trainer.step == KILL_AT_STEP:
+            os.kill(os.getpid(), signal.SIGKILL)
+
+
+def kill_after_step(run_dir: Path) -> _KillAfterStep:
+    return _KillAfterStep(run_dir)
+
+
+def _cli(data: Path, out: Path, *extra: str) -> list[str]:
+    overrides = [f"--override={key}={json.dumps(value)}" for key, value in TINY_MODEL_OVERRIDES.items()]
+    return [
+        "train", "--preset", "synth-small", "--data", str(data), "--out", str(out),
+        "--max-steps", "4", "--checkpoint-every", "2", "--seed", "5", "--no-progress", *overrides, *extra,
+    ]  # fmt: skip
+
+
+def _losses(run_dir: Path) -> dict[int, float]:
+    """Loss per step; a step logged twice (done, not checkpointed, redone after resume) keeps the last."""
+    records = [json.loads(line) for line in (run_dir / "metrics.jsonl").read_text().splitlines()]
+    return {r["step"]: r["loss"] for r in records}
+
+
+def _env() -> dict[str, str]:
+    return {**os.environ, "PYTHONPATH": str(REPO), "OMP_NUM_THREADS": "1"}
+
+
+@pytest.mark.slow
+def test_resume_after_a_kill_reproduces_the_uninterrupted_run(tiny_prepared, tmp_path):
+    reference, crashed = tmp_path / "reference", tmp_path / "crashed"
+    command = [sys.executable, "-m", "b23d.cli"]
+    done = subprocess.run(
+        command + _cli(tiny_prepared, reference), env=_env(), capture_output=True, text=True
+    )
+    assert done.returncode == 0, done.stderr[-2000:]
+
+    killed = subprocess.run(
+        command + _cli(tiny_prepared, crashed, "--callback", "tests.test_train:kill_after_step"),
+        env=_env(), capture_output=True, text=True,
+    )  # fmt: skip
+    assert killed.returncode == -signal.SIGKILL
+    assert latest_checkpoint(crashed).name == "step-0000002.pt"  # the kill came after step 3
+    assert not list((crashed / "checkpoints").glob("*.tmp"))
+
+    resumed = subprocess.run(
+        command + _cli(tiny_prepared, crashed, "--resume"), env=_env(), capture_output=True, text=True
+    )
+    assert resumed.returncode == 0, resumed.stderr[-2000:]
+    assert "resumed from" in resumed.stdout
+
+    expected, got = _losses(reference), _losses(crashed)
+    assert sorted(got) == [1, 2, 3, 4]
+    for step in expected:
+        assert got[step] == pytest.approx(expected[step], rel=1e-5, abs=1e-6), step
+    final = load_checkpoint(latest_checkpoint(crashed))
+    assert final.step == 4
+    reference_state = load_checkpoint(latest_checkpoint(reference)).model_state
+    for name, tensor in final.model_state.items():
+        torch.testing.assert_close(tensor, reference_state[name], rtol=1e-4, atol=1e-5, msg=name)
+
+
+@pytest.mark.slow
+def test_torchrun_two_cpu_processes(tiny_prepared, tmp_path):
+    out = tmp_path / "ddp"
+    torchrun = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc-per-node", "2"]
+    done = subprocess.run(
+        torchrun + ["-m", "b23d.cli"] + _cli(tiny_prepared, out), env=_env(), capture_output=True, text=True,
+        timeout=600,
+    )  # fmt: skip
+    assert done.returncode == 0, done.stderr[-3000:]
+    records = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in records] == [1, 2, 3, 4]  # rank 0 alone logs
+    assert all(r["world_size"] == 2 for r in records)
+    checkpoint = load_checkpoint(latest_checkpoint(out))
+    assert checkpoint.step == 4
+    assert sorted(checkpoint.extra["rng"]) == ["0", "1"]  # both ranks' RNG streams, for resuming
+
+
+def _config(data: Path, out: Path, **kwargs) -> TrainConfig:
+    return TrainConfig(
+        preset="synth-small", data=data, out=out, seed=1, progress=False,
+        model_overrides=dict(TINY_MODEL_OVERRIDES), **kwargs,
+    )  # fmt: skip
+
+
+def test_non_finite_losses_are_skipped_and_counted_then_stop_training(tiny_prepared, tmp_path):
+    calls = {"n": 0}
+
+    def poison(trainer: Trainer) -> None:
+        criterion = trainer.criterion
+
+        def forward(output, sample):
+            terms = criterion.forward(output, sample)
+            calls["n"] += 1
+            if calls["n"] == 2 or calls["n"] >= 4:  # one bad step, then a persistent failure
+                terms.total = terms.total * float("nan")
+            return terms
+
+        trainer.criterion = forward
+
+    out = tmp_path / "nan"
+    with (
+        pytest.warns(UserWarning, match="non-finite loss"),
+        pytest.raises(TrainingError, match="consecutive"),
+    ):
+        run(_config(tiny_prepared, out, max_steps=50, checkpoint_every=1, max_bad_steps=3), on_trainer=poison)
+    records = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in records] == [1, 2]
+    assert records[-1]["bad_steps"] == 1
+    assert load_checkpoint(latest_checkpoint(out)).step == 2  # the last good checkpoint is intact
+
+
+def test_missing_metadata_is_a_clear_error(tmp_path):
+    with pytest.raises((ValueError, FileNotFoundError), match="metadata"):
+        Trainer(_config(tmp_path, tmp_path / "run", max_steps=1))
+
+
+def test_resume_refuses_a_checkpoint_of_another_ablation(tiny_prepared, tmp_path):
+    out = tmp_path / "run"
+    run(_config(tiny_prepared, out, max_steps=1))
+    with pytest.raises(ValueError, match="ablation"):
+        Trainer(_config(tiny_prepared, out, max_steps=2, resume=True, ablation="BL"))
