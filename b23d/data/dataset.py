@@ -22,7 +22,7 @@ from torch.utils.data import Dataset
 
 from b23d.data.safe_pickle import safe_load_pickle
 from b23d.data.sample import PairSample
-from b23d.geometry import invert_transform, scale_intrinsics
+from b23d.geometry import apply_transform, invert_transform, scale_intrinsics
 
 DEPTH_SCALE = 1000.0  # prepared depth PNGs are millimetres
 MAX_DEPTH = 6.0  # metres; the reference zeroes depth beyond
@@ -149,7 +149,7 @@ class PairDataset(Dataset):
             # NEAREST_EXACT samples the source pixel under the target's centre (plain NEAREST is offset).
             depth = cv2.resize(depth, (width, height), interpolation=cv2.INTER_NEAREST_EXACT)
             intrinsics = scale_intrinsics(intrinsics, scale_x, scale_y)
-        image = rgb.astype(np.float64) @ GRAY_WEIGHTS / 255.0  # (H, W) in [0, 1]
+        image = (rgb.astype(np.float32) * (GRAY_WEIGHTS / 255.0).astype(np.float32)).sum(axis=-1)  # (H, W)
         image -= image.mean()
 
         points = _read_points(self.data_dir / entry["cloud_file"])  # (N, 3)
@@ -158,12 +158,12 @@ class PairDataset(Dataset):
         cloud_to_image = np.asarray(entry["cloud_to_image"], dtype=np.float64)  # (4, 4)
         if self.augment:
             motion = augmentation_transform(points, rng)
-            points = points @ motion[:3, :3].T + motion[:3, 3]
+            points = apply_transform(motion, points)
             cloud_to_image = cloud_to_image @ invert_transform(motion)  # GT follows the moved points
             points = points + rng.uniform(-AUG_JITTER, AUG_JITTER, points.shape)
 
         return PairSample(
-            image=torch.from_numpy(image.astype(np.float32)),
+            image=torch.from_numpy(image),
             depth=torch.from_numpy(np.ascontiguousarray(depth, dtype=np.float32)),
             points=torch.from_numpy(points.astype(np.float32)),
             intrinsics=torch.from_numpy(intrinsics.astype(np.float32)),

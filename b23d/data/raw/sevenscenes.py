@@ -82,7 +82,7 @@ def read_sequence(root: Path, scene: str, sequence: str, depth_scale: float = DE
     scene_dir = Path(root) / scene
     seq_dir = scene_dir / sequence
     if not seq_dir.is_dir():
-        raise FileNotFoundError(f"{seq_dir}: sequence folder not found")
+        raise FileNotFoundError(f"{seq_dir}: sequence folder not found (is its seq-XX.zip unpacked?)")
     numbered = {(int(m.group(1)), m.group(1)) for path in seq_dir.iterdir() if (m := _FRAME.match(path.name))}
     if not numbered:
         raise ValueError(f"{seq_dir}: no frame-XXXXXX.{{color.png,depth.png,pose.txt}} files")
