@@ -5,6 +5,8 @@ from __future__ import annotations
 import collections
 import os
 import pickle
+import subprocess
+import sys
 
 import cv2
 import numpy as np
@@ -168,6 +170,14 @@ def test_augmentation_keeps_the_ground_truth_exact(root):
     first = dataset[0].points
     dataset.set_epoch(2)
     assert not torch.equal(dataset[0].points, first)  # fresh draw per epoch
+
+
+def test_light_data_modules_do_not_import_torch():
+    code = (
+        "import sys, b23d.data, b23d.data.safe_pickle, b23d.data.prepare, b23d.data.raw.rgbdv2; "
+        "assert 'torch' not in sys.modules, 'torch imported'"
+    )
+    subprocess.run([sys.executable, "-c", code], check=True)
 
 
 def test_sample_moves_to_a_device(root):

@@ -222,6 +222,14 @@ def test_7scenes_valsplit_file_wins(tmp_path):
     assert splits["trainval"] == ["seq-01", "seq-02", "seq-05"]
 
 
+def test_7scenes_empty_valsplit_means_no_validation(tmp_path):
+    (tmp_path / "TrainSplit.txt").write_text("sequence1\nsequence2\n")
+    (tmp_path / "TestSplit.txt").write_text("")
+    (tmp_path / "ValSplit.txt").write_text("")
+    splits = sevenscenes.read_splits(tmp_path)
+    assert splits["train"] == ["seq-01", "seq-02"] and splits["val"] == [] and splits["test"] == []
+
+
 @pytest.mark.parametrize(
     ("scene", "split"),
     [

@@ -428,32 +428,44 @@ def _matrix_text(matrix: np.ndarray) -> str:
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--dataset", required=True, choices=DATASETS, help="raw layout of --raw")
-    parser.add_argument("--raw", required=True, type=Path, help="the raw download (or b23d synth output)")
-    parser.add_argument("--out", required=True, type=Path, help="prepared root to write")
-    parser.add_argument("--frames-per-fragment", type=int, default=25, help="depth frames fused per fragment")
+    parser.add_argument("--raw", required=True, type=Path, metavar="DIR", help="raw download or synth output")
+    parser.add_argument("--out", required=True, type=Path, metavar="DIR", help="prepared root to write")
     parser.add_argument(
-        "--min-overlap", type=float, default=None, help="keep pairs with overlap >= F (default 0.5 / 0.3)"
+        "--frames-per-fragment", type=int, default=25, metavar="N", help="depth frames per fragment (25)"
     )
-    parser.add_argument("--voxel-size", type=float, default=0.025, help="fragment voxel size in metres")
+    parser.add_argument(
+        "--min-overlap",
+        type=float,
+        default=None,
+        metavar="F",
+        help="keep pairs with overlap >= F (0.5 / 0.3)",
+    )
+    parser.add_argument(
+        "--voxel-size", type=float, default=0.025, metavar="M", help="fragment voxel, m (0.025)"
+    )
     parser.add_argument(
         "--depth-scale",
         type=float,
         default=None,
+        metavar="X",
         help="raw depth units per metre (default: 1000 for 7scenes, best fit to pc/XX.ply for rgbdv2)",
     )
     parser.add_argument(
-        "--overlap-tolerance", type=float, default=0.0375, help="overlap test: metres (default 0.0375)"
+        "--overlap-tolerance", type=float, default=0.0375, metavar="M", help="overlap test, m (0.0375)"
     )
     parser.add_argument(
         "--overlap-relative-tolerance",
         type=float,
         default=0.03,
-        help="overlap test: fraction of the depth, when larger (default 0.03)",
+        metavar="F",
+        help="overlap test: fraction of the depth, when larger (0.03)",
     )
     parser.add_argument(
-        "--pair-radius", type=int, default=None, help="pair only groups this close (default all)"
+        "--pair-radius", type=int, default=None, metavar="N", help="pair groups at most N apart (default all)"
     )
-    parser.add_argument("--min-points", type=int, default=500, help="skip fragments with fewer points")
+    parser.add_argument(
+        "--min-points", type=int, default=500, metavar="N", help="skip smaller fragments (500)"
+    )
     parser.add_argument("--no-progress", action="store_true", help="hide the progress bar")
 
 
