@@ -85,23 +85,20 @@ def fuse_fragment(
         raise ValueError(
             f"need as many poses as depth frames (>= 1), got {len(depths)} and {len(camera_to_world)}"
         )
+    if voxel_size <= 0:
+        raise ValueError(f"voxel_size must be positive, got {voxel_size}")
     world_to_reference = invert_transform(reference_to_world)
     height, width = depths[0].shape
     uv, rows, cols = strided_pixels(height, width, pixel_stride)  # (K, 2)
-    if voxel_size <= 0:
-        raise ValueError(f"voxel_size must be positive, got {voxel_size}")
-    keys, sums, counts = [], [], []
+    per_frame = []
     for depth, pose in zip(depths, camera_to_world, strict=True):
         z = depth[rows, cols].astype(np.float64)  # (K,)
         valid = (z > 0) & (z <= max_depth)
         camera_points = backproject(uv[valid], z[valid], intrinsics)  # (K', 3)
         # Reduce each frame first: sorting 25 small key arrays beats sorting one 25x larger one.
-        frame = _voxel_sums(apply_transform(world_to_reference @ pose, camera_points), voxel_size)
-        for found, part in zip((keys, sums, counts), frame, strict=True):
-            found.append(part)
-    _, total, count = _voxel_sums(
-        np.concatenate(sums), voxel_size, np.concatenate(counts), np.concatenate(keys)
-    )
+        per_frame.append(_voxel_sums(apply_transform(world_to_reference @ pose, camera_points), voxel_size))
+    keys, sums, counts = (np.concatenate(parts) for parts in zip(*per_frame, strict=True))
+    _, total, count = _voxel_sums(sums, voxel_size, weights=counts, keys=keys)  # merge the frames
     return (total / count[:, None]).astype(np.float32)  # (N, 3)
 
 
