@@ -74,7 +74,7 @@ def main() -> None:
     load_before = os.getloadavg()[0]
     with tempfile.TemporaryDirectory() as out:
         config = SynthConfig(
-            layout=args.layout, out=Path(out), frames=args.frames, sequences=None, progress=False
+            layout=args.layout, out=Path(out), frames=args.frames, sequences=1, progress=False
         )
         wall, cpu = time.perf_counter(), time.process_time()
         summary = generate(config)

@@ -215,13 +215,15 @@ class _Layout:
         self.size = size
         self.footprints: list[tuple[float, float, float, float]] = []  # x0, y0, x1, y1
 
-    def free(self, rect: tuple[float, float, float, float], margin: float) -> bool:
+    def free(self, rect: tuple[float, float, float, float], margin: float, ignore: int | None = None) -> bool:
+        """Inside the room and ``margin`` away from every footprint (but the one numbered ``ignore``)."""
         x0, y0, x1, y1 = rect
         if x0 < -1e-6 or y0 < -1e-6 or x1 > self.size[0] + 1e-6 or y1 > self.size[1] + 1e-6:
             return False
         return all(
             x0 >= b[2] + margin or x1 <= b[0] - margin or y0 >= b[3] + margin or y1 <= b[1] - margin
-            for b in self.footprints
+            for i, b in enumerate(self.footprints)
+            if i != ignore
         )
 
 
@@ -255,14 +257,16 @@ class RoomGenerator:
     def build(self) -> Scene:
         rng = self.rng
         if self.style == "tabletop":
-            size = np.array([rng.uniform(3.5, 5.5), rng.uniform(3.5, 5.0), rng.uniform(2.5, 3.0)])
+            size = np.array([rng.uniform(4.5, 6.0), rng.uniform(4.0, 5.5), rng.uniform(2.5, 3.0)])
         else:
             size = np.array([rng.uniform(4.0, 7.0), rng.uniform(3.5, 6.0), rng.uniform(2.5, 3.1)])
         self.size = size
         self.layout = _Layout(size)
         self._room(size)
         focus, focus_radius = self._focus_table(size)
-        for _ in range(int(rng.integers(3, 7))):
+        # Furniture along the walls, fewer in small rooms so the camera keeps room to move.
+        fewest = 1 if self.style == "tabletop" else 2
+        for _ in range(int(rng.integers(fewest, fewest + 1 + int(size[:2].sum() / 3.5)))):
             self._wall_furniture()
         for _ in range(int(rng.integers(1, 4))):
             self._floor_clutter(focus)
@@ -510,22 +514,29 @@ class RoomGenerator:
         )
 
     def _floor_clutter(self, focus: np.ndarray) -> None:
-        """A chair by the focus table, a bin or a carton on the floor."""
+        """A chair pushed up to the focus table, a bin or a carton on the floor."""
         rng = self.rng
         kind = rng.choice(["chair", "bin", "carton"], p=[0.5, 0.25, 0.25])
+        table = self.layout.footprints[0]  # the focus table is placed first
         for _ in range(20):
             xy = rng.uniform([0.3, 0.3], self.size[:2] - 0.3)
-            if kind == "chair":
-                angle = rng.uniform(0, 2 * np.pi)
-                xy = focus[:2] + rng.uniform(0.7, 1.0) * np.array([np.cos(angle), np.sin(angle)])
+            if kind == "chair":  # mid-side of the table, the seat's front edge just under the top
+                axis, side = int(rng.integers(2)), int(rng.choice([-1, 1]))
+                lo, hi = table[axis], table[axis + 2]
+                other_lo, other_hi = table[1 - axis], table[3 - axis]
+                slack = max((other_hi - other_lo) / 2 - 0.3, 0.0)
+                xy = np.empty(2)
+                xy[axis] = (hi + 0.12) if side > 0 else (lo - 0.12)
+                xy[1 - axis] = (other_lo + other_hi) / 2 + rng.uniform(-slack, slack)
+                facing = -side * np.eye(2)[axis]
             half = {"chair": 0.25, "bin": 0.18, "carton": 0.3}[kind]
             rect = (xy[0] - half, xy[1] - half, xy[0] + half, xy[1] + half)
-            if not self.layout.free(rect, margin=0.05):
+            if not self.layout.free(rect, margin=0.05, ignore=0 if kind == "chair" else None):
                 continue
             self.layout.footprints.append(rect)
             if kind == "chair":
                 wood = self.material(rng.choice(["wood", "fabric"]), (600, 1500))
-                yaw = float(np.arctan2(focus[1] - xy[1], focus[0] - xy[0]) + np.pi / 2)  # faces the table
+                yaw = float(np.arctan2(facing[1], facing[0]) + np.pi / 2)  # its front (-y) faces the table
                 rot = _yaw(yaw)
                 seat = rng.uniform(0.42, 0.48)
                 self.mesh.box((*xy, seat), (0.42, 0.42, 0.04), wood, yaw=yaw)

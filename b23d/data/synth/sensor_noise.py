@@ -28,7 +28,7 @@ class KinectModel:
     edge_jump: float = 0.03  # metres (times z) of neighbour depth difference that breaks the match
     edge_drop: float = 0.6  # probability of losing an edge pixel
     dropout: float = 0.004  # fraction of pixels in random dropout blobs
-    speckle: float = 0.002  # fraction of isolated lost pixels
+    speckle: float = 0.0005  # fraction of isolated lost pixels (more at long range)
 
 
 def kinect_depth(
@@ -87,7 +87,7 @@ def kinect_depth(
     jump = _neighbour_jump(depth)
     keep &= (jump <= model.edge_jump * np.maximum(depth, 0.5)) | (uniform[1] >= model.edge_drop)
     keep &= ~_blobs(rng, (h, w), model.dropout)
-    keep &= uniform[2] >= model.speckle + 0.01 * (np.minimum(z, 8.0) / 8.0) ** 2
+    keep &= uniform[2] >= model.speckle + 0.004 * (np.minimum(z, 8.0) / 8.0) ** 2
     return np.where(keep, noisy, 0.0).astype(np.float32)
 
 

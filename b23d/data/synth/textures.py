@@ -191,8 +191,10 @@ def texture_library() -> TextureLibrary:
 # Procedural patterns: each returns (S, S, 3) uint8 and draws every random number from `rng`.
 
 
-def _fractal(rng: np.random.Generator, octaves: int = 5, start: int = 4) -> np.ndarray:
-    """(S, S) float32 fractal value noise in [0, 1]."""
+def _fractal(
+    rng: np.random.Generator, octaves: int = 5, start: int = 4, persistence: float = 0.55
+) -> np.ndarray:
+    """(S, S) float32 fractal value noise in [0, 1]; ``persistence`` is the amplitude ratio per octave."""
     s = TEXTURE_SIZE
     total = np.zeros((s, s), np.float32)
     amplitude, norm = 1.0, 0.0
@@ -201,7 +203,7 @@ def _fractal(rng: np.random.Generator, octaves: int = 5, start: int = 4) -> np.n
         grid = rng.random((cells, cells), dtype=np.float32)
         total += amplitude * cv2.resize(grid, (s, s), interpolation=cv2.INTER_CUBIC)
         norm += amplitude
-        amplitude *= 0.55
+        amplitude *= persistence
     total /= norm
     return (total - total.min()) / max(float(total.max() - total.min()), 1e-6)
 
@@ -227,8 +229,9 @@ def _coords() -> tuple[np.ndarray, np.ndarray]:
     return x, y
 
 
-def _noise_texture(rng: np.random.Generator, octaves: int = 5, contrast: float = 1.0) -> np.ndarray:
-    value = 0.5 + contrast * (_fractal(rng, octaves) - 0.5)
+def _noise_texture(rng: np.random.Generator, octaves: int = 7, contrast: float = 1.0) -> np.ndarray:
+    # A high persistence keeps centimetre-scale detail: matchers need texture at close range too.
+    value = 0.5 + contrast * (_fractal(rng, octaves, persistence=0.72) - 0.5)
     return _palette(rng, value, colours=4)
 
 

@@ -24,8 +24,10 @@ class TrajectoryStyle:
     radius_gap: tuple[float, float] = (0.6, 1.6)  # camera distance beyond the focus furniture's half-extent
     max_radius: float = 2.6
     height: tuple[float, float] = (1.1, 1.75)
-    clearance: float = 0.5  # metres from walls and furniture footprints
+    clearance: float = 0.4  # metres from walls and furniture footprints
     look_offset: float = 0.8  # how far (m) the looked-at point wanders from the focus horizontally
+    min_view: float = 1.0  # least horizontal distance (m) from the camera to the looked-at point
+    max_turn_deg: float = 5.0  # largest walking heading change per frame
     roll_deg: float = 4.0
     shake_deg: float = 0.4
     shake_m: float = 0.003
@@ -33,7 +35,7 @@ class TrajectoryStyle:
 
 UP = np.array([0.0, 0.0, 1.0])  # world z
 ROOM = TrajectoryStyle()
-TABLETOP = TrajectoryStyle(radius_gap=(0.45, 1.1), height=(1.15, 1.6), look_offset=0.35)
+TABLETOP = TrajectoryStyle(radius_gap=(0.45, 1.1), height=(1.15, 1.6), look_offset=0.35, min_view=0.8)
 
 
 def smooth_noise(rng: np.random.Generator, n: int, correlation: float) -> np.ndarray:
@@ -59,38 +61,20 @@ def handheld_trajectory(
     scene: Scene, rng: np.random.Generator, frames: int, style: TrajectoryStyle = ROOM
 ) -> np.ndarray:
     """(frames, 4, 4) float64 camera-to-world poses inside ``scene``."""
-    step = rng.uniform(*style.step)
-    length = frames * step
-    ds = step / 4  # dense sampling along the arc
-    n = int(np.ceil(1.5 * length / ds)) + 16
-    per_metre = 1.0 / ds
+    step = rng.uniform(*style.step) * (1.0 + 0.15 * smooth_noise(rng, frames, 20.0))  # (F,) metres per frame
+    track = orbit_track(scene, rng, style)  # (K, 2) closed loop, points ~1 cm apart
+    segment = np.linalg.norm(np.roll(track, -1, axis=0) - track, axis=1)
+    arc = np.concatenate([[0.0], np.cumsum(segment)])  # (K + 1,) arc length, last = loop length
+    closed = np.concatenate([track, track[:1]])
 
-    # 1. Orbit parameters as smooth functions of arc length.
-    r_lo = scene.focus_radius + style.radius_gap[0]
-    r_hi = min(scene.focus_radius + style.radius_gap[1], max(style.max_radius, r_lo + 0.2))
-    radius = r_lo + (r_hi - r_lo) * _unit(smooth_noise(rng, n, 1.5 * per_metre))
-    height = style.height[0] + (style.height[1] - style.height[0]) * _unit(
-        smooth_noise(rng, n, 1.5 * per_metre)
-    )
+    # 1. Along the loop: mostly one way, slowing down and turning back now and then (every few metres).
+    way = np.tanh(2.0 * smooth_noise(rng, frames, 150.0) + rng.choice([-0.8, 0.8]))
+    s_along = rng.uniform(0, arc[-1]) + np.concatenate([[0.0], np.cumsum((step * way)[:-1])])
+    s_along = np.mod(s_along, arc[-1])
+    xy = np.stack([np.interp(s_along, arc, closed[:, c]) for c in range(2)], axis=1)  # (F, 2)
+    height = style.height[0] + (style.height[1] - style.height[0]) * _unit(smooth_noise(rng, frames, 80.0))
     height = np.minimum(height, scene.size[2] - 0.4)
-    # Walking direction: mostly one way, turning back now and then (every few metres).
-    direction = np.tanh(1.5 * smooth_noise(rng, n, 3.0 * per_metre) + rng.choice([-0.6, 0.6]))
-    theta = rng.uniform(0, 2 * np.pi) + np.cumsum(direction / radius) * ds
-    xy = scene.focus[:2] + radius[:, None] * np.stack([np.cos(theta), np.sin(theta)], axis=1)  # (n, 2)
-
-    # 2. Keep clear of walls and furniture, then smooth the kinks the push leaves.
-    for _ in range(3):
-        xy = _push_clear(scene, xy, style.clearance)
-        xy = gaussian_filter1d(xy, 0.25 * per_metre, axis=0, mode="nearest")
-    xy = _push_clear(scene, xy, style.clearance)
-    path = np.concatenate([xy, height[:, None]], axis=1)  # (n, 3)
-
-    # 3. Constant speed: resample by arc length, with a gentle speed variation.
-    arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(path, axis=0), axis=1))])
-    speed = 1.0 + 0.15 * smooth_noise(rng, frames, 20.0)
-    s = np.concatenate([[0.0], np.cumsum(step * speed[:-1])])
-    s = s * min(1.0, arc[-1] / max(s[-1], 1e-9))  # the push can shorten the path
-    positions = np.stack([np.interp(s, arc, path[:, c]) for c in range(3)], axis=1)  # (F, 3)
+    positions = np.concatenate([xy, height[:, None]], axis=1)  # (F, 3)
     positions += style.shake_m * np.stack([smooth_noise(rng, frames, 3.0) for _ in range(3)], axis=1)
 
     # 4. Orientation: look at a point wandering around the focus, plus roll and shake.
@@ -103,6 +87,10 @@ def handheld_trajectory(
         axis=1,
     )
     targets = scene.focus + offset  # (F, 3)
+    # Look from at least `min_view` away horizontally: no staring down at the floor or into an object.
+    ahead = targets[:, :2] - positions[:, :2]
+    reach = np.linalg.norm(ahead, axis=1, keepdims=True)
+    targets[:, :2] = positions[:, :2] + ahead / np.maximum(reach, 1e-6) * np.maximum(reach, style.min_view)
     roll = np.radians(style.roll_deg) * smooth_noise(rng, frames, 40.0)
     shake = np.radians(style.shake_deg) * np.stack([smooth_noise(rng, frames, 4.0) for _ in range(3)], axis=1)
     poses = np.empty((frames, 4, 4))
@@ -118,21 +106,57 @@ def _unit(signal: np.ndarray) -> np.ndarray:
     return 0.5 + 0.5 * np.tanh(0.8 * signal)
 
 
-def _push_clear(scene: Scene, xy: np.ndarray, margin: float, iterations: int = 40) -> np.ndarray:
-    """Move points with clearance below ``margin`` uphill on the clearance map."""
-    xy = xy.copy()
-    free = scene.free_space
-    for _ in range(iterations):
-        clearance = free.lookup(xy)
-        bad = clearance < margin
-        if not bad.any():
-            break
-        grad = free.gradient(xy[bad])
-        norm = np.linalg.norm(grad, axis=1, keepdims=True)
-        # Flat spots (gradient 0) step towards the room centre instead.
-        centre = scene.size[:2] / 2 - xy[bad]
-        grad = np.where(
-            norm > 1e-6, grad / np.maximum(norm, 1e-6), centre / np.linalg.norm(centre, axis=1, keepdims=True)
-        )
-        xy[bad] += grad * np.minimum(margin - clearance[bad, None] + free.cell, 0.1)
-    return xy
+def orbit_track(scene: Scene, rng: np.random.Generator, style: TrajectoryStyle = ROOM) -> np.ndarray:
+    """(K, 2) closed loop round the focus through free space, resampled every ~1 cm.
+
+    Dynamic programming over (angle, radius) cells picks, for each of 180 directions from the focus, a
+    radius that keeps clear of walls and furniture, stays near a wandering preferred radius and changes
+    slowly; the loop is forced to close, then smoothed.
+    """
+    angles = np.linspace(0.0, 2 * np.pi, 180, endpoint=False) + rng.uniform(0, 2 * np.pi)
+    r_min = scene.focus_radius + 0.25
+    radii = np.arange(r_min, r_min + 4.0, 0.05)  # (J,)
+    points = scene.focus[:2] + radii[None, :, None] * np.stack([np.cos(angles), np.sin(angles)], -1)[:, None]
+    clearance = scene.free_space.lookup(points.reshape(-1, 2)).reshape(len(angles), len(radii))  # (A, J)
+    lo, hi = scene.focus_radius + style.radius_gap[0], scene.focus_radius + style.radius_gap[1]
+    preferred = lo + (hi - lo) * _unit(smooth_noise(rng, len(angles), 15.0))  # (A,)
+    unary = 20.0 * np.clip(style.clearance + 0.15 - clearance, 0.0, None) / style.clearance
+    unary += 1.5 * np.abs(radii[None] - preferred[:, None]) + 4.0 * (radii[None] > style.max_radius)
+    start = int(np.argmin(unary[0]))
+    shifts = range(-4, 5)  # radius change per 2 degrees: at most 20 cm
+    total = np.full(len(radii), np.inf)
+    total[start] = unary[0, start]
+    back = np.zeros((len(angles), len(radii)), int)
+    for i in range(1, len(angles) + 1):
+        options = np.stack([_shift(total, k) + 0.3 * abs(k) for k in shifts])  # (9, J)
+        best = np.argmin(options, axis=0)
+        back[i % len(angles)] = np.arange(len(radii)) - np.array(list(shifts))[best]
+        total = options[best, np.arange(len(radii))] + (unary[i % len(angles)] if i < len(angles) else 0.0)
+    # Walk back from the start state at the loop's end.
+    states = np.empty(len(angles), int)
+    j = start
+    for i in range(len(angles), 0, -1):
+        j = back[i % len(angles), j]
+        states[i - 1] = j
+    loop = scene.focus[:2] + radii[states, None] * np.stack([np.cos(angles), np.sin(angles)], axis=1)
+    return _smooth_loop(loop, spacing=0.01, sigma=0.15)
+
+
+def _shift(values: np.ndarray, k: int) -> np.ndarray:
+    """values[j - k], inf where out of range."""
+    out = np.full_like(values, np.inf)
+    if k >= 0:
+        out[k:] = values[: len(values) - k]
+    else:
+        out[:k] = values[-k:]
+    return out
+
+
+def _smooth_loop(loop: np.ndarray, spacing: float, sigma: float) -> np.ndarray:
+    """Resample a closed polyline every ``spacing`` metres and low-pass it (``sigma`` metres, wrapped)."""
+    closed = np.concatenate([loop, loop[:1]])
+    arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(closed, axis=0), axis=1))])
+    count = max(int(arc[-1] / spacing), 8)
+    s = np.linspace(0.0, arc[-1], count, endpoint=False)
+    dense = np.stack([np.interp(s, arc, closed[:, c]) for c in range(2)], axis=1)
+    return gaussian_filter1d(dense, sigma / (arc[-1] / count), axis=0, mode="wrap")
