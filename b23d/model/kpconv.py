@@ -102,8 +102,42 @@ class KPConv(nn.Module):
     def kernel_size(self) -> int:
         return self.weights.shape[0]
 
+    @torch.no_grad()
+    def kernel_weights(self, q_points: Tensor, s_points: Tensor, neighbor_indices: Tensor) -> Tensor:
+        """Linear correlation of every neighbour with every kernel point, divided by the number of valid
+        neighbours. Geometry only, so blocks on the same neighbourhoods share it; no gradient flows to
+        the coordinates.
+
+        Args:
+            q_points: (M, 3) query points.
+            s_points: (N, 3) support points.
+            neighbor_indices: (M, H) int64 into the support, padded with N.
+
+        Returns:
+            (M, K, H) weights; zero for shadow neighbours.
+        """
+        num_queries, num_neighbors = neighbor_indices.shape
+        # The shadow point sits far away, so every kernel point's influence on it is 0.
+        padded = _pad_shadow(s_points, 1e6)  # (N + 1, 3)
+        offsets = padded.index_select(0, neighbor_indices.reshape(-1)).view(num_queries, num_neighbors, 3)
+        offsets -= q_points.unsqueeze(1)  # (M, H, 3)
+        kernel = self.kernel_points.to(offsets.dtype)  # (K, 3)
+        # |x - k|^2 = |x|^2 - 2 x.k + |k|^2: one small matmul instead of an (M, H, K, 3) difference tensor
+        sq_distances = kernel @ offsets.transpose(1, 2)  # (M, K, H)
+        sq_distances.mul_(-2.0).add_(offsets.square().sum(-1).unsqueeze(1)).add_(
+            kernel.square().sum(-1)[:, None]
+        )
+        weights = sq_distances.clamp_(min=0.0).sqrt_().mul_(-1.0 / self.sigma).add_(1.0).clamp_(min=0.0)
+        num_valid = (neighbor_indices < len(s_points)).sum(dim=1).clamp(min=1)  # (M,)
+        return weights.div_(num_valid.to(weights.dtype)[:, None, None])
+
     def forward(
-        self, s_feats: Tensor, q_points: Tensor, s_points: Tensor, neighbor_indices: Tensor
+        self,
+        s_feats: Tensor,
+        q_points: Tensor,
+        s_points: Tensor,
+        neighbor_indices: Tensor,
+        kernel_weights: Tensor | None = None,
     ) -> Tensor:
         """
         Args:
@@ -111,26 +145,27 @@ class KPConv(nn.Module):
             q_points: (M, 3) query points.
             s_points: (N, 3) support points.
             neighbor_indices: (M, H) int64 into the support, padded with N.
+            kernel_weights: (M, K, H) from :meth:`kernel_weights` of a KPConv with the same kernel and
+                sigma on the same neighbourhoods, to skip recomputing it.
 
         Returns:
             (M, C_out) output features.
         """
         num_queries, num_neighbors = neighbor_indices.shape
-        # 1. Kernel point influence of every neighbour; the shadow point lies far away -> 0.
-        offsets = _pad_shadow(s_points, 1e6)[neighbor_indices] - q_points.unsqueeze(1)  # (M, H, 3)
-        sq_distances = (offsets.unsqueeze(2) - self.kernel_points).square().sum(-1)  # (M, H, K)
-        influence = torch.clamp(1.0 - sq_distances.sqrt() / self.sigma, min=0.0)  # (M, H, K)
+        if kernel_weights is None:
+            kernel_weights = self.kernel_weights(q_points, s_points, neighbor_indices)  # (M, K, H)
 
-        # 2. Influence-weighted neighbour features per kernel point; the shadow row is zeros.
-        neighbor_feats = _pad_shadow(s_feats)[neighbor_indices]  # (M, H, C_in)
-        weighted = influence.transpose(1, 2) @ neighbor_feats  # (M, K, C_in)
+        # 1. Gather the neighbours' features; the shadow row is zeros.
+        padded = _pad_shadow(s_feats)  # (N + 1, C_in)
+        neighbor_feats = padded.index_select(0, neighbor_indices.reshape(-1)).view(
+            num_queries, num_neighbors, -1
+        )
 
-        # 3. One matmul over (kernel point, input channel) pairs.
+        # 2. Mean over the neighbours of the influence-weighted features, per kernel point.
+        weighted = kernel_weights @ neighbor_feats  # (M, K, C_in)
+
+        # 3. Apply every kernel point's weights: one matmul over (kernel point, input channel) pairs.
         out = weighted.reshape(num_queries, -1) @ self.weights.reshape(-1, self.out_channels)  # (M, C_out)
-
-        # 4. Mean over the valid neighbours.
-        num_valid = (neighbor_indices < len(s_feats)).sum(dim=1, keepdim=True).clamp(min=1)  # (M, 1)
-        out = out / num_valid.to(out.dtype)
         if self.bias is not None:
             out = out + self.bias
         return out
@@ -202,15 +237,29 @@ class ConvBlock(nn.Module):
         self.leaky_relu = nn.LeakyReLU(0.1)
 
     def forward(
-        self, s_feats: Tensor, q_points: Tensor, s_points: Tensor, neighbor_indices: Tensor
+        self,
+        s_feats: Tensor,
+        q_points: Tensor,
+        s_points: Tensor,
+        neighbor_indices: Tensor,
+        kernel_weights: Tensor | None = None,
     ) -> Tensor:
         """(N, C_in) support features -> (M, C_out) query features; arguments as :meth:`KPConv.forward`."""
-        return self.leaky_relu(self.norm(self.kpconv(s_feats, q_points, s_points, neighbor_indices)))
+        x = self.kpconv(s_feats, q_points, s_points, neighbor_indices, kernel_weights)  # (M, C_out)
+        return self.leaky_relu(self.norm(x))
+
+
+def _gather(feats: Tensor, indices: Tensor) -> Tensor:
+    """Rows of ``feats`` padded with a zero shadow row: (N, C), (M, H) -> (M, H, C).
+
+    ``index_select`` rather than advanced indexing: on the CPU its backward (index_add) is several
+    times faster than index_put with accumulation."""
+    return _pad_shadow(feats).index_select(0, indices.reshape(-1)).view(*indices.shape, feats.shape[1])
 
 
 def maxpool(feats: Tensor, neighbor_indices: Tensor) -> Tensor:
     """Max over each neighbourhood, the shadow row counting as zeros: (N, C), (M, H) -> (M, C)."""
-    return _pad_shadow(feats)[neighbor_indices].max(dim=1).values
+    return _gather(feats, neighbor_indices).max(dim=1).values
 
 
 def nearest_upsample(feats: Tensor, upsample_indices: Tensor) -> Tensor:
@@ -223,7 +272,7 @@ def nearest_upsample(feats: Tensor, upsample_indices: Tensor) -> Tensor:
     Returns:
         (N_fine, C).
     """
-    return _pad_shadow(feats)[upsample_indices[:, 0]]
+    return _gather(feats, upsample_indices[:, :1]).squeeze(1)
 
 
 class ResidualBlock(nn.Module):
@@ -262,13 +311,18 @@ class ResidualBlock(nn.Module):
         self.leaky_relu = nn.LeakyReLU(0.1)
 
     def forward(
-        self, s_feats: Tensor, q_points: Tensor, s_points: Tensor, neighbor_indices: Tensor
+        self,
+        s_feats: Tensor,
+        q_points: Tensor,
+        s_points: Tensor,
+        neighbor_indices: Tensor,
+        kernel_weights: Tensor | None = None,
     ) -> Tensor:
         """(N, C_in) support features -> (M, C_out) query features; arguments as :meth:`KPConv.forward`
         (for a strided block the queries are the next, coarser level and the neighbours its subsampling
         neighbourhoods)."""
         x = self.unary1(s_feats)  # (N, C_mid)
-        x = self.kpconv(x, q_points, s_points, neighbor_indices)  # (M, C_mid)
+        x = self.kpconv(x, q_points, s_points, neighbor_indices, kernel_weights)  # (M, C_mid)
         x = self.unary2(self.leaky_relu(self.norm_conv(x)))  # (M, C_out)
         shortcut = maxpool(s_feats, neighbor_indices) if self.strided else s_feats  # (M, C_in)
         return self.leaky_relu(x + self.unary_shortcut(shortcut))  # (M, C_out)

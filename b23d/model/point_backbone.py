@@ -113,19 +113,31 @@ class KPConvFPN(nn.Module):
             raise ValueError(f"KPConvFPN: features must be {expected}, got {tuple(features.shape)}")
         points, neighbors, subsampling = pyramid.points, pyramid.neighbors, pyramid.subsampling
 
-        # 1. Encoder: level 0 at full resolution, then strided down one level per stage.
-        x = self.stem(features, points[0], points[0], neighbors[0])  # (N_0, init_dim)
+        # 1. Kernel weights, once per neighbourhood graph: the blocks on one graph share radius and sigma.
+        conv_weights = [
+            self.encoder[l][-1].kpconv.kernel_weights(points[l], points[l], neighbors[l])
+            for l in range(self.num_stages)
+        ]  # L x (N_l, K, H_l)
+        sub_weights = [
+            self.encoder[l][0].kpconv.kernel_weights(points[l], points[l - 1], subsampling[l - 1])
+            for l in range(1, self.num_stages)
+        ]  # (L - 1) x (N_l, K, H_{l-1})
+
+        # 2. Encoder: level 0 at full resolution, then strided down one level per stage.
+        x = self.stem(features, points[0], points[0], neighbors[0], conv_weights[0])  # (N_0, init_dim)
         skips = []
         for level, blocks in enumerate(self.encoder):
             for block in blocks:
-                if block.strided:
-                    x = block(x, points[level], points[level - 1], subsampling[level - 1])  # (N_l, C_{l-1})
-                else:
-                    x = block(x, points[level], points[level], neighbors[level])  # (N_l, C_l)
+                if block.strided:  # (N_l, C_{l-1})
+                    x = block(
+                        x, points[level], points[level - 1], subsampling[level - 1], sub_weights[level - 1]
+                    )
+                else:  # (N_l, C_l)
+                    x = block(x, points[level], points[level], neighbors[level], conv_weights[level])
             skips.append(x)
         coarse = x  # (N_{L-1}, C_{L-1})
 
-        # 2. Decoder: upsample, concatenate the skip connection, unary block, down to level 0.
+        # 3. Decoder: upsample, concatenate the skip connection, unary block, down to level 0.
         for level in range(self.num_stages - 2, -1, -1):
             up = nearest_upsample(x, pyramid.upsampling[level])  # (N_l, C_{l+1} or C_l after decoding)
             x = self.decoder[level](torch.cat([up, skips[level]], dim=1))  # (N_l, C_l); level 0: output_dim

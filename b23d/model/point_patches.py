@@ -37,8 +37,9 @@ def point_to_node_partition(
 ) -> PointPatches:
     """Assign every point to its nearest node and gather each node's nearest assigned points.
 
-    Vectorised: exact distances in chunks of ``chunk_size`` points (memory O(chunk_size * M)), then one
-    sort groups the points by node, nearest first. Ties are broken by point index.
+    Vectorised: point-node distances by matmul in chunks of ``chunk_size`` points (memory
+    O(chunk_size * M)), then one sort groups the points by node, nearest first (exact distances). Ties
+    are broken by point index.
 
     Args:
         points: (N, 3) float, e.g. pyramid level 0.
@@ -60,13 +61,18 @@ def point_to_node_partition(
     num_points, num_nodes, device = len(points), len(nodes), points.device
     nodes = nodes.to(points)
 
-    # 1. Nearest node of every point (exact differences, not the matmul expansion, so ties stay ties).
-    nearest = [
-        torch.cdist(chunk, nodes, compute_mode="donot_use_mm_for_euclid_dist").min(dim=1)
-        for chunk in points.split(chunk_size)
-    ]
-    distances = torch.cat([d.values for d in nearest])  # (N,)
-    point_to_node = torch.cat([d.indices for d in nearest])  # (N,)
+    # 1. Nearest node of every point: |p|^2 - 2 p.n + |n|^2 as one matmul per chunk, centred on the nodes
+    # to keep float32 cancellation small; then the exact distance to the chosen node.
+    centre = nodes.mean(dim=0)
+    points_c, nodes_c = points - centre, nodes - centre  # (N, 3), (M, 3)
+    node_sq = nodes_c.square().sum(dim=1)  # (M,)
+    point_to_node = torch.cat(
+        [
+            torch.addmm(node_sq, chunk, nodes_c.t(), alpha=-2.0).argmin(dim=1)
+            for chunk in points_c.split(chunk_size)
+        ]
+    )  # (N,); |p|^2 is the same for every node of a row, so it is left out
+    distances = (points_c - nodes_c[point_to_node]).square().sum(dim=1)  # (N,)
 
     # 2. Group points by node, nearest first: sort by distance, then stably by node.
     order = torch.sort(distances, stable=True).indices  # (N,)
