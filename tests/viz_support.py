@@ -7,6 +7,7 @@ further so one probed forward pass takes well under a second.
 
 from __future__ import annotations
 
+from collections import defaultdict
 from pathlib import Path
 
 import pytest
@@ -91,3 +92,22 @@ def viz_trace(viz_checkpoints, tiny_prepared):
             )
     finally:
         torch.set_num_threads(before)
+
+
+def read_rows(path: Path) -> dict[str, list[dict]]:
+    """Entity path -> every row logged to it as {column: value}, read with ``rerun.chunk.RrdReader``."""
+    import rerun.chunk
+
+    rows: dict[str, list[dict]] = defaultdict(list)
+    for chunk in rerun.chunk.RrdReader(path).stream().to_chunks():
+        batch = chunk.to_record_batch()
+        columns = {name: batch.column(name).to_pylist() for name in batch.schema.names if "RowId" not in name}
+        for i in range(batch.num_rows):
+            rows[chunk.entity_path].append({name: values[i] for name, values in columns.items()})
+    return rows
+
+
+@pytest.fixture(scope="session")
+def read_rrd():
+    """:func:`read_rows`, as a fixture so that test modules need not import this plugin."""
+    return read_rows

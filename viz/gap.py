@@ -1,0 +1,358 @@
+"""The modality gap across checkpoints (the paper's Figure 1b): t-SNE and MMD of image vs point features.
+
+``python -m viz gap --checkpoints CK... --data DIR [--pairs N] [--out FILE.rrd] [--json OUT]``
+
+For each checkpoint, the transformer outputs f_i' (image patch tokens) and f_p' (point nodes), what AMAM's
+domain classifier sees, are collected on a fixed set of pairs (``pairs`` indices spread evenly over the
+split), pooled per modality and subsampled to at most ``max_per_modality`` each (fixed seed). On that
+subsample:
+
+- the MMD between the two sets (:mod:`viz.mmd`: Gaussian kernel, median-heuristic bandwidth on the
+  pooled sample, unbiased estimator), the number the paper prints under each t-SNE plot;
+- a 2D t-SNE embedding of both sets together (``init="pca"``, fixed ``random_state``, one thread:
+  deterministic), coloured by modality.
+
+The recording logs them over a ``checkpoint`` sequence timeline (0, 1, ... in the order given), so
+scrubbing compares embeddings while the MMD curve builds up. Results are cached under ``cache_dir``,
+keyed by the SHA-256 of the checkpoint file's bytes plus the data, pairs and settings: re-running with
+one more checkpoint only computes that one.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import hashlib
+import json
+import os
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from b23d.checkpoint import atomic_write
+from viz import colors
+from viz.mmd import mmd2_unbiased
+
+CACHE_VERSION = 1
+IMAGE_LABEL, POINT_LABEL = 1, 0  # AMAM's domain labels
+
+
+@dataclass(frozen=True)
+class GapSettings:
+    split: str = "test"
+    pairs: int = 8  # pairs whose features are pooled
+    max_per_modality: int = 1000  # subsample per modality for the MMD and the t-SNE
+    perplexity: float = 30.0  # t-SNE; lowered to (n - 1) / 3 for small samples
+    seed: int = 0  # subsampling and t-SNE
+
+    def __post_init__(self) -> None:
+        if self.pairs < 1:
+            raise ValueError(f"--pairs must be >= 1, got {self.pairs}")
+        if self.max_per_modality < 2:
+            raise ValueError(f"--max-per-modality must be >= 2, got {self.max_per_modality}")
+        if not self.perplexity > 0:
+            raise ValueError(f"--perplexity must be positive, got {self.perplexity}")
+
+
+@dataclass
+class GapResult:
+    """The modality gap of one checkpoint."""
+
+    checkpoint: str  # path as given
+    label: str  # "run step N"
+    step: int
+    sha256: str  # of the checkpoint file
+    pair_indices: list[int]
+    mmd2: float  # unbiased MMD^2 estimate
+    mmd: float  # sqrt(max(mmd2, 0))
+    bandwidth: float  # Gaussian kernel sigma (median heuristic)
+    num_image: int  # image tokens pooled over the pairs, before subsampling
+    num_point: int  # point nodes pooled over the pairs
+    embedding: np.ndarray  # (Ni' + Np', 2) float32 t-SNE, centred, max |coordinate| = 1
+    modality: np.ndarray  # (Ni' + Np',) int64 IMAGE_LABEL / POINT_LABEL of each embedded point
+    cached: bool = False  # read from the cache, not computed
+
+    def summary(self) -> dict[str, Any]:
+        """JSON-able scalars (everything but the embedding)."""
+        skip = {"embedding", "modality", "cached"}
+        return {f.name: getattr(self, f.name) for f in dataclasses.fields(self) if f.name not in skip}
+
+
+def pair_indices(num_pairs_in_split: int, pairs: int) -> list[int]:
+    """``pairs`` indices spread evenly over a split of ``num_pairs_in_split`` (all when fewer)."""
+    if num_pairs_in_split <= 0:
+        raise ValueError("the split has no pairs")
+    count = min(pairs, num_pairs_in_split)
+    return sorted({int(round(x)) for x in np.linspace(0, num_pairs_in_split - 1, count)})
+
+
+@torch.no_grad()
+def collect_features(model: torch.nn.Module, samples) -> tuple[np.ndarray, np.ndarray]:
+    """Pooled transformer outputs over ``samples``: image tokens (Ni, D) and point nodes (Np, D)."""
+    from viz.probe import Probe
+
+    image, points = [], []
+    with Probe(model, stop_after="transformer") as probe:
+        for sample in samples:
+            probe.run(sample)
+            image_tokens, point_nodes = probe.captured["transformer"]  # (h*w, D), (M, D)
+            image.append(image_tokens.float().cpu().numpy())
+            points.append(point_nodes.float().cpu().numpy())
+    return np.concatenate(image), np.concatenate(points)
+
+
+def embed(image: np.ndarray, points: np.ndarray, settings: GapSettings) -> tuple[np.ndarray, np.ndarray, Any]:
+    """Subsample both sets, then their MMD and joint t-SNE. Returns (embedding, modality, MMDResult)."""
+    from sklearn.manifold import TSNE
+    from threadpoolctl import threadpool_limits
+
+    rng = np.random.default_rng(settings.seed)
+
+    def subsample(x: np.ndarray) -> np.ndarray:
+        if len(x) <= settings.max_per_modality:
+            return x
+        return x[np.sort(rng.choice(len(x), settings.max_per_modality, replace=False))]
+
+    image, points = subsample(image), subsample(points)
+    mmd = mmd2_unbiased(image, points)
+    both = np.concatenate([image, points]).astype(np.float64)
+    perplexity = min(settings.perplexity, (len(both) - 1) / 3.0)
+    tsne = TSNE(n_components=2, perplexity=perplexity, init="pca", random_state=settings.seed)
+    # One thread: Barnes-Hut's parallel gradient sums in a thread-dependent order (the embedding would
+    # depend on the machine), and on a busy machine OpenMP threads are over 10x slower.
+    with threadpool_limits(limits=1):
+        embedding = tsne.fit_transform(both)
+    embedding -= embedding.mean(axis=0)
+    embedding /= max(float(np.abs(embedding).max()), 1e-12)  # t-SNE's scale is arbitrary
+    modality = np.concatenate([np.full(len(image), IMAGE_LABEL), np.full(len(points), POINT_LABEL)])
+    return embedding.astype(np.float32), modality.astype(np.int64), mmd
+
+
+def analyse_checkpoint(
+    path: str | Path,
+    data: str | Path,
+    settings: GapSettings = GapSettings(),
+    *,
+    cache_dir: str | Path | None = None,
+    device: torch.device | str = "cpu",
+) -> GapResult:
+    """The modality gap of one checkpoint on ``settings.pairs`` pairs of ``data``'s split (cached)."""
+    from b23d.data import PairDataset
+    from b23d.data.dataset import metadata_path
+    from viz.checkpoints import checkpoint_label, file_sha256, load_model
+
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"--checkpoints: {path} not found")
+    digest = file_sha256(path)
+    metadata = metadata_path(Path(data), settings.split)
+    key = hashlib.sha256(
+        json.dumps(
+            {
+                "version": CACHE_VERSION,
+                "checkpoint": digest,
+                "metadata": file_sha256(metadata),
+                "data": str(Path(data).resolve()),
+                "settings": dataclasses.asdict(settings),
+            },
+            sort_keys=True,
+        ).encode()
+    ).hexdigest()
+    cache_file = None if cache_dir is None else Path(cache_dir) / f"{key}.npz"
+    if cache_file is not None and cache_file.is_file():
+        cached = _read_cache(cache_file)
+        if cached is not None:
+            label = checkpoint_label(path, cached.step)  # the same weights may sit in another run folder
+            return dataclasses.replace(cached, checkpoint=str(path), label=label, cached=True)
+
+    model, checkpoint = load_model(path, device)
+    config = model.config
+    dataset = PairDataset(
+        data, settings.split, image_size=config.image_size, max_points=config.point_backbone.max_points
+    )
+    indices = pair_indices(len(dataset), settings.pairs)
+    image, points = collect_features(model, (dataset[i] for i in indices))
+    embedding, modality, mmd = embed(image, points, settings)
+    result = GapResult(
+        checkpoint=str(path),
+        label=checkpoint_label(path, checkpoint.step),
+        step=checkpoint.step,
+        sha256=digest,
+        pair_indices=indices,
+        mmd2=mmd.mmd2,
+        mmd=mmd.mmd,
+        bandwidth=mmd.bandwidth,
+        num_image=len(image),
+        num_point=len(points),
+        embedding=embedding,
+        modality=modality,
+    )
+    if cache_file is not None:
+        _write_cache(cache_file, result)
+    return result
+
+
+def analyse(
+    checkpoints: list[str | Path],
+    data: str | Path,
+    settings: GapSettings = GapSettings(),
+    *,
+    cache_dir: str | Path | None = None,
+    device: torch.device | str = "cpu",
+) -> list[GapResult]:
+    """:func:`analyse_checkpoint` for each checkpoint, in the order given."""
+    return [analyse_checkpoint(c, data, settings, cache_dir=cache_dir, device=device) for c in checkpoints]
+
+
+def record_gap(results: list[GapResult], path: str | Path, *, application_id: str = "b23d") -> Path:
+    """One Rerun recording: per checkpoint (``checkpoint`` timeline) the t-SNE plot and the MMD."""
+    import rerun as rr
+    import rerun.blueprint as rrb
+
+    blueprint = rrb.Blueprint(
+        rrb.Horizontal(
+            rrb.Spatial2DView(name="t-SNE of f_i' (orange, image) and f_p' (blue, point)", origin="gap/tsne"),
+            rrb.Vertical(
+                rrb.TimeSeriesView(name="MMD (image vs point features)", origin="gap/mmd"),
+                rrb.TextDocumentView(name="checkpoints", origin="gap/info"),
+            ),
+            column_shares=[3, 2],
+        ),
+        rrb.BlueprintPanel(state="collapsed"),
+        rrb.SelectionPanel(state="collapsed"),
+        rrb.TimePanel(timeline="checkpoint", state="expanded"),
+    )
+
+    def write(tmp: Path) -> None:
+        rec = rr.RecordingStream(application_id, recording_id="modality-gap", send_properties=False)
+        rec.set_log_time_enabled(False)
+        rec.save(tmp, default_blueprint=blueprint)
+        rec.send_recording_name(f"modality gap over {len(results)} checkpoints")
+        try:
+            rec.log(
+                "gap",
+                rr.AnnotationContext(
+                    [
+                        (IMAGE_LABEL, "image feature", colors.IMAGE),
+                        (POINT_LABEL, "point feature", colors.POINT),
+                    ]
+                ),
+                static=True,
+            )
+            rec.log("gap/mmd", rr.SeriesLines(names="MMD"), static=True)
+            for index, result in enumerate(results):
+                rec.set_time("checkpoint", sequence=index)
+                rec.log(
+                    "gap/tsne",
+                    rr.Points2D(result.embedding, class_ids=result.modality, radii=rr.Radius.ui_points(2.0)),
+                )
+                rec.log("gap/mmd", rr.Scalars(result.mmd))
+                rec.log("gap/info", rr.TextDocument(_table(results, index), media_type="text/markdown"))
+        finally:
+            rec.disconnect()
+
+    atomic_write(Path(path), write)
+    return Path(path)
+
+
+def write_json(results: list[GapResult], settings: GapSettings, path: str | Path) -> Path:
+    """``{"settings": ..., "checkpoints": [{label, step, mmd, mmd2, bandwidth, sha256, ...}, ...]}``."""
+    payload = {"settings": dataclasses.asdict(settings), "checkpoints": [r.summary() for r in results]}
+    text = json.dumps(payload, indent=2) + "\n"
+    atomic_write(Path(path), lambda tmp: tmp.write_text(text, encoding="utf-8"))
+    return Path(path)
+
+
+def _table(results: list[GapResult], current: int) -> str:
+    rows = "\n".join(
+        f"| {f'**{r.label}**' if i == current else r.label} | {r.mmd:.4f} | {r.num_image} / {r.num_point} |"
+        for i, r in enumerate(results)
+    )
+    return f"| checkpoint | MMD | image / point features |\n|---|---|---|\n{rows}\n"
+
+
+def _write_cache(path: Path, result: GapResult) -> None:
+    header = json.dumps(result.summary())
+
+    def write(tmp: Path) -> None:
+        with open(tmp, "wb") as handle:
+            np.savez(handle, embedding=result.embedding, modality=result.modality, header=np.array(header))
+
+    atomic_write(path, write)
+
+
+def _read_cache(path: Path) -> GapResult | None:
+    """The cached result, or None when the file is unreadable (it is then recomputed)."""
+    try:
+        with np.load(path, allow_pickle=False) as archive:
+            summary = json.loads(str(archive["header"]))
+            return GapResult(**summary, embedding=archive["embedding"], modality=archive["modality"])
+    except (OSError, ValueError, KeyError, TypeError):
+        return None
+
+
+def default_cache_dir() -> Path:
+    """``$XDG_CACHE_HOME/b23d/gap`` (``~/.cache/b23d/gap``)."""
+    return Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "b23d" / "gap"
+
+
+# ----------------------------------------------------------------------------- command line
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--checkpoints", nargs="+", type=Path, required=True, metavar="CK")
+    parser.add_argument("--data", type=Path, required=True, help="prepared data root (metadata/, data/)")
+    parser.add_argument("--split", default="test")
+    parser.add_argument(
+        "--pairs", type=int, default=GapSettings.pairs, help="pairs whose features are pooled"
+    )
+    parser.add_argument("--max-per-modality", type=int, default=GapSettings.max_per_modality)
+    parser.add_argument("--perplexity", type=float, default=GapSettings.perplexity)
+    parser.add_argument("--seed", type=int, default=GapSettings.seed)
+    parser.add_argument("--out", type=Path, default=Path("modality_gap.rrd"), help="the Rerun recording")
+    parser.add_argument("--json", type=Path, default=None, help="also write the MMD per checkpoint here")
+    parser.add_argument(
+        "--cache", type=Path, default=None, help=f"cache folder (default {default_cache_dir()})"
+    )
+    parser.add_argument("--no-cache", action="store_true")
+    parser.add_argument("--device", default="auto", help="auto | cpu | cuda | cuda:N")
+
+
+def main(args: argparse.Namespace) -> int:
+    from viz.checkpoints import pick_device
+
+    settings = GapSettings(
+        split=args.split,
+        pairs=args.pairs,
+        max_per_modality=args.max_per_modality,
+        perplexity=args.perplexity,
+        seed=args.seed,
+    )
+    cache_dir = None if args.no_cache else (args.cache or default_cache_dir())
+    results = analyse(
+        args.checkpoints, args.data, settings, cache_dir=cache_dir, device=pick_device(args.device)
+    )
+    record_gap(results, args.out)
+    if args.json is not None:
+        write_json(results, settings, args.json)
+    for result in results:
+        print(f"{result.label}: MMD {result.mmd:.4f}{' (cached)' if result.cached else ''}")
+    print(f"wrote {args.out}" + (f" and {args.json}" if args.json else ""))
+    return 0
+
+
+__all__ = [
+    "GapResult",
+    "GapSettings",
+    "analyse",
+    "analyse_checkpoint",
+    "collect_features",
+    "default_cache_dir",
+    "embed",
+    "pair_indices",
+    "record_gap",
+    "write_json",
+]

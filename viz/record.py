@@ -1,0 +1,549 @@
+"""Per-pair Rerun recordings: scrub the ``stage`` timeline to walk through B2-3Dnet on one pair.
+
+``python -m viz record --checkpoint CK --data DIR --pair I [--out FILE.rrd]`` (or ``--trace FILE``) writes
+one recording per (pair, checkpoint). Stages (the ``stage`` sequence timeline):
+
+0. inputs: picture, depth, fragment, ground-truth camera frustum with the picture;
+1. backbone: fine image and point features as PCA colours (one PCA for both modalities);
+2. per-scale variance maps over the picture with the patch grid, green (certain) -> yellow -> red
+   (uncertain) as in Figure 1a, normalised per scale; fragment points coloured by the variance of the
+   image patch their node is matched to (its best coarse match);
+3. the initial score maps and the final one (tensors, image tokens x point nodes), and the best final
+   similarity of every finest-scale patch over the picture;
+4. coarse matches, 5. fine matches, 6. RANSAC inliers: green = correct, red = wrong under the ground
+   truth (:mod:`viz.correctness`). In 2D each match is a line from its pixel (patch centre) to where the
+   ground truth projects its point (node); in 3D a line from the pixel lifted onto the ground-truth
+   frustum's image plane to the 3D point. Each set is one batch entity;
+7. the estimated camera frustum next to the ground-truth one, and the pair's metrics.
+
+Frames: the 3D view is the fragment's (cloud) frame; cameras are placed with the inverse of their
+cloud -> camera transforms. Rerun puts pixel centres at half-integers, the project at integers
+(:mod:`b23d.geometry`): 2D positions get ``+0.5`` and the pinhole's principal point likewise.
+"""
+
+from __future__ import annotations
+
+import argparse
+import re
+from pathlib import Path
+
+import numpy as np
+
+from b23d.checkpoint import atomic_write
+from b23d.geometry import apply_transform, backproject, invert_transform, project
+from viz import colors
+from viz.trace import Trace
+
+APPLICATION_ID = "b23d"
+STAGES = (
+    "inputs",
+    "backbone features",
+    "variance maps",
+    "score maps",
+    "coarse matches",
+    "fine matches",
+    "RANSAC inliers",
+    "pose and metrics",
+)
+OVERLAY_ALPHA = 150  # of the variance maps over the picture (0-255)
+PLANE_FRACTION = 0.25  # frustum image plane at this fraction of the fragment's median depth
+
+
+def to_viewer_pixels(uv: np.ndarray) -> np.ndarray:
+    """(N, 2) project pixel coordinates (centre = integer) -> Rerun's (centre = integer + 0.5)."""
+    return np.asarray(uv, dtype=np.float32) + 0.5
+
+
+def viewer_intrinsics(intrinsics: np.ndarray) -> np.ndarray:
+    """(3, 3) pinhole matrix in Rerun's pixel convention: the principal point shifted by half a pixel."""
+    shifted = np.array(intrinsics, dtype=np.float64, copy=True)
+    shifted[:2, 2] += 0.5
+    return shifted
+
+
+def recording_name(trace: Trace) -> str:
+    """ "pair 003 (scene-01 seq-02/color_004) @ full step 4000": how the viewer lists the recording."""
+    return f"{trace.info.name} @ {trace.info.checkpoint or 'untrained'}"
+
+
+def recording_id(trace: Trace) -> str:
+    """Deterministic id per (pair, checkpoint), so re-recording replaces rather than duplicates."""
+    label = re.sub(r"[^A-Za-z0-9]+", "-", trace.info.checkpoint or "untrained").strip("-")
+    index = trace.info.pair_index
+    return f"pair{index:03d}-{label}" if index >= 0 else f"pair-{label}"
+
+
+def default_blueprint(trace: Trace):
+    """Views laid out so that scrubbing ``stage`` tells the story (see the module docstring)."""
+    import rerun.blueprint as rrb
+
+    layout = trace.layout
+    variance_views = [
+        rrb.Spatial2DView(
+            name=f"variance, scale {s} ({layout.patch_pixels(s)} px patches)",
+            origin="image",
+            contents=["$origin/picture", f"$origin/variance/s{s}/**"],
+        )
+        for s in range(layout.num_scales)
+    ]
+    score_views = [
+        rrb.TensorView(name=f"initial score map {k + 1}", origin=f"scores/initial/{k + 1}")
+        for k in range(len(trace.uhmm.initial_scores))
+    ]
+    return rrb.Blueprint(
+        rrb.Vertical(
+            rrb.Horizontal(
+                rrb.Spatial2DView(
+                    name="image",
+                    origin="image",
+                    contents=["$origin/picture", "$origin/overlay", "$origin/matches/**"],
+                ),
+                rrb.Spatial3DView(name="3D (cloud frame)", origin="world"),
+                rrb.Vertical(
+                    rrb.TextDocumentView(name="stage", origin="story"),
+                    rrb.TextDocumentView(name="metrics", origin="metrics"),
+                ),
+                column_shares=[3, 3, 1.4],
+            ),
+            rrb.Horizontal(*variance_views, rrb.Spatial2DView(name="depth", origin="depth")),
+            rrb.Horizontal(*score_views, rrb.TensorView(name="final score map", origin="scores/final")),
+            row_shares=[3, 2, 2],
+        ),
+        rrb.BlueprintPanel(state="collapsed"),
+        rrb.SelectionPanel(state="collapsed"),
+        rrb.TimePanel(timeline="stage", state="expanded"),
+    )
+
+
+def record_trace(trace: Trace, path: str | Path, *, application_id: str = APPLICATION_ID) -> Path:
+    """Write ``trace`` as one Rerun recording to ``path`` (``.rrd``), atomically."""
+    import rerun as rr
+
+    def write(tmp: Path) -> None:
+        # No recording properties (they hold the wall-clock start time) and no log time: the same
+        # trace gives the same data.
+        rec = rr.RecordingStream(application_id, recording_id=recording_id(trace), send_properties=False)
+        rec.set_log_time_enabled(False)
+        rec.save(tmp, default_blueprint=default_blueprint(trace))
+        rec.send_recording_name(recording_name(trace))
+        try:
+            log_trace(rec, trace)
+        finally:
+            rec.disconnect()
+
+    atomic_write(Path(path), write)
+    return Path(path)
+
+
+def log_trace(rec, trace: Trace) -> None:
+    """Log every stage of ``trace`` into the recording stream ``rec`` on the ``stage`` timeline."""
+    import rerun as rr
+
+    scene = _Scene(trace)
+    rec.log("world", rr.ViewCoordinates.RDF, static=True)  # the cloud frame is a camera frame
+    for stage, log_stage in enumerate(
+        (_inputs, _backbone, _variance, _scores, _coarse, _fine, _inliers, _pose)
+    ):
+        rec.set_time("stage", sequence=stage)
+        story = log_stage(rec, scene)
+        rec.log(
+            "story", rr.TextDocument(f"## {stage}. {STAGES[stage]}\n\n{story}", media_type="text/markdown")
+        )
+
+
+class _Scene:
+    """Geometry shared by the stages: cameras, the frustum image plane, projections."""
+
+    def __init__(self, trace: Trace) -> None:
+        self.trace = trace
+        self.layout = trace.layout
+        inputs = trace.inputs
+        self.intrinsics = inputs.intrinsics
+        self.camera_to_cloud = invert_transform(inputs.gt_pose)
+        camera_points = apply_transform(inputs.gt_pose, inputs.points.astype(np.float64))
+        in_front = camera_points[:, 2] > 0
+        median = float(np.median(camera_points[in_front, 2])) if in_front.any() else 1.0
+        self.plane_distance = max(PLANE_FRACTION * median, 0.05)
+        self.picture = _picture(trace)
+
+    def lift(self, uv: np.ndarray) -> np.ndarray:
+        """(N, 2) pixels -> (N, 3) cloud-frame points on the ground-truth frustum's image plane."""
+        uv = np.asarray(uv, dtype=np.float64).reshape(-1, 2)
+        on_plane = backproject(uv, np.full(len(uv), self.plane_distance), self.intrinsics)
+        return apply_transform(self.camera_to_cloud, on_plane).astype(np.float32)
+
+    def project_gt(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(N, 3) cloud-frame points -> (N, 2) pixels under the ground truth and (N,) in-front mask."""
+        camera = apply_transform(
+            self.trace.inputs.gt_pose, np.asarray(points, dtype=np.float64).reshape(-1, 3)
+        )
+        uv, z = project(camera, self.intrinsics)
+        return uv, z > 1e-6
+
+    def log_camera(self, rec, path: str, cloud_to_camera: np.ndarray, color: np.ndarray) -> None:
+        import rerun as rr
+
+        height, width = self.layout.height, self.layout.width
+        camera_to_cloud = invert_transform(cloud_to_camera)
+        rec.log(path, rr.Transform3D(translation=camera_to_cloud[:3, 3], mat3x3=camera_to_cloud[:3, :3]))
+        rec.log(
+            path,
+            rr.Pinhole(
+                image_from_camera=viewer_intrinsics(self.intrinsics),
+                resolution=[width, height],
+                image_plane_distance=self.plane_distance,
+                color=color,
+            ),
+        )
+        rec.log(f"{path}/image", rr.Image(self.picture))
+
+    def log_matches(
+        self,
+        rec,
+        pixels: np.ndarray,
+        points: np.ndarray,
+        correct: np.ndarray,
+        labels: list[str],
+    ) -> None:
+        """One batch per view: 2D pixel -> ground-truth projection lines, 3D lifted pixel -> point lines."""
+        import rerun as rr
+
+        match_colors = colors.correctness_colors(correct)
+        projected, in_front = self.project_gt(points)
+        strips_2d = np.stack([to_viewer_pixels(pixels), to_viewer_pixels(projected)], axis=1)  # (N, 2, 2)
+        rec.log(
+            "image/matches/lines",
+            rr.LineStrips2D(
+                strips_2d[in_front], colors=match_colors[in_front], radii=rr.Radius.ui_points(1.0)
+            ),
+        )
+        rec.log(
+            "image/matches/pixels",
+            rr.Points2D(
+                to_viewer_pixels(pixels),
+                colors=match_colors,
+                labels=labels,
+                show_labels=False,
+                radii=rr.Radius.ui_points(2.5),
+            ),
+        )
+        strips_3d = np.stack([self.lift(pixels), np.asarray(points, dtype=np.float32)], axis=1)  # (N, 2, 3)
+        rec.log(
+            "world/matches/lines",
+            rr.LineStrips3D(strips_3d, colors=match_colors, radii=rr.Radius.ui_points(1.0)),
+        )
+        rec.log(
+            "world/matches/points",
+            rr.Points3D(
+                points, colors=match_colors, labels=labels, show_labels=False, radii=rr.Radius.ui_points(3.0)
+            ),
+        )
+
+
+# ----------------------------------------------------------------------------- stages
+# Each logs its entities at the current ``stage`` time and returns the story text shown beside the views.
+
+
+def _inputs(rec, scene: _Scene) -> str:
+    import rerun as rr
+
+    inputs = scene.trace.inputs
+    rec.log("image/picture", rr.Image(scene.picture))
+    rec.log("depth", rr.DepthImage(inputs.depth, meter=1.0))
+    rec.log(
+        "world/fragment", rr.Points3D(inputs.points, colors=colors.NEUTRAL, radii=rr.Radius.ui_points(1.5))
+    )
+    scene.log_camera(rec, "world/camera_gt", inputs.gt_pose, colors.GT_CAMERA)
+    valid = float(np.mean(inputs.depth > 0))
+    return (
+        f"Image {scene.layout.width}x{scene.layout.height}, {len(inputs.points)} fragment points, "
+        f"{valid:.0%} of pixels with depth. The green frustum is the ground-truth camera."
+    )
+
+
+def _backbone(rec, scene: _Scene) -> str:
+    import rerun as rr
+
+    backbone = scene.trace.backbone
+    rec.log("image/overlay", rr.Image(backbone.image_colors, draw_order=1.0))
+    rec.log("world/fragment", rr.Points3D.from_fields(colors=backbone.point_colors))
+    return (
+        "Fine backbone features as colours: one PCA of image and point features together, so a pixel and "
+        "a point with similar features look alike. A colour shift between the views is the modality gap."
+    )
+
+
+def _variance(rec, scene: _Scene) -> str:
+    import rerun as rr
+
+    trace, layout = scene.trace, scene.layout
+    rec.log("image/overlay", rr.Clear(recursive=False))
+    lines = [
+        "Per-patch variance (channel mean), green = certain -> red = uncertain, each scale normalised "
+        "to its own range:",
+        "",
+    ]
+    for s, variance in enumerate(trace.uhmm.variance_maps):
+        if variance is None:
+            lines.append(f"- scale {s}: no uncertainty layer")
+            continue
+        size = layout.patch_pixels(s)
+        rgba = np.empty((*variance.shape, 4), dtype=np.uint8)
+        rgba[..., :3] = colors.uncertainty_colors(colors.normalize(variance))
+        rgba[..., 3] = OVERLAY_ALPHA
+        overlay = np.repeat(np.repeat(rgba, size, axis=0), size, axis=1)  # (H, W, 4)
+        rec.log(f"image/variance/s{s}/map", rr.Image(overlay, draw_order=1.0))
+        rec.log(
+            f"image/variance/s{s}/grid", rr.LineStrips2D(_grid_lines(layout, s), colors=[255, 255, 255, 90])
+        )
+        rec.log(f"variance/s{s}", rr.Tensor(variance, dim_names=("patch row", "patch column")))
+        lines.append(f"- scale {s} ({size} px): variance {variance.min():.3g} .. {variance.max():.3g}")
+    rec.log("world/fragment", rr.Points3D.from_fields(colors=_fragment_variance_colors(trace)))
+    lines += [
+        "",
+        "Fragment points: the variance of the image patch their node's best coarse match points to "
+        "(grey: node not matched).",
+    ]
+    return "\n".join(lines)
+
+
+def _scores(rec, scene: _Scene) -> str:
+    import rerun as rr
+
+    uhmm, layout, trace = scene.trace.uhmm, scene.layout, scene.trace
+    names = ("image token", "point node")
+    for k, initial in enumerate(uhmm.initial_scores):
+        rec.log(f"scores/initial/{k + 1}", rr.Tensor(initial, dim_names=names))
+    rec.log("scores/final", rr.Tensor(uhmm.scores, dim_names=names))
+    rec.log("world/fragment", rr.Points3D.from_fields(colors=colors.NEUTRAL))
+    valid = trace.patches.node_masks
+    finest = uhmm.scores[: layout.offsets[1], valid] if valid.any() else np.zeros((layout.offsets[1], 1))
+    best = finest.max(axis=1).reshape(layout.grid_shapes[0])  # (h0, w0)
+    size = layout.patch_pixels(0)
+    overlay = np.repeat(np.repeat(colors.similarity_colors(colors.normalize(best)), size, 0), size, 1)
+    rec.log("image/overlay", rr.Image(overlay, opacity=0.75, draw_order=1.0))
+    return (
+        f"{len(uhmm.initial_scores)} initial score maps (cosine similarity of all {layout.num_tokens} image "
+        f"tokens with f_p1..f_p{len(uhmm.initial_scores)}) and their element-wise max, the final map. "
+        f"Over the picture: each finest patch's best final similarity ({best.min():.2f} dark .. "
+        f"{best.max():.2f} bright)."
+    )
+
+
+def _coarse(rec, scene: _Scene) -> str:
+    import rerun as rr
+
+    coarse, layout, trace = scene.trace.coarse, scene.layout, scene.trace
+    rec.log("image/overlay", rr.Clear(recursive=False))
+    boxes = layout.token_boxes[coarse.image_indices]  # (K, 4) [u0, v0, u1, v1) pixel centres
+    match_colors = colors.correctness_colors(coarse.correct)
+    # A patch covering pixel centres [u0, u1) spans [u0, u1] in the viewer's corner-based coordinates.
+    rec.log(
+        "image/matches/boxes",
+        rr.Boxes2D(mins=boxes[:, :2], sizes=boxes[:, 2:] - boxes[:, :2], colors=match_colors),
+    )
+    fields = (coarse.image_indices, coarse.scales, coarse.node_indices, coarse.scores, coarse.overlaps)
+    labels = [
+        f"coarse {i}: token {t} (scale {s}) <-> node {n}, score {c:.3f}, gt overlap {o:.2f}"
+        for i, (t, s, n, c, o) in enumerate(zip(*fields, strict=True))
+    ]
+    scene.log_matches(
+        rec,
+        layout.token_centers[coarse.image_indices],
+        trace.patches.nodes[coarse.node_indices],
+        coarse.correct,
+        labels,
+    )
+    per_scale = ", ".join(f"scale {s}: {int(np.sum(coarse.scales == s))}" for s in range(layout.num_scales))
+    return (
+        f"{len(coarse.correct)} coarse patch matches ({per_scale}); "
+        f"{int(coarse.correct.sum())} overlap under the ground truth (green), the rest do not (red). "
+        "Lines: patch centre to where the ground truth projects the node."
+    )
+
+
+def _fine(rec, scene: _Scene) -> str:
+    import rerun as rr
+
+    fine = scene.trace.fine
+    rec.log("image/matches/boxes", rr.Clear(recursive=False))
+    labels = [
+        f"fine {i}: score {c:.3f}, scale {s}"
+        for i, (c, s) in enumerate(zip(fine.scores, fine.scales, strict=True))
+    ]
+    scene.log_matches(rec, fine.pixels, fine.points, fine.correct, labels)
+    return (
+        f"{len(fine.correct)} fine pixel-point matches, {int(fine.correct.sum())} within 5 cm under the "
+        "ground truth (green, IR inliers)."
+    )
+
+
+def _inliers(rec, scene: _Scene) -> str:
+    fine, pose = scene.trace.fine, scene.trace.pose
+    keep = pose.inliers
+    labels = [f"fine {i}: score {fine.scores[i]:.3f}" for i in np.flatnonzero(keep)]
+    scene.log_matches(rec, fine.pixels[keep], fine.points[keep], fine.correct[keep], labels)
+    return (
+        f"{int(keep.sum())} of {len(keep)} fine matches are RANSAC inliers; {int(fine.correct[keep].sum())} "
+        "of them are correct (green)."
+    )
+
+
+def _pose(rec, scene: _Scene) -> str:
+    import rerun as rr
+
+    trace = scene.trace
+    if trace.pose.transform is not None:
+        scene.log_camera(rec, "world/camera_est", trace.pose.transform, colors.EST_CAMERA)
+    rec.log("metrics", rr.TextDocument(_metrics_markdown(trace), media_type="text/markdown"))
+    if trace.pose.transform is None:
+        return "No pose estimate (too few matches or PnP failed)."
+    return "Magenta: the estimated camera; green: the ground truth."
+
+
+# ----------------------------------------------------------------------------- helpers
+
+
+def _picture(trace: Trace) -> np.ndarray:
+    """(H, W, 3) uint8 colour picture, or the network's grayscale input stretched to 0-255."""
+    if trace.inputs.rgb is not None:
+        return trace.inputs.rgb
+    gray = np.rint(colors.normalize(trace.inputs.image) * 255.0).astype(np.uint8)
+    return np.repeat(gray[..., None], 3, axis=2)
+
+
+def _grid_lines(layout, scale: int) -> np.ndarray:
+    """(L, 2, 2) the patch grid's lines at ``scale`` in viewer coordinates (patch edges at multiples of P)."""
+    size = layout.patch_pixels(scale)
+    rows, cols = layout.grid_shapes[scale]
+    width, height = cols * size, rows * size
+    vertical = [[[x, 0.0], [x, height]] for x in np.arange(cols + 1) * size]
+    horizontal = [[[0.0, y], [width, y]] for y in np.arange(rows + 1) * size]
+    return np.asarray(vertical + horizontal, dtype=np.float32)
+
+
+def node_variance(trace: Trace) -> np.ndarray:
+    """(M,) per-scale normalised variance in [0, 1] of the image patch each node's best coarse match
+    points to; NaN for nodes without a match (or whose patch's scale has no uncertainty layer)."""
+    layout, coarse = trace.layout, trace.coarse
+    normalised = [None if v is None else colors.normalize(v).ravel() for v in trace.uhmm.variance_maps]
+    values = np.full(len(trace.patches.nodes), np.nan)
+    # Matches are sorted by decreasing score: walking them backwards leaves each node's best one.
+    best_first = zip(coarse.image_indices, coarse.node_indices, coarse.scales, strict=True)
+    for token, node, scale in reversed(list(best_first)):
+        if normalised[scale] is not None:
+            values[node] = normalised[scale][token - layout.offsets[scale]]
+    return values
+
+
+def _fragment_variance_colors(trace: Trace) -> np.ndarray:
+    values = np.append(node_variance(trace), np.nan)  # index -1 (no patch) -> NaN
+    return colors.uncertainty_colors(values[trace.patches.point_to_node])
+
+
+def _metrics_markdown(trace: Trace) -> str:
+    m = trace.metrics
+    rows = [
+        ("IR (inlier ratio)", m.get("inlier_ratio")),
+        ("feature matched (IR >= 0.1)", m.get("feature_matched")),
+        ("correspondences", m.get("num_correspondences")),
+        ("pose estimated", m.get("pose_success")),
+        ("RMSE (m)", m.get("rmse")),
+        ("registered (RMSE < 0.1 m)", m.get("registered")),
+        ("RRE (deg)", m.get("rre")),
+        ("RTE (m)", m.get("rte")),
+        ("PIR (patch inlier ratio)", m.get("patch_inlier_ratio")),
+        ("RANSAC inliers", int(trace.pose.inliers.sum())),
+    ]
+    body = "\n".join(f"| {name} | {_format(value)} |" for name, value in rows)
+    return f"**{recording_name(trace)}**\n\n| metric | value |\n|---|---|\n{body}\n"
+
+
+def _format(value) -> str:
+    if value is None:
+        return "-"
+    if isinstance(value, bool):
+        return "yes" if value else "no"
+    if isinstance(value, float):
+        return f"{value:.4g}"
+    return str(value)
+
+
+# ----------------------------------------------------------------------------- command line
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "--checkpoint", nargs="+", type=Path, default=[], metavar="CK", help=".pt or .safetensors"
+    )
+    parser.add_argument("--data", type=Path, help="prepared data root (metadata/, data/)")
+    parser.add_argument("--split", default="test")
+    parser.add_argument(
+        "--pair", nargs="+", type=int, default=[], metavar="I", help="pair indices in the split"
+    )
+    parser.add_argument(
+        "--trace", nargs="+", type=Path, default=[], metavar="FILE", help="record saved traces instead"
+    )
+    parser.add_argument(
+        "--out",
+        type=Path,
+        default=None,
+        help="FILE.rrd for one recording; a folder for several (default: ./recordings)",
+    )
+    parser.add_argument(
+        "--save-traces", action="store_true", help="also write each trace (.npz) beside its recording"
+    )
+    parser.add_argument("--device", default="auto", help="auto | cpu | cuda | cuda:N")
+
+
+def main(args: argparse.Namespace) -> int:
+    if args.trace and (args.checkpoint or args.pair):
+        raise ValueError("--trace records saved traces: do not combine it with --checkpoint / --pair")
+    if args.trace:
+        jobs = len(args.trace)
+    else:
+        if not args.checkpoint or args.data is None or not args.pair:
+            raise ValueError("need --checkpoint, --data and --pair (or --trace FILE)")
+        jobs = len(args.checkpoint) * len(args.pair)
+    single = jobs == 1 and args.out is not None and args.out.suffix == ".rrd"
+    folder = None if single else (args.out or Path("recordings"))
+    if folder is not None and folder.suffix == ".rrd":
+        raise ValueError(f"--out {folder}: {jobs} recordings need a folder, not one .rrd file")
+
+    def destination(trace: Trace) -> Path:
+        return args.out if single else folder / f"{recording_id(trace)}.rrd"
+
+    for trace in _traces(args):
+        path = record_trace(trace, destination(trace))
+        if args.save_traces:
+            trace.save(path.with_suffix(".npz"))
+        print(f"{path}  ({recording_name(trace)})")
+    return 0
+
+
+def _traces(args: argparse.Namespace):
+    if args.trace:
+        for path in args.trace:
+            yield Trace.load(path)
+        return
+    from b23d.data import PairDataset
+    from viz.checkpoints import checkpoint_label, load_model, pick_device
+    from viz.probe import Probe
+
+    device = pick_device(args.device)
+    for checkpoint_path in args.checkpoint:
+        model, checkpoint = load_model(checkpoint_path, device)
+        config = model.config
+        dataset = PairDataset(
+            args.data, args.split, image_size=config.image_size, max_points=config.point_backbone.max_points
+        )
+        for index in args.pair:
+            if not 0 <= index < len(dataset):
+                raise ValueError(
+                    f"--pair {index}: the {args.split} split of {args.data} has {len(dataset)} pairs"
+                )
+            with Probe(model) as probe:
+                probe.run(dataset[index])
+                yield probe.trace(
+                    checkpoint=checkpoint_label(checkpoint_path, checkpoint.step), step=checkpoint.step
+                )
