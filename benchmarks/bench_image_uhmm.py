@@ -3,8 +3,9 @@
     .venv/bin/python benchmarks/bench_image_uhmm.py [--sizes small paper] [--repeats 5] [--threads 2]
 
 Prints the best-of-N time of each component's eval forward (no grad) and of a training step (forward of
-all four + backward of a loss on their outputs). Point-side inputs are random (the point backbone is
-not timed here).
+all four + backward of a loss on their outputs), and the step's GFLOP (matmuls and convolutions, from
+``torch.utils.flop_counter``: a figure that does not depend on how busy the machine is). Point-side
+inputs are random (the point backbone is not timed here).
 """
 
 from __future__ import annotations
@@ -14,6 +15,7 @@ import time
 from dataclasses import dataclass
 
 import torch
+from torch.utils.flop_counter import FlopCounterMode
 
 from b23d.model.amam import AMAM, domain_loss
 from b23d.model.image_backbone import ImageBackbone
@@ -97,12 +99,16 @@ def bench(name: str, size: Size, repeats: int) -> None:
         loss.backward()
 
     t_train = _median_time(train_step, repeats)
+    counter = FlopCounterMode(display=False)
+    with counter:
+        train_step()
+    gflop = counter.get_total_flops() / 1e9
     print(
         f"{name:10s} {size.height}x{size.width} grid {grid[0]}x{grid[1]} T={layout.num_tokens} "
         f"M={size.nodes} D={size.hidden} | eval forward ms: backbone {1e3 * t_backbone:.1f}, "
         f"transformer {1e3 * t_transformer:.1f}, uhmm {1e3 * t_uhmm:.1f}, amam {1e3 * t_amam:.2f} "
         f"(sum {1e3 * (t_backbone + t_transformer + t_uhmm + t_amam):.1f}) | "
-        f"training step (fwd+bwd, all four) {1e3 * t_train:.1f} ms"
+        f"training step (fwd+bwd, all four) {1e3 * t_train:.1f} ms, {gflop:.2f} GFLOP"
     )
 
 

@@ -34,7 +34,8 @@ class MultiHeadAttention(nn.Module):
         self.out_proj = nn.Linear(dim, dim)
 
     def _split(self, x: torch.Tensor) -> torch.Tensor:
-        return x.unflatten(-1, (self.num_heads, -1)).transpose(0, 1)  # (N, D) -> (H, N, D / H)
+        # (N, D) -> (1, H, N, D / H): 4-D inputs reach the fused (flash) kernels, on the CPU too.
+        return x.unflatten(-1, (self.num_heads, -1)).transpose(0, 1)[None]
 
     def forward(self, query: torch.Tensor, source: torch.Tensor) -> torch.Tensor:
         """(Nq, D) queries attend to (Ns, D) sources -> (Nq, D). No sources gives zeros."""
@@ -45,7 +46,7 @@ class MultiHeadAttention(nn.Module):
             self._split(self.k_proj(source)),
             self._split(self.v_proj(source)),
         )
-        out = F.scaled_dot_product_attention(q, k, v)  # (H, Nq, D / H)
+        out = F.scaled_dot_product_attention(q, k, v)[0]  # (H, Nq, D / H)
         return self.out_proj(out.transpose(0, 1).flatten(-2))  # (Nq, D)
 
 
