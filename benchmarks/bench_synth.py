@@ -66,6 +66,9 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--frames", type=int, default=60, help="frames per run (default 60)")
     parser.add_argument("--layout", default="7scenes", choices=["7scenes", "rgbdv2"])
+    parser.add_argument(
+        "--workers", type=int, default=1, help="processes (default 1: the single-process figure)"
+    )
     args = parser.parse_args()
     from b23d.data.synth import SynthConfig, generate
     from b23d.data.synth.textures import texture_library
@@ -74,12 +77,20 @@ def main() -> None:
     load_before = os.getloadavg()[0]
     with tempfile.TemporaryDirectory() as out:
         config = SynthConfig(
-            layout=args.layout, out=Path(out), frames=args.frames, sequences=1, progress=False
+            layout=args.layout,
+            out=Path(out),
+            frames=args.frames,
+            sequences=1,
+            progress=False,
+            workers=args.workers,
         )
         wall, cpu = time.perf_counter(), time.process_time()
         summary = generate(config)
         wall, cpu = time.perf_counter() - wall, time.process_time() - cpu
-    print(f"b23d synth {args.layout} 640x480, {summary.frames_written} frames on {os.cpu_count()} cores")
+    print(
+        f"b23d synth {args.layout} 640x480, {summary.frames_written} frames, {args.workers} process(es), "
+        f"{os.cpu_count()} cores"
+    )
     print(
         f"  end to end: {summary.frames_written / wall:.2f} frames/s wall, "
         f"{cpu / summary.frames_written:.3f} CPU s/frame"

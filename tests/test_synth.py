@@ -20,12 +20,14 @@ from b23d.data.synth.render import Renderer, projector_visibility
 from b23d.data.synth.scene import Material, MeshBuilder
 from b23d.data.synth.sensor_noise import kinect_depth
 from b23d.data.synth.textures import texture_library
+from b23d.data.synth.trajectory import ROOM, TABLETOP, handheld_trajectory
 from b23d.data.synth.writers import atomic_write, encode_depth
 from b23d.geometry import (
     apply_transform,
     check_rigid,
     depth_to_points,
     intrinsics_matrix,
+    project,
     quaternion_to_rotation,
     rotation_error_deg,
     scale_intrinsics,
@@ -118,10 +120,10 @@ def test_synth_json_records_runs(tmp_path):
 # Determinism ------------------------------------------------------------------------------------------
 
 
-def test_same_seed_same_bytes(tmp_path):
+def test_same_seed_same_bytes_in_one_process_or_a_pool(tmp_path):
     a, b = tmp_path / "a", tmp_path / "b"
-    generate(small("7scenes", a, frames=2, sequences=1))
-    generate(small("7scenes", b, frames=2, sequences=1))
+    generate(small("7scenes", a, frames=10, sequences=1))
+    generate(small("7scenes", b, frames=10, sequences=1, workers=2))  # two tasks of 8 and 2 frames
     assert files_under(a) == files_under(b)
     generate(small("7scenes", tmp_path / "c", frames=2, sequences=1, seed=1))
     assert (
@@ -235,6 +237,26 @@ def test_intrinsics_json_only_at_non_default_size(tmp_path, seven):
 # Components -----------------------------------------------------------------------------------------
 
 
+@settings(max_examples=6, deadline=None)
+@given(st.integers(0, 2**32), st.sampled_from(["7scenes", "rgbdv2"]))
+def test_trajectories_stay_in_free_space_and_look_at_the_scene(seed, layout):
+    scene = rebuild_scene(layout, seed)
+    style = ROOM if layout == "7scenes" else TABLETOP
+    poses = handheld_trajectory(scene, np.random.default_rng(seed), 200, style)
+    camera = CameraIntrinsics.for_layout(layout, 32, 24)
+    renderer = Renderer(scene, texture_library(), camera)
+    positions = poses[:, :3, 3]
+    assert (positions > 0.2).all() and (positions < scene.size - 0.2).all()
+    assert renderer.surface_distance(positions).min() > 0.05, "the camera must not enter furniture"
+    # It looks into the scene at handheld distances, with the focus (the main table's top) often in view.
+    focus = np.stack([apply_transform(np.linalg.inv(pose), scene.focus[None])[0] for pose in poses])
+    uv, z = project(focus, camera.matrix)
+    inside = (z > 0) & (uv[:, 0] >= 0) & (uv[:, 0] < 32) & (uv[:, 1] >= 0) & (uv[:, 1] < 24)
+    assert inside.mean() > 0.3
+    median_depth = np.array([np.median(renderer.render(pose).depth) for pose in poses[::10]])
+    assert ((median_depth > 0.5) & (median_depth < 5.0)).mean() >= 0.9
+
+
 def test_texture_library_ships_offline_and_is_textured():
     library = texture_library()
     names = {info.name for info in library.infos}
@@ -279,8 +301,6 @@ def test_projector_shadows_match_ray_casting():
     scene = rebuild_scene("7scenes", 123)
     camera = CameraIntrinsics.for_layout("7scenes", 160, 120)
     renderer = Renderer(scene, texture_library(), camera)
-    from b23d.data.synth.trajectory import handheld_trajectory
-
     pose = handheld_trajectory(scene, np.random.default_rng(0), 1)[0]
     view = renderer.render(pose, projector_baseline=0.075)
     # Ray cast from each surface point to the projector as the reference.

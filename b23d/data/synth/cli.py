@@ -6,7 +6,7 @@ import argparse
 from pathlib import Path
 
 # Numbers are parsed here rather than by argparse so that bad values end in one error line naming the flag.
-INTEGER_FLAGS = ("scenes", "frames", "seed", "width", "height", "sequences", "first_scene")
+INTEGER_FLAGS = ("scenes", "frames", "seed", "width", "height", "sequences", "first_scene", "workers")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -50,6 +50,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--depth-scale", default=None, metavar="X", help="rgbdv2: depth PNG units per metre (default 1000)"
     )
     parser.add_argument("--overwrite", action="store_true", help="replace scenes that already exist")
+    parser.add_argument(
+        "--workers",
+        default="1",
+        metavar="N",
+        help="processes rendering frames (default 1; any number gives the same files)",
+    )
 
 
 def main(args: argparse.Namespace) -> int:

@@ -66,13 +66,14 @@ class SynthConfig:
     depth_noise: str = "kinect"
     depth_scale: float | None = None  # rgbdv2 only: PNG units per metre (default 1000)
     overwrite: bool = False  # replace scene folders that already exist
+    workers: int = 1  # processes rendering frames (outputs are identical for any number)
     progress: bool = True  # tqdm bar over frames (hidden when stderr is not a terminal)
 
     def resolved(self) -> SynthConfig:
         """Validated copy with the layout defaults filled in; raises ValueError naming the argument."""
         if self.layout not in LAYOUTS:
             raise ValueError(f"--layout: unknown layout {self.layout!r}; choose one of {', '.join(LAYOUTS)}")
-        for name in ("scenes", "frames", "width", "height"):
+        for name in ("scenes", "frames", "width", "height", "workers"):
             _check_int(name, getattr(self, name), minimum=1)
         _check_int("seed", self.seed, minimum=0)
         if self.role not in ROLES:

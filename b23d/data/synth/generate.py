@@ -2,21 +2,25 @@
 
 Seeds: every scene's seed is a hash of (run seed, scene folder name), and every sequence and frame draws
 from a generator seeded by (scene seed, sequence[, frame]); adding scenes, or rendering frames in another
-order, changes nothing that was already there.
+order or in a pool of worker processes, changes nothing that was already there.
 """
 
 from __future__ import annotations
 
 import hashlib
 import json
+import multiprocessing
 import time
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import dataclass
 from pathlib import Path
 
+import cv2
 import numpy as np
 from tqdm import tqdm
 
 from b23d import __version__
-from b23d.data.synth.config import SceneSummary, SynthConfig, SynthSummary
+from b23d.data.synth.config import CameraIntrinsics, SceneSummary, SynthConfig, SynthSummary
 from b23d.data.synth.point_cloud import sample_scene_cloud
 from b23d.data.synth.render import Renderer
 from b23d.data.synth.scene import Scene, build_scene
@@ -27,6 +31,7 @@ from b23d.data.synth.writers import RGBDV2Writer, SevenScenesWriter, atomic_writ
 
 FORMAT_VERSION = 1
 CLOUD_POINTS = 300_000  # rgbdv2 pc/XX.ply
+TASK_FRAMES = 8  # frames per unit of work (one process renders them in order)
 
 
 def scene_seed(seed: int, name: str) -> int:
@@ -75,46 +80,110 @@ def generate(config: SynthConfig) -> SynthSummary:
     _record_run(out, cfg, camera.as_dict(), plan)
     library = texture_library()
     style = ROOM if seven else TABLETOP
-    kinect = KinectModel()
     total = cfg.scenes * cfg.sequences * cfg.frames
     summaries = []
     start = time.perf_counter()
-    with tqdm(total=total, unit="frame", desc="b23d synth", disable=None if cfg.progress else True) as bar:
-        for name, index, seed in plan:
-            scene = rebuild_scene(cfg.layout, seed)
-            renderer = Renderer(scene, library, camera)
-            if cfg.overwrite:
-                for path in writer.scene_paths(name):
-                    clear(path)
-            folder = writer.begin_scene(name, cfg.sequences)
-            trajectories = []
-            for sequence in range(1, cfg.sequences + 1):
-                poses = handheld_trajectory(
-                    scene, np.random.default_rng([seed, 1, sequence]), cfg.frames, style
-                )
-                trajectories.append(poses)
-                for frame, pose in enumerate(poses):
-                    rng = np.random.default_rng([seed, 2, sequence, frame])
-                    noisy = cfg.depth_noise == "kinect"
-                    view = renderer.render(pose, projector_baseline=kinect.baseline if noisy else None)
-                    depth = view.depth
-                    if noisy:
-                        depth = kinect_depth(
-                            depth, view.incidence, view.projector_visible, camera.fx, rng, kinect
-                        )
-                    writer.write_frame(name, sequence, frame, colour_camera(view.colour, rng), depth, pose)
-                    bar.update(1)
-            if seven:
-                writer.finish_scene(name, cfg.sequences, cfg.role)
-                sequences = tuple(f"seq-{s:02d}" for s in range(1, cfg.sequences + 1))
-            else:
-                points, colours = sample_scene_cloud(
-                    scene, library, CLOUD_POINTS, np.random.default_rng([seed, 3])
-                )
-                writer.finish_scene(name, trajectories[0], points, colours)
-                sequences = (name,)
-            summaries.append(SceneSummary(name, index, seed, folder, sequences, tuple(trajectories)))
+    pool = None
+    if cfg.workers > 1:  # spawn: forking a process that already runs open3d / OpenCV threads can hang
+        context = multiprocessing.get_context("spawn")
+        pool = ProcessPoolExecutor(cfg.workers, mp_context=context, initializer=_single_threaded_worker)
+    try:
+        with tqdm(
+            total=total, unit="frame", desc="b23d synth", disable=None if cfg.progress else True
+        ) as bar:
+            for name, index, seed in plan:
+                scene = rebuild_scene(cfg.layout, seed)
+                if cfg.overwrite:
+                    for path in writer.scene_paths(name):
+                        clear(path)
+                folder = writer.begin_scene(name, cfg.sequences)
+                trajectories = [
+                    handheld_trajectory(scene, np.random.default_rng([seed, 1, sequence]), cfg.frames, style)
+                    for sequence in range(1, cfg.sequences + 1)
+                ]
+                tasks = [
+                    _FrameTask(
+                        cfg.layout,
+                        name,
+                        seed,
+                        camera,
+                        cfg.depth_noise,
+                        writer,
+                        sequence,
+                        first,
+                        poses[first : first + TASK_FRAMES],
+                    )
+                    for sequence, poses in enumerate(trajectories, start=1)
+                    for first in range(0, cfg.frames, TASK_FRAMES)
+                ]
+                if pool is None:
+                    for task in tasks:
+                        bar.update(render_frames(task, scene))
+                else:
+                    for done in as_completed([pool.submit(render_frames, task) for task in tasks]):
+                        bar.update(done.result())
+                if seven:
+                    writer.finish_scene(name, cfg.sequences, cfg.role)
+                    sequences = tuple(f"seq-{s:02d}" for s in range(1, cfg.sequences + 1))
+                else:
+                    cloud_rng = np.random.default_rng([seed, 3])
+                    points, colours = sample_scene_cloud(scene, library, CLOUD_POINTS, cloud_rng)
+                    writer.finish_scene(name, trajectories[0], points, colours)
+                    sequences = (name,)
+                summaries.append(SceneSummary(name, index, seed, folder, sequences, tuple(trajectories)))
+    finally:
+        if pool is not None:
+            pool.shutdown(cancel_futures=True)
     return SynthSummary(cfg, camera, tuple(summaries), total, time.perf_counter() - start)
+
+
+@dataclass(frozen=True)
+class _FrameTask:
+    """A run of consecutive frames of one sequence: everything a (worker) process needs to write them."""
+
+    layout: str
+    scene: str
+    seed: int
+    camera: CameraIntrinsics
+    depth_noise: str
+    writer: SevenScenesWriter | RGBDV2Writer
+    sequence: int
+    first: int  # index of the first frame
+    poses: np.ndarray  # (K, 4, 4) camera-to-world
+
+
+_renderers: dict[tuple[str, int, CameraIntrinsics], Renderer] = {}  # per process: the current scene's
+_threads = 0  # ray-casting threads per process (0 = all cores)
+
+
+def _single_threaded_worker() -> None:
+    """Pool workers share the cores between them rather than each spawning a thread per core."""
+    global _threads
+    _threads = 1
+    cv2.setNumThreads(1)
+
+
+def render_frames(task: _FrameTask, scene: Scene | None = None) -> int:
+    """Render, corrupt and write the task's frames; returns how many. Output depends only on the task."""
+    key = (task.layout, task.seed, task.camera)
+    if key not in _renderers:
+        _renderers.clear()
+        scene = scene or rebuild_scene(task.layout, task.seed)
+        _renderers[key] = Renderer(scene, texture_library(), task.camera, threads=_threads)
+    renderer = _renderers[key]
+    kinect = KinectModel()
+    noisy = task.depth_noise == "kinect"
+    for offset, pose in enumerate(task.poses):
+        frame = task.first + offset
+        rng = np.random.default_rng([task.seed, 2, task.sequence, frame])
+        view = renderer.render(pose, projector_baseline=kinect.baseline if noisy else None)
+        depth = view.depth
+        if noisy:
+            depth = kinect_depth(depth, view.incidence, view.projector_visible, task.camera.fx, rng, kinect)
+        task.writer.write_frame(
+            task.scene, task.sequence, frame, colour_camera(view.colour, rng), depth, pose
+        )
+    return len(task.poses)
 
 
 def _record_run(out: Path, cfg: SynthConfig, camera: dict, plan: list[tuple[str, int, int]]) -> None:
@@ -133,7 +202,10 @@ def _record_run(out: Path, cfg: SynthConfig, camera: dict, plan: list[tuple[str,
             raise ValueError(f"{path}: not a readable synth.json ({error}); move it away first") from None
         if isinstance(existing, dict) and isinstance(existing.get("runs"), list):
             record["runs"] = existing["runs"]
-    settings = {k: v for k, v in cfg.as_dict().items() if k not in ("out", "progress", "overwrite")}
+    # Only what decides the files' contents: two runs that write the same bytes record the same settings.
+    settings = {
+        k: v for k, v in cfg.as_dict().items() if k not in ("out", "progress", "overwrite", "workers")
+    }
     record["runs"].append(
         {
             "config": settings,

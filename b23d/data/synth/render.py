@@ -9,6 +9,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import cv2
 import numpy as np
 import open3d as o3d
 
@@ -19,6 +20,7 @@ from b23d.data.synth.textures import TextureLibrary
 from b23d.geometry import pixel_grid
 
 SURFACE_OFFSET = 2e-3  # metres: secondary rays start this far off the surface to miss it
+SHADOW_BLOCK = 3  # shadow rays for one pixel in SHADOW_BLOCK x SHADOW_BLOCK
 
 
 @dataclass(frozen=True)
@@ -34,8 +36,17 @@ class RenderedFrame:
 class Renderer:
     """Renders colour and depth of one scene for a fixed camera."""
 
-    def __init__(self, scene: Scene, library: TextureLibrary, camera: CameraIntrinsics, shadows: bool = True):
+    def __init__(
+        self,
+        scene: Scene,
+        library: TextureLibrary,
+        camera: CameraIntrinsics,
+        shadows: bool = True,
+        threads: int = 0,
+    ):
+        """``threads``: ray-casting threads (0: one per core)."""
         self.scene = scene
+        self.threads = threads
         self.library = library
         self.camera = camera
         self.shadows = shadows
@@ -68,7 +79,7 @@ class Renderer:
         rays = np.empty((h * w, 6), np.float32)
         rays[:, :3] = origin
         rays[:, 3:] = ray.T
-        hits = self._raycaster.cast_rays(o3d.core.Tensor.from_numpy(rays))
+        hits = self._raycaster.cast_rays(o3d.core.Tensor.from_numpy(rays), nthreads=self.threads)
         depth = hits["t_hit"].numpy()  # (N,) z-depth, inf where nothing was hit
         miss = ~np.isfinite(depth)
         # Closed rooms leave (almost) no misses: compute on every pixel, blank the misses at the end.
@@ -114,15 +125,22 @@ class Renderer:
         )
 
     def _light_visibility(self, points: np.ndarray, normals: np.ndarray) -> np.ndarray:
-        """(L, N) bool: the points (3, N) see each point light; tested for one pixel per 2x2 block, as
-        light visibility varies slowly across the image."""
+        """(L, N) float32 in [0, 1]: how much each point light reaches the points (3, N).
+
+        Shadow rays are cast from one pixel per 3x3 block and the result interpolated bilinearly: light
+        visibility varies slowly across an image, and the interpolation softens shadow edges as the
+        penumbra of a real lamp does.
+        """
         h, w = self.camera.height, self.camera.width
         positions = self.scene.lighting.light_positions
-        start = points + SURFACE_OFFSET * normals
-        start = start.reshape(3, h, w)[:, ::2, ::2].reshape(3, -1).T  # (B, 3)
+        rows = np.minimum(np.arange(0, h, SHADOW_BLOCK) + SHADOW_BLOCK // 2, h - 1)
+        cols = np.minimum(np.arange(0, w, SHADOW_BLOCK) + SHADOW_BLOCK // 2, w - 1)
+        start = (points + SURFACE_OFFSET * normals).reshape(3, h, w)[:, rows][:, :, cols]  # (3, hb, wb)
+        start = start.reshape(3, -1).T  # (B, 3)
         blocked = self._occluded(start, positions[:, None, :] - start[None])  # (L, B)
-        blocks = ~blocked.reshape(len(positions), (h + 1) // 2, (w + 1) // 2)
-        return blocks.repeat(2, axis=1).repeat(2, axis=2)[:, :h, :w].reshape(len(positions), -1)
+        lit = (~blocked).astype(np.float32).T.reshape(len(rows), len(cols), len(positions))
+        lit = cv2.resize(lit, (w, h), interpolation=cv2.INTER_LINEAR).reshape(h * w, len(positions))
+        return lit.T
 
     def _occluded(self, start: np.ndarray, towards: np.ndarray) -> np.ndarray:
         """(K, M) bool: is the segment from ``start`` (M, 3) to ``start + towards[k]`` (K, M, 3) blocked?"""
@@ -130,7 +148,8 @@ class Renderer:
         rays = np.empty((k, m, 6), np.float32)
         rays[:, :, :3] = start
         rays[:, :, 3:] = towards
-        blocked = self._raycaster.test_occlusions(o3d.core.Tensor.from_numpy(rays.reshape(-1, 6)), tfar=1.0)
+        tensor = o3d.core.Tensor.from_numpy(rays.reshape(-1, 6))
+        blocked = self._raycaster.test_occlusions(tensor, tfar=1.0, nthreads=self.threads)
         return blocked.numpy().reshape(k, m)
 
     def surface_distance(self, points: np.ndarray) -> np.ndarray:

@@ -31,7 +31,7 @@ def irradiance(
         points: (3, N) world positions.
         normals: (3, N) unit normals on the side being lit.
         lighting: the scene's lights.
-        lit: optional (L, N) bool, False where a point light is occluded (shadow).
+        lit: optional (L, N) visibility of each point light in [0, 1] (0 = in its shadow).
     Returns:
         (N,) float32 irradiance (about 1 for a surface well lit from the front).
     """

@@ -20,12 +20,12 @@ from b23d.geometry import make_transform
 
 @dataclass(frozen=True)
 class TrajectoryStyle:
-    step: tuple[float, float] = (0.02, 0.035)  # metres per frame (drawn per sequence)
-    radius_gap: tuple[float, float] = (0.6, 1.6)  # camera distance beyond the focus furniture's half-extent
+    step: tuple[float, float] = (0.022, 0.038)  # metres per frame at full walking pace (per sequence)
+    radius_gap: tuple[float, float] = (0.45, 1.2)  # camera distance beyond the focus furniture's half-extent
     max_radius: float = 2.6
     height: tuple[float, float] = (1.1, 1.75)
     clearance: float = 0.4  # metres from walls and furniture footprints
-    look_offset: float = 0.8  # how far (m) the looked-at point wanders from the focus horizontally
+    look_offset: float = 0.45  # how far (m) the looked-at point wanders from the focus horizontally
     min_view: float = 1.0  # least horizontal distance (m) from the camera to the looked-at point
     max_turn_deg: float = 5.0  # largest walking heading change per frame
     roll_deg: float = 4.0
@@ -35,7 +35,7 @@ class TrajectoryStyle:
 
 UP = np.array([0.0, 0.0, 1.0])  # world z
 ROOM = TrajectoryStyle()
-TABLETOP = TrajectoryStyle(radius_gap=(0.45, 1.1), height=(1.15, 1.6), look_offset=0.35, min_view=0.8)
+TABLETOP = TrajectoryStyle(radius_gap=(0.4, 0.9), height=(1.15, 1.6), look_offset=0.35, min_view=0.8)
 
 
 def smooth_noise(rng: np.random.Generator, n: int, correlation: float) -> np.ndarray:
@@ -68,7 +68,7 @@ def handheld_trajectory(
     closed = np.concatenate([track, track[:1]])
 
     # 1. Along the loop: mostly one way, slowing down and turning back now and then (every few metres).
-    way = np.tanh(2.0 * smooth_noise(rng, frames, 150.0) + rng.choice([-0.8, 0.8]))
+    way = np.tanh(3.0 * smooth_noise(rng, frames, 150.0) + rng.choice([-1.0, 1.0]))
     s_along = rng.uniform(0, arc[-1]) + np.concatenate([[0.0], np.cumsum((step * way)[:-1])])
     s_along = np.mod(s_along, arc[-1])
     xy = np.stack([np.interp(s_along, arc, closed[:, c]) for c in range(2)], axis=1)  # (F, 2)
@@ -82,10 +82,13 @@ def handheld_trajectory(
         [
             style.look_offset * smooth_noise(rng, frames, 60.0),
             style.look_offset * smooth_noise(rng, frames, 60.0),
-            0.25 * smooth_noise(rng, frames, 60.0) + 0.1,
+            0.25 * smooth_noise(rng, frames, 60.0),
         ],
         axis=1,
     )
+    # Near the focus the looked-at point wanders less, so the camera keeps facing into the scene.
+    distance = np.linalg.norm(positions[:, :2] - scene.focus[:2], axis=1)
+    offset[:, :2] *= np.minimum(1.0, 0.5 * distance / style.look_offset)[:, None]
     targets = scene.focus + offset  # (F, 3)
     # Look from at least `min_view` away horizontally: no staring down at the floor or into an object.
     ahead = targets[:, :2] - positions[:, :2]
