@@ -31,7 +31,13 @@ SMALL_WIDTHS = {
 }
 
 
-@pytest.fixture(scope="module", autouse=False)
+@pytest.fixture(scope="session")
+def viz_small_widths() -> dict:
+    """Config overrides that shrink every width of ``synth-small`` (add to ``tiny_model_overrides``)."""
+    return dict(SMALL_WIDTHS)
+
+
+@pytest.fixture(scope="module")
 def single_thread():
     """One intra-op thread: on a shared two-core machine torch's thread pool makes tiny models ~8x slower."""
     before = torch.get_num_threads()
