@@ -15,6 +15,11 @@ TINY_MODEL_OVERRIDES = {
     "image_size": (120, 160),
     "uhmm__patch_size": 10,  # patch grids 12x16, 6x8, 3x4 on a 120x160 image
     "point_backbone__max_points": 3000,
+    # pixel radii scaled with the image (the reference's 8 / 12 px are for 640x480)
+    "loss__overlap_radius_2d": 4.0,
+    "loss__fine_positive_radius_2d": 4.0,
+    "loss__fine_negative_radius_2d": 6.0,
+    "pose__reprojection_error": 4.0,
 }
 
 
