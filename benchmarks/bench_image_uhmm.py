@@ -1,11 +1,13 @@
 """Time the image backbone, transformer, UHMM and AMAM at the small and the paper sizes.
 
     .venv/bin/python benchmarks/bench_image_uhmm.py [--sizes small paper] [--repeats 5] [--threads 2]
+        [--cpu-time]
 
 Prints the best-of-N time of each component's eval forward (no grad) and of a training step (forward of
 all four + backward of a loss on their outputs), and the step's GFLOP (matmuls and convolutions, from
 ``torch.utils.flop_counter``: a figure that does not depend on how busy the machine is). Point-side
-inputs are random (the point backbone is not timed here).
+inputs are random (the point backbone is not timed here). On a busy machine, ``--threads 1 --cpu-time``
+(process CPU time instead of wall time) gives the steadiest figures.
 """
 
 from __future__ import annotations
@@ -46,13 +48,16 @@ SIZES = {
 }
 
 
-def _median_time(fn, repeats: int) -> float:
+CLOCK = time.perf_counter
+
+
+def _best_time(fn, repeats: int) -> float:
     fn()  # warm-up
     times = []
     for _ in range(repeats):
-        start = time.perf_counter()
+        start = CLOCK()
         fn()
-        times.append(time.perf_counter() - start)
+        times.append(CLOCK() - start)
     return min(times)  # the least disturbed run: the machine is shared
 
 
@@ -78,10 +83,10 @@ def bench(name: str, size: Size, repeats: int) -> None:
             module.eval()
         tokens, _ = coarse_tokens()
         img, pts = transformer(tokens, img_coords, pts_feats, pts_coords)
-        t_backbone = _median_time(coarse_tokens, repeats)
-        t_transformer = _median_time(lambda: transformer(tokens, img_coords, pts_feats, pts_coords), repeats)
-        t_uhmm = _median_time(lambda: uhmm(img, pts, grid), repeats)
-        t_amam = _median_time(lambda: amam(img, pts), repeats)
+        t_backbone = _best_time(coarse_tokens, repeats)
+        t_transformer = _best_time(lambda: transformer(tokens, img_coords, pts_feats, pts_coords), repeats)
+        t_uhmm = _best_time(lambda: uhmm(img, pts, grid), repeats)
+        t_amam = _best_time(lambda: amam(img, pts), repeats)
 
     params = [p for m in (backbone, transformer, uhmm, amam) for p in m.parameters()]
 
@@ -98,7 +103,7 @@ def bench(name: str, size: Size, repeats: int) -> None:
             p.grad = None
         loss.backward()
 
-    t_train = _median_time(train_step, repeats)
+    t_train = _best_time(train_step, repeats)
     counter = FlopCounterMode(display=False)
     with counter:
         train_step()
@@ -117,10 +122,15 @@ def main() -> None:
     parser.add_argument("--sizes", nargs="+", default=["small", "paper"], choices=list(SIZES))
     parser.add_argument("--repeats", type=int, default=5)
     parser.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's)")
+    parser.add_argument("--cpu-time", action="store_true", help="time with the process CPU clock")
     args = parser.parse_args()
+    global CLOCK
+    if args.cpu_time:
+        CLOCK = time.process_time
     if args.threads:
         torch.set_num_threads(args.threads)
-    print(f"torch {torch.__version__}, {torch.get_num_threads()} threads")
+    clock = "process CPU time" if args.cpu_time else "wall time"
+    print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, best of {args.repeats}, {clock}")
     for name in args.sizes:
         bench(name, SIZES[name], args.repeats)
 
