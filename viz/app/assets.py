@@ -1,0 +1,171 @@
+"""What the app opens: the demo manifest in ``assets/`` or the data and checkpoints named on the command line.
+
+``assets/manifest.json``::
+
+    {"data": "demo/prepared", "split": "test",
+     "checkpoints": [{"name": "trained", "path": "trained.safetensors", "ablation": "full",
+                      "step": 20000, "command": "b23d train ..."}, ...]}
+
+Paths are relative to the manifest's folder (absolute ones are kept). ``--data`` / ``--checkpoints`` /
+``--split`` replace the manifest's entries; with both ``--data`` and ``--checkpoints`` no manifest is
+needed. A checkpoint that is missing or unreadable is still listed: the app shows its error when it is
+picked, so one bad file never stops the others from opening.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import glob
+import json
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+MANIFEST = "manifest.json"
+DEFAULT_ASSETS = Path(__file__).resolve().parents[2] / "assets"
+BUILD_HINT = "pass --data DIR --checkpoints CK... to open your own (docs/APP.md says how to build the demo)"
+
+
+@dataclass(frozen=True)
+class CheckpointSource:
+    """One checkpoint the app can show."""
+
+    name: str  # shown in the selector ("trained", "run-a/step-0004000")
+    path: Path
+    ablation: str = ""  # BL, M1, M2, M3 or full (the paper's Figure 4a), "" unknown
+    step: int | None = None  # training step, None unknown
+    command: str = ""  # how it was made
+
+
+@dataclass(frozen=True)
+class Sources:
+    """The pairs and the checkpoints to show."""
+
+    data: Path  # prepared root (metadata/, data/)
+    split: str
+    checkpoints: tuple[CheckpointSource, ...]
+    manifest: Path | None = None  # where they came from, None: the command line
+
+
+def read_manifest(assets: str | Path) -> Sources:
+    """The sources ``<assets>/manifest.json`` names; FileNotFoundError / ValueError naming the file."""
+    path = Path(assets) / MANIFEST
+    if not path.is_file():
+        raise FileNotFoundError(f"{path} not found: {BUILD_HINT}")
+    try:
+        payload = json.loads(path.read_text(encoding="utf-8"))
+    except (UnicodeDecodeError, json.JSONDecodeError) as error:
+        raise ValueError(f"{path}: not valid JSON ({error})") from None
+    if not isinstance(payload, dict):
+        raise ValueError(f"{path}: expected a JSON object, got {type(payload).__name__}")
+    missing = [key for key in ("data", "checkpoints") if key not in payload]
+    if missing:
+        raise ValueError(f"{path}: missing {', '.join(repr(key) for key in missing)}")
+    entries = payload["checkpoints"]
+    if not isinstance(entries, list) or not entries:
+        raise ValueError(f"{path}: 'checkpoints' must be a non-empty list")
+    folder = path.parent
+    return Sources(
+        data=_resolve(folder, payload["data"], path, "data"),
+        split=str(payload.get("split", "test")),
+        checkpoints=_unique_names(tuple(_entry(folder, entry, path, i) for i, entry in enumerate(entries))),
+        manifest=path,
+    )
+
+
+def expand_checkpoints(patterns: list[str]) -> list[Path]:
+    """Paths for ``--checkpoints`` arguments: globs expanded (sorted), plain paths kept even when missing.
+
+    A glob that matches nothing is an error (ValueError naming it); a missing plain path is not: the
+    app lists it and shows why it cannot be read.
+    """
+    paths: list[Path] = []
+    for pattern in patterns:
+        if glob.has_magic(pattern):
+            matches = sorted(glob.glob(pattern, recursive=True))
+            if not matches:
+                raise ValueError(f"--checkpoints {pattern}: no file matches")
+            paths.extend(Path(match) for match in matches)
+        else:
+            paths.append(Path(pattern))
+    return list(dict.fromkeys(paths))
+
+
+def checkpoint_name(path: Path) -> str:
+    """ "<run>/<stem>" for ``<run>/checkpoints/<stem>.pt`` (the trainer's layout), else the file's stem."""
+    if path.parent.name == "checkpoints" and path.parent.parent.name:
+        return f"{path.parent.parent.name}/{path.stem}"
+    return path.stem
+
+
+def resolve_sources(
+    assets: str | Path = DEFAULT_ASSETS,
+    *,
+    data: str | Path | None = None,
+    checkpoints: list[str] | None = None,
+    split: str | None = None,
+) -> Sources:
+    """The manifest in ``assets`` with the command line's ``--data`` / ``--checkpoints`` / ``--split`` on top.
+
+    Without a manifest, ``data`` and ``checkpoints`` are both required (FileNotFoundError saying so).
+    """
+    manifest = None
+    if data is None or not checkpoints:
+        manifest = read_manifest(assets)
+    if checkpoints:
+        entries = tuple(CheckpointSource(checkpoint_name(p), p) for p in expand_checkpoints(checkpoints))
+    else:
+        entries = manifest.checkpoints
+    return Sources(
+        data=Path(data) if data is not None else manifest.data,
+        split=split or (manifest.split if manifest is not None else "test"),
+        checkpoints=_unique_names(entries),
+        manifest=None if manifest is None else manifest.manifest,
+    )
+
+
+def _unique_names(entries: tuple[CheckpointSource, ...]) -> tuple[CheckpointSource, ...]:
+    """The selector needs distinct labels: a repeated name gets " (2)", " (3)", ..."""
+    seen: dict[str, int] = {}
+    unique = []
+    for entry in entries:
+        seen[entry.name] = seen.get(entry.name, 0) + 1
+        count = seen[entry.name]
+        unique.append(entry if count == 1 else dataclasses.replace(entry, name=f"{entry.name} ({count})"))
+    return tuple(unique)
+
+
+def _resolve(folder: Path, value: Any, path: Path, field: str) -> Path:
+    if not isinstance(value, str) or not value:
+        raise ValueError(f"{path}: {field!r} must be a non-empty path string")
+    resolved = Path(value)
+    return resolved if resolved.is_absolute() else folder / resolved
+
+
+def _entry(folder: Path, entry: Any, path: Path, index: int) -> CheckpointSource:
+    where = f"checkpoints[{index}]"
+    if not isinstance(entry, dict) or "path" not in entry:
+        raise ValueError(f"{path}: {where} must be an object with a 'path'")
+    step = entry.get("step")
+    if step is not None and not isinstance(step, int):
+        raise ValueError(f"{path}: {where}.step must be an integer, got {step!r}")
+    checkpoint = _resolve(folder, entry["path"], path, f"{where}.path")
+    return CheckpointSource(
+        name=str(entry.get("name") or checkpoint.stem),
+        path=checkpoint,
+        ablation=str(entry.get("ablation", "")),
+        step=step,
+        command=str(entry.get("command", "")),
+    )
+
+
+__all__ = [
+    "BUILD_HINT",
+    "DEFAULT_ASSETS",
+    "CheckpointSource",
+    "Sources",
+    "checkpoint_name",
+    "expand_checkpoints",
+    "read_manifest",
+    "resolve_sources",
+]

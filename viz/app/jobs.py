@@ -1,0 +1,215 @@
+"""What the app's worker thread runs: traces (cached), the modality gap, Rerun recordings.
+
+Everything here calls the ``viz`` package: :class:`viz.probe.Probe` for a trace, :func:`viz.gap.
+analyse_checkpoint` for the t-SNE and MMD (cached by checkpoint content hash under the app's cache),
+:func:`viz.record.record_trace` for a recording. Models stay loaded for the last few checkpoints used, so
+stepping through pairs of one checkpoint loads it once. Methods are meant for one thread (the worker's).
+"""
+
+from __future__ import annotations
+
+import contextlib
+from collections import OrderedDict
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from viz.app.assets import CheckpointSource, Sources
+from viz.app.cache import TraceCache
+from viz.app.worker import Progress
+
+MODELS_KEPT = 2  # loaded models kept in memory (the two sides of a comparison)
+
+
+@dataclass(frozen=True)
+class PairEntry:
+    index: int  # in the split's metadata
+    scene: str
+    image_file: str
+    overlap: float
+
+    @property
+    def label(self) -> str:
+        """ "003 scene-01 seq-02/frame-000050 (62 %)": how the pair selector lists it."""
+        where = Path(self.image_file)
+        return f"{self.index:03d} {self.scene} {where.parent.name}/{where.stem} ({self.overlap:.0%})"
+
+
+class Jobs:
+    """Traces, gap results and recordings for the app's sources.
+
+    Args:
+        sources: the prepared data, its split and the checkpoints.
+        cache: where traces are kept; the gap analysis caches under ``cache.folder / "gap"``.
+        device: ``auto`` | ``cpu`` | ``cuda`` | ``cuda:N``.
+        threads: torch intra-op threads (0: torch's default). Small models on a busy machine run far
+            faster on one.
+        gap_pairs: pairs whose features the modality gap pools (:class:`viz.gap.GapSettings`).
+        gap_points: features per modality in the modality gap's t-SNE and MMD.
+    """
+
+    def __init__(
+        self,
+        sources: Sources,
+        cache: TraceCache,
+        *,
+        device: str = "auto",
+        threads: int = 0,
+        gap_pairs: int = 8,
+        gap_points: int = 1000,
+    ) -> None:
+        self.sources = sources
+        self.cache = cache
+        self.device_name = device
+        self.threads = threads
+        self.gap_pairs = gap_pairs
+        self.gap_points = gap_points
+        self._models: OrderedDict[Path, tuple[Any, Any]] = OrderedDict()
+        self._datasets: dict[tuple, Any] = {}
+        self._configured = False
+
+    # ---------------------------------------------------------------------------------------- pairs
+
+    def pairs(self, progress: Progress | None = None) -> list[PairEntry]:
+        """The split's pairs (reads the metadata only)."""
+        self._configure()
+        from b23d.data import PairDataset
+
+        dataset = PairDataset(self.sources.data, self.sources.split)
+        return [
+            PairEntry(i, str(e["scene_name"]), str(e["image_file"]), float(e["overlap"]))
+            for i, e in enumerate(dataset.entries)
+        ]
+
+    # --------------------------------------------------------------------------------------- traces
+
+    def cached_trace(self, checkpoint: int, pair: int):
+        """The trace from the disk cache, or None (no model is loaded)."""
+        source = self.sources.checkpoints[checkpoint]
+        return self.cache.load(self._key(source, pair))
+
+    def trace(self, checkpoint: int, pair: int, progress: Progress | None = None):
+        """The :class:`viz.trace.Trace` of ``pair`` under ``checkpoint``: from the cache, else computed.
+
+        Raises what reading the checkpoint or the pair raises (one line naming the file).
+        """
+        progress = progress or _no_progress
+        source = self.sources.checkpoints[checkpoint]
+        key = self._key(source, pair)
+        cached = self.cache.load(key)
+        if cached is not None:
+            progress(1.0, "from the cache")
+            return cached
+        self._configure()
+        from viz.probe import STAGES, Probe
+
+        progress(0.05, f"loading {source.name}")
+        model, loaded = self._model(source)
+        progress(0.15, f"reading pair {pair}")
+        dataset = self._dataset(model.config)
+        if not 0 <= pair < len(dataset):
+            raise ValueError(f"pair {pair}: the {self.sources.split} split has {len(dataset)} pairs")
+        sample = dataset[pair]
+        with Probe(model) as probe, _stage_progress(model, STAGES, progress, 0.2, 0.85):
+            probe.run(sample)
+            progress(0.9, "ground-truth correctness and metrics")
+            trace = probe.trace(checkpoint=source.name, step=loaded.step)
+        self.cache.save(key, trace)
+        progress(1.0, "done")
+        return trace
+
+    # ------------------------------------------------------------------------------ modality gap
+
+    def gap(self, checkpoint: int, progress: Progress | None = None):
+        """:func:`viz.gap.analyse_checkpoint` of one checkpoint on the split (cached by content hash)."""
+        progress = progress or _no_progress
+        self._configure()
+        from viz.checkpoints import pick_device
+        from viz.gap import GapSettings, analyse_checkpoint
+
+        source = self.sources.checkpoints[checkpoint]
+        if not source.path.is_file():
+            raise FileNotFoundError(f"{source.path}: checkpoint not found")
+        progress(0.1, f"features and t-SNE of {source.name}")
+        settings = GapSettings(
+            split=self.sources.split, pairs=self.gap_pairs, max_per_modality=self.gap_points
+        )
+        return analyse_checkpoint(
+            source.path,
+            self.sources.data,
+            settings,
+            cache_dir=self.cache.folder / "gap",
+            device=pick_device(self.device_name),
+        )
+
+    # -------------------------------------------------------------------------------- recordings
+
+    def record(self, trace, folder: str | Path, progress: Progress | None = None) -> Path:
+        """Write ``trace``'s Rerun recording (:func:`viz.record.record_trace`) into ``folder``."""
+        progress = progress or _no_progress
+        from viz.record import record_trace, recording_id
+
+        progress(0.2, "writing the Rerun recording")
+        return record_trace(trace, Path(folder) / f"{recording_id(trace)}.rrd")
+
+    # --------------------------------------------------------------------------------- internals
+
+    def _key(self, source: CheckpointSource, pair: int) -> str:
+        if not source.path.is_file():
+            raise FileNotFoundError(f"{source.path}: checkpoint not found")
+        return self.cache.key(source.path, self.sources.data, self.sources.split, pair)
+
+    def _configure(self) -> None:
+        if not self._configured and self.threads > 0:
+            import torch
+
+            torch.set_num_threads(self.threads)
+        self._configured = True
+
+    def _model(self, source: CheckpointSource):
+        from viz.checkpoints import load_model, pick_device
+
+        path = source.path
+        if path in self._models:
+            self._models.move_to_end(path)
+            return self._models[path]
+        model, checkpoint = load_model(path, pick_device(self.device_name))
+        self._models[path] = (model, checkpoint)
+        while len(self._models) > MODELS_KEPT:
+            self._models.popitem(last=False)
+        return model, checkpoint
+
+    def _dataset(self, config):
+        from b23d.data import PairDataset
+
+        key = (tuple(config.image_size), config.point_backbone.max_points)
+        if key not in self._datasets:
+            self._datasets[key] = PairDataset(
+                self.sources.data, self.sources.split, image_size=key[0], max_points=key[1]
+            )
+        return self._datasets[key]
+
+
+def _no_progress(fraction: float, message: str = "") -> None:
+    pass
+
+
+@contextlib.contextmanager
+def _stage_progress(model, stages: tuple[str, ...], progress: Progress, start: float, end: float):
+    """Report ``progress`` as each of the model's stage submodules finishes (forward hooks)."""
+    present = [(name, m) for name in stages if (m := getattr(model, name, None)) is not None]
+    handles = []
+    for i, (name, module) in enumerate(present):
+
+        def hook(*_: Any, i: int = i, name: str = name) -> None:
+            progress(start + (end - start) * (i + 1) / len(present), f"ran {name.replace('_', ' ')}")
+
+        handles.append(module.register_forward_hook(hook))
+    try:
+        yield
+    finally:
+        for handle in handles:
+            handle.remove()
+
+
+__all__ = ["MODELS_KEPT", "Jobs", "PairEntry"]

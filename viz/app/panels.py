@@ -1,0 +1,319 @@
+"""The GUI panels beside the 3D view: the image with its overlays, score maps, modality gap, metrics.
+
+Each panel creates its handles once (in the GUI container that is current when it is built) and
+updates their properties afterwards. Images are the same textures the 3D image plane shows
+(:class:`viz.app.scene.TraceGeometry`), so the two views never disagree.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import TYPE_CHECKING, Any
+
+import cv2
+import numpy as np
+
+from viz import colors
+from viz.app.state import STAGES, PatchMatches
+
+if TYPE_CHECKING:
+    import viser
+
+    from viz.app.scene import TraceGeometry
+
+SCORE_WIDTH = 480  # score-map images are resized to this width (columns: image tokens)
+SCORE_HEIGHT = 160  # and at most this height (rows: point nodes)
+_BLANK = np.full((8, 8, 3), 255, dtype=np.uint8)
+SLOT_NAMES = ("A", "B")
+
+
+class ImagePanel:
+    """The picture with the stage's overlay and the per-scale variance maps with their patch grids."""
+
+    def __init__(self, gui: viser.GuiApi) -> None:
+        self.main = [gui.add_image(_BLANK, label=name, format="jpeg") for name in SLOT_NAMES]
+        gui.add_markdown(
+            "**Per-patch variance** (Figure 1a), scales 0 | 1 | 2: green = certain, yellow, red = "
+            "uncertain; each scale normalised to its own range."
+        )
+        self.variances = [gui.add_image(_BLANK, label=name, format="jpeg") for name in SLOT_NAMES]
+        for slot in range(len(SLOT_NAMES)):
+            self.hide(slot)
+
+    def show_texture(self, slot: int, texture: np.ndarray, label: str) -> None:
+        self.main[slot].image = texture
+        self.main[slot].label = label
+        self.main[slot].visible = True
+
+    def show_variances(self, slot: int, geometry: TraceGeometry, name: str) -> None:
+        image, ranges = variance_strip(geometry)
+        self.variances[slot].image = image
+        self.variances[slot].label = f"{name}: " + "; ".join(ranges)
+        self.variances[slot].visible = True
+
+    def hide(self, slot: int) -> None:
+        self.main[slot].visible = False
+        self.variances[slot].visible = False
+
+
+class ScorePanel:
+    """The three initial score maps and the final one (rows: point nodes, columns: image tokens)."""
+
+    def __init__(self, gui: viser.GuiApi) -> None:
+        gui.add_markdown(
+            "Cosine similarity of every image token (columns, scale 0 | 1 | 2) with every point node "
+            "(rows): f_p1, f_p2, f_p3 and their element-wise max, the final map. A clicked patch is "
+            "marked in yellow."
+        )
+        self.maps = [gui.add_image(_BLANK, label=f"initial score map {k + 1}") for k in range(3)]
+        self.maps.append(gui.add_image(_BLANK, label="final score map"))
+        self.selection = gui.add_markdown("Click an image patch (on the image plane or a frustum).")
+        self._images: list[np.ndarray] = []
+        self._geometry: TraceGeometry | None = None
+
+    def show(self, geometry: TraceGeometry) -> None:
+        uhmm, layout = geometry.trace.uhmm, geometry.trace.layout
+        maps = [*uhmm.initial_scores, uhmm.scores]
+        self._images = [score_map_image(m, layout.offsets) for m in maps]
+        self._geometry = geometry
+        for k, handle in enumerate(self.maps):
+            handle.visible = k < len(maps)
+            if k < len(maps):
+                handle.image = self._images[k]
+
+    def select(self, matches: PatchMatches | None, name: str) -> None:
+        geometry = self._geometry
+        if geometry is None:
+            return
+        if matches is None:
+            for handle, image in zip(self.maps, self._images, strict=False):
+                handle.image = image
+            self.selection.content = "Click an image patch (on the image plane or a frustum)."
+            return
+        num_tokens = geometry.trace.layout.num_tokens
+        for handle, image in zip(self.maps, self._images, strict=False):
+            marked = image.copy()
+            column = int((matches.token + 0.5) / num_tokens * marked.shape[1])
+            marked[:, max(column - 1, 0) : column + 2] = (255, 220, 0)
+            handle.image = marked
+        self.selection.content = patch_markdown(geometry.trace, matches, name)
+
+
+class GapPanel:
+    """The modality gap (Figure 1b): t-SNE of f_i' vs f_p' for one checkpoint, MMD across checkpoints."""
+
+    def __init__(self, gui: viser.GuiApi) -> None:
+        self.info = gui.add_markdown("The modality gap is computed in the background.")
+        self.tsne = gui.add_plotly(_empty_figure("t-SNE"), aspect=1.0)
+        self.mmd = gui.add_plotly(_empty_figure("MMD"), aspect=1.4)
+
+    def show(self, results: dict[int, Any], names: list[str], selected: int, errors: dict[int, str]) -> None:
+        """``results`` maps checkpoint index -> :class:`viz.gap.GapResult` (those computed so far)."""
+        import plotly.graph_objects as go
+
+        lines = []
+        current = results.get(selected)
+        if current is not None:
+            traces = []
+            for label, name, rgb in ((1, "image f_i'", colors.IMAGE), (0, "point f_p'", colors.POINT)):
+                keep = current.modality == label
+                traces.append(
+                    go.Scatter(
+                        x=current.embedding[keep, 0],
+                        y=current.embedding[keep, 1],
+                        mode="markers",
+                        name=name,
+                        marker=dict(size=4, color=f"rgb({rgb[0]},{rgb[1]},{rgb[2]})", opacity=0.7),
+                    )
+                )
+            figure = go.Figure(traces)
+            figure.update_layout(
+                title=f"t-SNE, {names[selected]}: MMD {current.mmd:.4f}",
+                margin=dict(l=10, r=10, t=40, b=10),
+                legend=dict(orientation="h"),
+                xaxis=dict(visible=False),
+                yaxis=dict(visible=False, scaleanchor="x"),
+            )
+            self.tsne.figure = figure
+        done = sorted(results)
+        if done:
+            bar_colors = ["rgb(255,150,30)" if i == selected else "rgb(120,120,120)" for i in done]
+            figure = go.Figure(go.Bar(x=[names[i] for i in done], y=[results[i].mmd for i in done]))
+            figure.update_traces(marker_color=bar_colors)
+            figure.update_layout(title="MMD of image vs point features", margin=dict(l=10, r=10, t=40, b=10))
+            self.mmd.figure = figure
+        for i in done:
+            r = results[i]
+            lines.append(f"| {names[i]} | {r.mmd:.4f} | {r.num_image} / {r.num_point} |")
+        for i, message in sorted(errors.items()):
+            lines.append(f"| {names[i]} | error | {message} |")
+        waiting = len(names) - len(done) - len(errors)
+        table = "| checkpoint | MMD | image / point features |\n|---|---|---|\n" + "\n".join(lines)
+        note = f"\n\n{waiting} checkpoint(s) still to compute." if waiting > 0 else ""
+        self.info.content = (table if lines else "The modality gap is computed in the background.") + note
+
+
+class MetricsPanel:
+    """The pair's metrics per checkpoint on screen, and each checkpoint's over the demo set."""
+
+    def __init__(self, gui: viser.GuiApi) -> None:
+        self.pair = gui.add_markdown("No pair loaded yet.")
+        self.demo = gui.add_markdown("")
+
+    def show_pair(self, rows: list[tuple[str, dict[str, Any], int]]) -> None:
+        """``rows``: (checkpoint name, trace.metrics, RANSAC inlier count) per checkpoint on screen."""
+        if not rows:
+            self.pair.content = "No pair loaded yet."
+            return
+        self.pair.content = "**This pair**\n\n" + pair_metrics_table(rows)
+
+    def show_demo(self, summaries: list[tuple[str, Any, int, int, int]]) -> None:
+        """``summaries``: (name, :class:`b23d.metrics.MetricsSummary` or None, pairs done, pairs that failed
+        to run, pairs in the split) per checkpoint."""
+        header = (
+            "| checkpoint | IR % | FMR % | RR % | RRE deg | RTE m | pairs |\n|---|---|---|---|---|---|---|"
+        )
+        rows = []
+        for name, summary, done, failed, total in summaries:
+            count = f"{done} / {total}" + (f", {failed} failed" if failed else "")
+            if summary is None:
+                rows.append(f"| {name} | | | | | | {count} |")
+                continue
+            m = summary.mean
+            rows.append(
+                f"| {name} | {_pct(m.inlier_ratio)} | {_pct(m.feature_matching_recall)} | "
+                f"{_pct(m.registration_recall)} | {_num(m.rre, 2)} | {_num(m.rte, 3)} | {count} |"
+            )
+        self.demo.content = (
+            "**Over the demo set** (per scene, then averaged)\n\n" + header + "\n" + "\n".join(rows)
+        )
+
+
+# ----------------------------------------------------------------------------------- helpers
+
+
+def variance_strip(geometry: TraceGeometry, gap: int = 6) -> tuple[np.ndarray, list[str]]:
+    """The per-scale variance textures side by side at a third of their width, and each one's range."""
+    textures, ranges = [], []
+    for s, texture in enumerate(geometry.variance_textures):
+        variance = geometry.trace.uhmm.variance_maps[s]
+        if texture is None:
+            texture = np.full_like(geometry.stage_textures[0], 255)
+            ranges.append(f"scale {s}: no uncertainty layer")
+        else:
+            ranges.append(f"scale {s}: {variance.min():.3g} .. {variance.max():.3g}")
+        height, width = texture.shape[:2]
+        textures.append(cv2.resize(texture, (width // 3, height // 3), interpolation=cv2.INTER_AREA))
+        textures.append(np.full((height // 3, gap, 3), 255, dtype=np.uint8))
+    return np.concatenate(textures[:-1], axis=1), ranges
+
+
+def score_map_image(scores: np.ndarray, offsets: tuple[int, ...]) -> np.ndarray:
+    """(h, w, 3) uint8 picture of a (T, M) score map: rows = nodes, columns = tokens, scales split."""
+    matrix = np.asarray(scores, dtype=np.float64).T  # (M, T)
+    if matrix.size == 0:
+        return _BLANK
+    rgb = colors.similarity_colors(colors.normalize(matrix))
+    height = min(SCORE_HEIGHT, max(matrix.shape[0], 16))
+    image = cv2.resize(rgb, (SCORE_WIDTH, height), interpolation=cv2.INTER_AREA)
+    for offset in offsets[1:-1]:  # scale boundaries
+        column = int(offset / offsets[-1] * SCORE_WIDTH)
+        image[:, column] = (255, 150, 30)
+    return image
+
+
+def pair_metrics_table(rows: list[tuple[str, dict[str, Any], int]]) -> str:
+    """Markdown table: one column per checkpoint, the paper's metrics as rows."""
+    fields = (
+        ("IR (inlier ratio)", "inlier_ratio", lambda v: _pct(v)),
+        ("correspondences", "num_correspondences", str),
+        ("RMSE (m)", "rmse", lambda v: _num(v, 3)),
+        ("RRE (deg)", "rre", lambda v: _num(v, 2)),
+        ("RTE (m)", "rte", lambda v: _num(v, 3)),
+        ("registered (RMSE < 0.1 m)", "registered", _yes),
+        ("pose estimated", "pose_success", _yes),
+        ("PIR (patch inlier ratio)", "patch_inlier_ratio", lambda v: _pct(v)),
+    )
+    header = "| metric | " + " | ".join(name for name, _, _ in rows) + " |"
+    rule = "|---|" + "---|" * len(rows)
+    lines = [header, rule]
+    for title, key, fmt in fields:
+        lines.append(f"| {title} | " + " | ".join(fmt(m.get(key)) for _, m, _ in rows) + " |")
+    lines.append("| RANSAC inliers | " + " | ".join(str(n) for _, _, n in rows) + " |")
+    return "\n".join(lines)
+
+
+def patch_markdown(trace, matches: PatchMatches, name: str) -> str:
+    """What a clicked patch matches, as markdown."""
+    layout = trace.layout
+    s = matches.scale
+    local = matches.token - layout.offsets[s]
+    cols = layout.grid_shapes[s][1]
+    variance = trace.uhmm.variance_maps[s]
+    var_text = "no uncertainty layer" if variance is None else f"variance {variance.ravel()[local]:.4g}"
+    lines = [
+        f"**{name}: patch {matches.token}** (scale {s}, row {local // cols}, column {local % cols}; "
+        f"{var_text})",
+        "",
+        "| rank | node | score |",
+        "|---|---|---|",
+    ]
+    ranked = enumerate(zip(matches.nodes, matches.scores, strict=True))
+    lines += [f"| {i + 1} | {n} | {c:.3f} |" for i, (n, c) in ranked]
+    correct = int(trace.fine.correct[matches.fine].sum()) if len(matches.fine) else 0
+    lines += [
+        "",
+        f"{len(matches.coarse)} coarse match(es), {len(matches.fine)} fine match(es) ({correct} correct).",
+    ]
+    return "\n".join(lines)
+
+
+def stage_markdown(stage: int) -> str:
+    return f"**{stage}. {STAGES[stage]}**  \n" + _STAGE_TEXT[stage]
+
+
+_STAGE_TEXT = (
+    "The picture on the ground-truth frustum (green) and the fragment.",
+    "Fine backbone features as colours: one PCA of image and point features together.",
+    "Per-patch variance at the chosen scale over the picture, with the patch grid; points take the "
+    "variance of the image patch their node is best matched to.",
+    "Each finest patch's best final similarity over the picture; points: their node's best similarity.",
+    "Coarse patch matches: boxes on the picture, lines from the patch to the node; green = overlapping "
+    "under the ground truth, red = not.",
+    "Fine pixel-point matches; green = within 5 cm under the ground truth (IR inliers).",
+    "RANSAC inliers among the fine matches.",
+    "The estimated camera (magenta) beside the ground truth (green); metrics in the Metrics tab.",
+)
+
+
+def _empty_figure(title: str):
+    import plotly.graph_objects as go
+
+    figure = go.Figure()
+    figure.update_layout(title=f"{title}: computing...", margin=dict(l=10, r=10, t=40, b=10))
+    return figure
+
+
+def _pct(value) -> str:
+    return "-" if value is None or not math.isfinite(value) else f"{100.0 * value:.1f}"
+
+
+def _num(value, digits: int) -> str:
+    return "-" if value is None or not math.isfinite(value) else f"{value:.{digits}f}"
+
+
+def _yes(value) -> str:
+    return "-" if value is None else ("yes" if value else "no")
+
+
+__all__ = [
+    "GapPanel",
+    "ImagePanel",
+    "MetricsPanel",
+    "ScorePanel",
+    "pair_metrics_table",
+    "patch_markdown",
+    "score_map_image",
+    "variance_strip",
+    "stage_markdown",
+]
