@@ -2,9 +2,14 @@
 
 The fragment is a ray-cast depth frame (640x480, pinhole f = 585) of a room with a table, randomly
 subsampled like the data code does, so its density falls off with depth as real RGB-D fragments do.
-Neighbour limits are calibrated on three such fragments. Prints median wall times; run it alone:
+Neighbour limits are calibrated on three such fragments. Prints best and median times:
 
-    .venv/bin/python benchmarks/bench_point_backbone.py [--points 8000] [--init-dim 32] [--output-dim 64]
+    .venv/bin/python benchmarks/bench_point_backbone.py                  # the small preset (8k points)
+    .venv/bin/python benchmarks/bench_point_backbone.py --points 30000 --init-dim 64 --output-dim 128 \
+        --group-norm 32 --forward-only                                   # full width
+
+On a shared machine the wall time depends on the other load; the CPU time of one thread
+(``--threads 1``) is the steadier figure.
 """
 
 from __future__ import annotations
@@ -48,13 +53,18 @@ def synthetic_fragment(num_points: int, seed: int = 0) -> torch.Tensor:
     return torch.from_numpy(points[rng.choice(len(points), num_points, replace=False)]).float()
 
 
-def _median_time(fn, repeats: int) -> float:
-    times = []
+def _times(fn, repeats: int) -> str:
+    """Wall time and this process's CPU time per call (best and median of ``repeats``), formatted."""
+    wall, cpu = [], []
     for _ in range(repeats):
-        start = time.perf_counter()
+        start, start_cpu = time.perf_counter(), time.process_time()
         fn()
-        times.append(time.perf_counter() - start)
-    return statistics.median(times)
+        wall.append(time.perf_counter() - start)
+        cpu.append(time.process_time() - start_cpu)
+    return (
+        f"wall best {min(wall) * 1e3:7.1f} ms, median {statistics.median(wall) * 1e3:7.1f} ms | "
+        f"cpu best {min(cpu) * 1e3:7.1f} ms"
+    )
 
 
 def main() -> None:
@@ -62,28 +72,39 @@ def main() -> None:
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
     parser.add_argument("--points", type=int, default=8000)
-    parser.add_argument("--init-dim", type=int, default=32)
-    parser.add_argument("--output-dim", type=int, default=64)
-    parser.add_argument("--repeats", type=int, default=5)
+    parser.add_argument("--init-dim", type=int, default=16)
+    parser.add_argument("--stage-dims", type=int, nargs="+", help="default: init_dim * 2^(l+1)")
+    parser.add_argument("--output-dim", type=int, default=32)
+    parser.add_argument("--group-norm", type=int, default=8)
+    parser.add_argument("--neighbor-limits", type=int, nargs=4, help="default: calibrated")
+    parser.add_argument("--threads", type=int, help="torch threads (default: torch's choice)")
+    parser.add_argument("--repeats", type=int, default=7)
     parser.add_argument("--forward-only", action="store_true")
     args = parser.parse_args()
+    if args.threads:
+        torch.set_num_threads(args.threads)
     torch.manual_seed(0)
 
-    limits = calibrate_neighbor_limits(
+    limits = args.neighbor_limits or calibrate_neighbor_limits(
         [synthetic_fragment(args.points, seed) for seed in range(1, 4)], 4, 0.05, 0.0625
     )
     points = synthetic_fragment(args.points)
     pyramid = build_point_pyramid(points, 4, 0.05, 0.0625, limits)
     print(f"points per level {pyramid.lengths}, neighbour limits {limits}, threads {torch.get_num_threads()}")
-    build = _median_time(lambda: build_point_pyramid(points, 4, 0.05, 0.0625, limits), 3)
-    partition = _median_time(lambda: point_to_node_partition(points, pyramid.points[-1]), 3)
-    print(f"pyramid build     {build * 1e3:7.1f} ms")
-    print(f"partition         {partition * 1e3:7.1f} ms")
+    print(f"pyramid build      {_times(lambda: build_point_pyramid(points, 4, 0.05, 0.0625, limits), 3)}")
+    print(f"partition          {_times(lambda: point_to_node_partition(points, pyramid.points[-1]), 3)}")
 
-    model = KPConvFPN(init_dim=args.init_dim, output_dim=args.output_dim)
+    model = KPConvFPN(
+        output_dim=args.output_dim,
+        init_dim=args.init_dim,
+        group_norm=args.group_norm,
+        stage_dims=args.stage_dims,
+    )
     features = torch.ones(len(points), 1)
     num_params = sum(p.numel() for p in model.parameters())
-    print(f"KPConvFPN init_dim={args.init_dim}: {num_params / 1e6:.2f} M parameters")
+    print(
+        f"KPConvFPN stage dims {model.stage_dims}, output {args.output_dim}: {num_params / 1e6:.2f} M params"
+    )
 
     def forward() -> None:
         with torch.no_grad():
@@ -94,10 +115,10 @@ def main() -> None:
         (out.coarse.square().mean() + out.fine.square().mean()).backward()
 
     forward()
-    print(f"forward (no grad) {_median_time(forward, args.repeats) * 1e3:7.1f} ms")
+    print(f"forward (no grad)  {_times(forward, args.repeats)}")
     if not args.forward_only:
         step()
-        print(f"forward+backward  {_median_time(step, args.repeats) * 1e3:7.1f} ms")
+        print(f"forward+backward   {_times(step, args.repeats)}")
 
 
 if __name__ == "__main__":

@@ -238,6 +238,9 @@ def test_kpconv_fpn_rejects_mismatched_inputs(tiny_pyramid):
     three_levels = build_point_pyramid(tiny_pyramid.points[0], 3, 0.05, 0.0625, [24, 24, 24])
     with pytest.raises(ValueError, match="4-level"):
         model(torch.ones(three_levels.lengths[0], 1), three_levels)
+    other_radius = build_point_pyramid(tiny_pyramid.points[0], 4, 0.05, 0.1, [24, 24, 24, 24])
+    with pytest.raises(ValueError, match="search_radius"):
+        model(torch.ones(other_radius.lengths[0], 1), other_radius)
     with pytest.raises(ValueError, match="num_stages"):
         KPConvFPN(num_stages=1)
     with pytest.raises(ValueError, match="stage_dims"):

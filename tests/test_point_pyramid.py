@@ -133,6 +133,7 @@ def test_pyramid_to_device_copies_every_level():
     pyramid = build_point_pyramid(_cloud(300), 3, 0.1, 0.125, [10, 10, 10])
     moved = pyramid.to("cpu")
     assert moved is not pyramid and moved.lengths == pyramid.lengths
+    assert (moved.voxel_size, moved.search_radius) == (0.1, 0.125)
     for name in ("points", "neighbors", "subsampling", "upsampling"):
         for a, b in zip(getattr(moved, name), getattr(pyramid, name), strict=True):
             torch.testing.assert_close(a, b)

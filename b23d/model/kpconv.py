@@ -70,6 +70,15 @@ def _pad_shadow(x: Tensor, value: float = 0.0) -> Tensor:
     return torch.cat([x, x.new_full((1, x.shape[1]), value)], dim=0)
 
 
+def _gather(feats: Tensor, indices: Tensor, fill: float = 0.0) -> Tensor:
+    """Rows of ``feats`` padded with a shadow row of ``fill``: (N, C), (M, H) -> (M, H, C).
+
+    ``index_select`` rather than advanced indexing: on the CPU its backward (index_add) is several
+    times faster than index_put with accumulation."""
+    padded = _pad_shadow(feats, fill)  # (N + 1, C)
+    return padded.index_select(0, indices.reshape(-1)).view(*indices.shape, feats.shape[1])
+
+
 class KPConv(nn.Module):
     """Rigid kernel point convolution with linear correlation ``max(0, 1 - d / sigma)``.
 
@@ -104,9 +113,9 @@ class KPConv(nn.Module):
 
     @torch.no_grad()
     def kernel_weights(self, q_points: Tensor, s_points: Tensor, neighbor_indices: Tensor) -> Tensor:
-        """Linear correlation of every neighbour with every kernel point, divided by the number of valid
-        neighbours. Geometry only, so blocks on the same neighbourhoods share it; no gradient flows to
-        the coordinates.
+        """Linear correlation ``max(0, 1 - |x - k| / sigma)`` of every neighbour offset ``x`` with every
+        kernel point ``k``. Geometry only, so blocks on the same neighbourhoods share it; no gradient
+        flows to the coordinates.
 
         Args:
             q_points: (M, 3) query points.
@@ -114,22 +123,21 @@ class KPConv(nn.Module):
             neighbor_indices: (M, H) int64 into the support, padded with N.
 
         Returns:
-            (M, K, H) weights; zero for shadow neighbours.
+            (M, K, H) weights (a transposed view of an (M, H, K) tensor); zero for shadow neighbours.
         """
-        num_queries, num_neighbors = neighbor_indices.shape
         # The shadow point sits far away, so every kernel point's influence on it is 0.
-        padded = _pad_shadow(s_points, 1e6)  # (N + 1, 3)
-        offsets = padded.index_select(0, neighbor_indices.reshape(-1)).view(num_queries, num_neighbors, 3)
-        offsets -= q_points.unsqueeze(1)  # (M, H, 3)
+        offsets = _gather(s_points, neighbor_indices, fill=1e6) - q_points.unsqueeze(1)  # (M, H, 3)
         kernel = self.kernel_points.to(offsets.dtype)  # (K, 3)
-        # |x - k|^2 = |x|^2 - 2 x.k + |k|^2: one small matmul instead of an (M, H, K, 3) difference tensor
-        sq_distances = kernel @ offsets.transpose(1, 2)  # (M, K, H)
-        sq_distances.mul_(-2.0).add_(offsets.square().sum(-1).unsqueeze(1)).add_(
-            kernel.square().sum(-1)[:, None]
+        # |x - k|^2 = |x|^2 - 2 x.k + |k|^2 in one GEMM: [x, |x|^2, 1] . [-2k, 1, |k|^2]
+        lifted = torch.cat(
+            [offsets, offsets.square().sum(-1, keepdim=True), torch.ones_like(offsets[..., :1])], -1
         )
+        lifted_kernel = torch.cat(
+            [-2.0 * kernel, torch.ones_like(kernel[:, :1]), kernel.square().sum(-1, keepdim=True)], -1
+        )
+        sq_distances = lifted.flatten(0, 1) @ lifted_kernel.t()  # (M * H, K)
         weights = sq_distances.clamp_(min=0.0).sqrt_().mul_(-1.0 / self.sigma).add_(1.0).clamp_(min=0.0)
-        num_valid = (neighbor_indices < len(s_points)).sum(dim=1).clamp(min=1)  # (M,)
-        return weights.div_(num_valid.to(weights.dtype)[:, None, None])
+        return weights.view(*neighbor_indices.shape, -1).transpose(1, 2)  # (M, K, H) view
 
     def forward(
         self,
@@ -151,21 +159,21 @@ class KPConv(nn.Module):
         Returns:
             (M, C_out) output features.
         """
-        num_queries, num_neighbors = neighbor_indices.shape
         if kernel_weights is None:
             kernel_weights = self.kernel_weights(q_points, s_points, neighbor_indices)  # (M, K, H)
 
         # 1. Gather the neighbours' features; the shadow row is zeros.
-        padded = _pad_shadow(s_feats)  # (N + 1, C_in)
-        neighbor_feats = padded.index_select(0, neighbor_indices.reshape(-1)).view(
-            num_queries, num_neighbors, -1
-        )
+        neighbor_feats = _gather(s_feats, neighbor_indices)  # (M, H, C_in)
 
-        # 2. Mean over the neighbours of the influence-weighted features, per kernel point.
+        # 2. Influence-weighted sum of the neighbours' features, per kernel point.
         weighted = kernel_weights @ neighbor_feats  # (M, K, C_in)
 
         # 3. Apply every kernel point's weights: one matmul over (kernel point, input channel) pairs.
-        out = weighted.reshape(num_queries, -1) @ self.weights.reshape(-1, self.out_channels)  # (M, C_out)
+        out = weighted.flatten(1) @ self.weights.reshape(-1, self.out_channels)  # (M, C_out)
+
+        # 4. Mean over the valid neighbours.
+        num_valid = (neighbor_indices < len(s_feats)).sum(dim=1, keepdim=True).clamp(min=1)  # (M, 1)
+        out = out / num_valid.to(out.dtype)
         if self.bias is not None:
             out = out + self.bias
         return out
@@ -249,17 +257,27 @@ class ConvBlock(nn.Module):
         return self.leaky_relu(self.norm(x))
 
 
-def _gather(feats: Tensor, indices: Tensor) -> Tensor:
-    """Rows of ``feats`` padded with a zero shadow row: (N, C), (M, H) -> (M, H, C).
+class _MaxPool(torch.autograd.Function):
+    """Neighbourhood max whose backward scatters (M, C) gradients straight to the winning rows, instead of
+    autograd's dense (M, H, C) gradient followed by the gather's backward."""
 
-    ``index_select`` rather than advanced indexing: on the CPU its backward (index_add) is several
-    times faster than index_put with accumulation."""
-    return _pad_shadow(feats).index_select(0, indices.reshape(-1)).view(*indices.shape, feats.shape[1])
+    @staticmethod
+    def forward(ctx, feats: Tensor, neighbor_indices: Tensor) -> Tensor:
+        pooled, winner = _gather(feats, neighbor_indices).max(dim=1)  # (M, C), (M, C) position in H
+        ctx.save_for_backward(neighbor_indices.gather(1, winner))  # (M, C) support row of each max
+        ctx.num_points = len(feats)
+        return pooled
+
+    @staticmethod
+    def backward(ctx, grad: Tensor) -> tuple[Tensor, None]:
+        (rows,) = ctx.saved_tensors
+        padded = grad.new_zeros(ctx.num_points + 1, grad.shape[1]).scatter_add_(0, rows, grad)  # (N + 1, C)
+        return padded[:-1], None
 
 
 def maxpool(feats: Tensor, neighbor_indices: Tensor) -> Tensor:
     """Max over each neighbourhood, the shadow row counting as zeros: (N, C), (M, H) -> (M, C)."""
-    return _gather(feats, neighbor_indices).max(dim=1).values
+    return _MaxPool.apply(feats, neighbor_indices)
 
 
 def nearest_upsample(feats: Tensor, upsample_indices: Tensor) -> Tensor:

@@ -10,6 +10,7 @@ block (a plain linear layer at level 0, giving ``output_dim``).
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from typing import NamedTuple
 
@@ -66,6 +67,7 @@ class KPConvFPN(nn.Module):
         if len(dims) != num_stages:
             raise ValueError(f"KPConvFPN: stage_dims needs {num_stages} widths, got {len(dims)}")
         self.num_stages, self.input_dim, self.output_dim = num_stages, input_dim, output_dim
+        self.init_radius = init_radius
         self.stage_dims = tuple(dims)
 
         def block(c_in: int, c_out: int, level: int, strided: bool = False) -> ResidualBlock:
@@ -108,6 +110,11 @@ class KPConvFPN(nn.Module):
             raise ValueError(
                 f"KPConvFPN: expected a {self.num_stages}-level pyramid, got {pyramid.num_stages}"
             )
+        if not math.isclose(pyramid.search_radius, self.init_radius):
+            raise ValueError(
+                f"KPConvFPN: pyramid search_radius {pyramid.search_radius:g} differs from the conv "
+                f"init_radius {self.init_radius:g}"
+            )
         if tuple(features.shape) != (pyramid.lengths[0], self.input_dim):
             expected = (pyramid.lengths[0], self.input_dim)
             raise ValueError(f"KPConvFPN: features must be {expected}, got {tuple(features.shape)}")
@@ -139,6 +146,6 @@ class KPConvFPN(nn.Module):
 
         # 3. Decoder: upsample, concatenate the skip connection, unary block, down to level 0.
         for level in range(self.num_stages - 2, -1, -1):
-            up = nearest_upsample(x, pyramid.upsampling[level])  # (N_l, C_{l+1} or C_l after decoding)
+            up = nearest_upsample(x, pyramid.upsampling[level])  # (N_l, C_{l+1})
             x = self.decoder[level](torch.cat([up, skips[level]], dim=1))  # (N_l, C_l); level 0: output_dim
         return PointFeatures(coarse=coarse, fine=x)

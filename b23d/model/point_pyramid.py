@@ -19,12 +19,14 @@ cKDTree) whatever the input's device; the results are moved back to it.
 from __future__ import annotations
 
 from collections.abc import Iterable, Sequence
-from dataclasses import dataclass, fields
+from dataclasses import dataclass, replace
 
 import numpy as np
 import torch
 from scipy.spatial import cKDTree
 from torch import Tensor
+
+_LEVEL_FIELDS = ("points", "neighbors", "subsampling", "upsampling")
 
 
 @dataclass
@@ -38,6 +40,8 @@ class PointPyramid:
     neighbors: list[Tensor]  # L x (N_l, H_l), indices into level l
     subsampling: list[Tensor]  # (L - 1) x (N_{l+1}, H_l), indices into level l
     upsampling: list[Tensor]  # (L - 1) x (N_l, 1), indices into level l + 1
+    voxel_size: float  # voxel size of level 1; doubles per level
+    search_radius: float  # conv radius of level 0; doubles per level
 
     @property
     def num_stages(self) -> int:
@@ -50,7 +54,8 @@ class PointPyramid:
 
     def to(self, device: torch.device | str) -> PointPyramid:
         """Copy with every tensor moved to ``device``."""
-        return PointPyramid(**{f.name: [t.to(device) for t in getattr(self, f.name)] for f in fields(self)})
+        moved = {name: [t.to(device) for t in getattr(self, name)] for name in _LEVEL_FIELDS}
+        return replace(self, **moved)
 
 
 def _check_points(points: Tensor, name: str) -> None:
@@ -160,7 +165,7 @@ def build_point_pyramid(
         if level + 1 < num_stages:
             subsampling.append(radius_neighbors(levels[level + 1], levels[level], radius, limit))
             upsampling.append(radius_neighbors(levels[level], levels[level + 1], 2 * radius, 1))
-    return PointPyramid(levels, neighbors, subsampling, upsampling)
+    return PointPyramid(levels, neighbors, subsampling, upsampling, voxel_size, search_radius)
 
 
 def calibrate_neighbor_limits(
