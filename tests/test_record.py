@@ -3,8 +3,10 @@
 from __future__ import annotations
 
 import copy
+import dataclasses
 import socket
 import urllib.request
+from collections import defaultdict
 from pathlib import Path
 
 import numpy as np
@@ -87,6 +89,33 @@ def test_one_named_recording_with_a_blueprint(recording, rows, trace):
     assert name == recording_name(trace)
     assert name.startswith("pair 001 (synth-") and name.endswith("@ run step 0")
     assert [p.name for p in recording.parent.iterdir()] == ["pair.rrd"]  # written atomically
+
+
+def test_default_blueprint_lays_out_the_story(recording, trace):
+    import rerun.chunk
+
+    reader = rerun.chunk.RrdReader(recording)
+    views: dict[str, dict] = defaultdict(dict)
+    timeline = None
+    for chunk in reader.stream(store=reader.blueprints()[0]).to_chunks():
+        batch = chunk.to_record_batch()
+        path = chunk.entity_path.removesuffix("/ViewContents")
+        for name in batch.schema.names:
+            if name.startswith("ViewBlueprint:"):
+                views[path][name.split(":")[1]] = batch.column(name).to_pylist()[0][0]
+            if name == "ViewContents:query":
+                views[path]["query"] = batch.column(name).to_pylist()[0]
+            if name == "TimePanelBlueprint:timeline":
+                timeline = batch.column(name).to_pylist()[0][0]
+    assert timeline == "stage"
+    by_name = {view["display_name"]: view for view in views.values() if "display_name" in view}
+    assert by_name["image"]["space_origin"] == "image" and by_name["image"]["class_identifier"] == "2D"
+    assert by_name["3D (cloud frame)"]["space_origin"] == "world"
+    for s in range(3):
+        view = by_name[f"variance, scale {s} ({trace.layout.patch_pixels(s)} px patches)"]
+        assert view["query"] == ["$origin/picture", f"$origin/variance/s{s}/**"]
+    tensors = sorted(name for name, view in by_name.items() if view["class_identifier"] == "Tensor")
+    assert tensors == ["final score map", "initial score map 1", "initial score map 2", "initial score map 3"]
 
 
 def test_every_stage_is_present(rows):
@@ -293,3 +322,33 @@ def test_serve_listens_on_loopback_only(recording):
 def test_serve_rejects_missing_files(tmp_path):
     with pytest.raises(FileNotFoundError, match="missing.rrd"):
         serve([tmp_path / "missing.rrd"])
+
+
+# ------------------------------------------------------------------------------------------ edge cases
+
+
+def test_records_a_trace_without_matches_pose_uncertainty_or_colour(viz_trace, tmp_path, read_rrd):
+    """The baseline ablation (no uncertainty layer), a pair with no matches and a failed pose."""
+    trace = copy.deepcopy(viz_trace)
+    for part in (trace.coarse, trace.fine):
+        for f in dataclasses.fields(part):
+            setattr(part, f.name, getattr(part, f.name)[:0])
+    trace.pose.inliers = trace.pose.inliers[:0]
+    trace.pose.transform, trace.pose.success = None, False
+    trace.uhmm.means = [None] * 3
+    trace.uhmm.variances = [None] * 3
+    trace.uhmm.variance_maps = [None] * 3
+    trace.inputs.rgb = None
+    trace.metrics.update(rmse=float("inf"), rre=float("nan"), patch_inlier_ratio=None)
+    rows = read_rrd(record_trace(trace, tmp_path / "empty.rrd"))
+    stages = {row["stage"] for entity in rows.values() for row in entity if "stage" in row}
+    assert stages == set(range(8))
+    assert not [entity for entity in rows if entity.startswith(("/variance", "/image/variance"))]
+    assert "/world/camera_est" not in rows
+    for stage in (4, 5, 6):
+        assert at_stage(rows["/image/matches/pixels"], stage)["Points2D:positions"] == []
+    picture = image_array(at_stage(rows["/image/picture"], 0))  # the grayscale input, stretched
+    assert picture.shape[2] == 3 and picture.min() == 0 and picture.max() == 255
+    text = at_stage(rows["/metrics"], 7)["TextDocument:text"][0]
+    assert "| RMSE (m) | inf |" in text and "| PIR (patch inlier ratio) | - |" in text
+    assert "No pose estimate" in at_stage(rows["/story"], 7)["TextDocument:text"][0]
