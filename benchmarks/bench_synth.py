@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import resource
 import tempfile
 import time
 from pathlib import Path
@@ -62,6 +63,12 @@ def stage_breakdown(layout: str, frames: int) -> dict[str, tuple[float, float]]:
     return {name: tuple(np.median(np.array(v), axis=0)) for name, v in times.items()}
 
 
+def _cpu_seconds() -> float:
+    """CPU time of this process and of its finished children (the --workers pool), all threads."""
+    own, children = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
+    return own.ru_utime + own.ru_stime + children.ru_utime + children.ru_stime
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--frames", type=int, default=60, help="frames per run (default 60)")
@@ -84,9 +91,9 @@ def main() -> None:
             progress=False,
             workers=args.workers,
         )
-        wall, cpu = time.perf_counter(), time.process_time()
+        wall, cpu = time.perf_counter(), _cpu_seconds()
         summary = generate(config)
-        wall, cpu = time.perf_counter() - wall, time.process_time() - cpu
+        wall, cpu = time.perf_counter() - wall, _cpu_seconds() - cpu
     print(
         f"b23d synth {args.layout} 640x480, {summary.frames_written} frames, {args.workers} process(es), "
         f"{os.cpu_count()} cores"

@@ -310,7 +310,7 @@ def test_projector_shadows_match_ray_casting():
     projector = pose[:3, 3] + 0.075 * pose[:3, 0]
     direction = projector - world
     start = world + 0.004 * direction / np.linalg.norm(direction, axis=1, keepdims=True)
-    blocked = renderer._occluded(start.astype(np.float32), (projector - start)[None].astype(np.float32))[0]
+    blocked = renderer.occluded(start.astype(np.float32), (projector - start)[None].astype(np.float32))[0]
     image_space = view.projector_visible[uv[:, 1].astype(int), uv[:, 0].astype(int)]
     assert blocked.any(), "the view should contain some projector shadow"
     assert (image_space == ~blocked).mean() > 0.98

@@ -11,7 +11,7 @@ import hashlib
 import json
 import multiprocessing
 import time
-from concurrent.futures import ProcessPoolExecutor, as_completed
+from concurrent.futures import Future, ProcessPoolExecutor, ThreadPoolExecutor, as_completed
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -173,16 +173,26 @@ def render_frames(task: _FrameTask, scene: Scene | None = None) -> int:
     renderer = _renderers[key]
     kinect = KinectModel()
     noisy = task.depth_noise == "kinect"
-    for offset, pose in enumerate(task.poses):
-        frame = task.first + offset
-        rng = np.random.default_rng([task.seed, 2, task.sequence, frame])
-        view = renderer.render(pose, projector_baseline=kinect.baseline if noisy else None)
-        depth = view.depth
-        if noisy:
-            depth = kinect_depth(depth, view.incidence, view.projector_visible, task.camera.fx, rng, kinect)
-        task.writer.write_frame(
-            task.scene, task.sequence, frame, colour_camera(view.colour, rng), depth, pose
-        )
+    # PNG encoding and file writes (which release the GIL) overlap the next frame's rendering.
+    with ThreadPoolExecutor(max_workers=1) as io:
+        pending: list[Future] = []
+        for offset, pose in enumerate(task.poses):
+            frame = task.first + offset
+            rng = np.random.default_rng([task.seed, 2, task.sequence, frame])
+            view = renderer.render(pose, projector_baseline=kinect.baseline if noisy else None)
+            depth = view.depth
+            if noisy:
+                depth = kinect_depth(
+                    depth, view.incidence, view.projector_visible, task.camera.fx, rng, kinect
+                )
+            colour = colour_camera(view.colour, rng)
+            pending.append(
+                io.submit(task.writer.write_frame, task.scene, task.sequence, frame, colour, depth, pose)
+            )
+            if len(pending) > 1:
+                pending.pop(0).result()  # raises a failed write here; bounds the frames held in memory
+        for done in pending:
+            done.result()
     return len(task.poses)
 
 

@@ -17,7 +17,7 @@ from b23d.data.synth.config import CameraIntrinsics
 from b23d.data.synth.scene import Scene
 from b23d.data.synth.shading import irradiance, shade
 from b23d.data.synth.textures import TextureLibrary
-from b23d.geometry import pixel_grid
+from b23d.geometry import backproject, pixel_grid
 
 SURFACE_OFFSET = 2e-3  # metres: secondary rays start this far off the surface to miss it
 SHADOW_BLOCK = 3  # shadow rays for one pixel in SHADOW_BLOCK x SHADOW_BLOCK
@@ -55,10 +55,11 @@ class Renderer:
         vertices = mesh.corners.reshape(-1, 3)
         triangles = np.arange(len(vertices), dtype=np.uint32).reshape(-1, 3)
         self._raycaster.add_triangles(o3d.core.Tensor(vertices), o3d.core.Tensor(triangles))
-        uv = pixel_grid(camera.height, camera.width).T.astype(np.float32)  # (2, H*W) pixel centres
+        uv = pixel_grid(camera.height, camera.width)  # (H*W, 2) pixel centres
         # Camera-frame ray directions (x, y, 1), kept as contiguous rows for per-pixel maths.
-        self._ray_x = (uv[0] - np.float32(camera.cx)) / np.float32(camera.fx)  # (H*W,)
-        self._ray_y = (uv[1] - np.float32(camera.cy)) / np.float32(camera.fy)
+        directions = backproject(uv, np.ones(len(uv)), camera.matrix).astype(np.float32)  # (H*W, 3)
+        self._ray_x = np.ascontiguousarray(directions[:, 0])  # (H*W,)
+        self._ray_y = np.ascontiguousarray(directions[:, 1])
         # One gather per pixel fetches everything a hit needs: corner-0 attributes and the two edge
         # differences for barycentric interpolation (normal xyz, texture uv), then tint, density, texture.
         corner = np.concatenate([mesh.normals, mesh.texcoords], axis=2)  # (T, 3, 5)
@@ -137,12 +138,12 @@ class Renderer:
         cols = np.minimum(np.arange(0, w, SHADOW_BLOCK) + SHADOW_BLOCK // 2, w - 1)
         start = (points + SURFACE_OFFSET * normals).reshape(3, h, w)[:, rows][:, :, cols]  # (3, hb, wb)
         start = start.reshape(3, -1).T  # (B, 3)
-        blocked = self._occluded(start, positions[:, None, :] - start[None])  # (L, B)
+        blocked = self.occluded(start, positions[:, None, :] - start[None])  # (L, B)
         lit = (~blocked).astype(np.float32).T.reshape(len(rows), len(cols), len(positions))
         lit = cv2.resize(lit, (w, h), interpolation=cv2.INTER_LINEAR).reshape(h * w, len(positions))
         return lit.T
 
-    def _occluded(self, start: np.ndarray, towards: np.ndarray) -> np.ndarray:
+    def occluded(self, start: np.ndarray, towards: np.ndarray) -> np.ndarray:
         """(K, M) bool: is the segment from ``start`` (M, 3) to ``start + towards[k]`` (K, M, 3) blocked?"""
         k, m = towards.shape[:2]
         rays = np.empty((k, m, 6), np.float32)

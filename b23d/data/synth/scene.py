@@ -13,7 +13,7 @@ import numpy as np
 from scipy import ndimage
 
 from b23d.data.synth.shading import Lighting
-from b23d.data.synth.textures import TextureLibrary
+from b23d.data.synth.textures import TEXTURE_SIZE, TextureLibrary
 
 CLEARANCE_CELL = 0.05  # metres per cell of the free-space map
 
@@ -53,13 +53,6 @@ class FreeSpace:
         out = np.zeros(len(ij), np.float32)
         out[inside] = self.clearance[ij[inside, 0], ij[inside, 1]]
         return out
-
-    def gradient(self, xy: np.ndarray) -> np.ndarray:
-        """(N, 2) finite-difference gradient of the clearance (points away from obstacles)."""
-        h = self.cell
-        gx = self.lookup(xy + [h, 0]) - self.lookup(xy - [h, 0])
-        gy = self.lookup(xy + [0, h]) - self.lookup(xy - [0, h])
-        return np.stack([gx, gy], axis=1) / (2 * h)
 
 
 @dataclass(frozen=True)
@@ -123,7 +116,7 @@ class MeshBuilder:
         material: Material,
         yaw: float = 0.0,
         front: Material | None = None,
-        picture_size: int = 512,
+        picture_size: int = TEXTURE_SIZE,
     ) -> None:
         """Axis-aligned box (before ``yaw`` about z) centred at ``centre``; ``front`` pictures its -y face."""
         sx, sy, sz = np.asarray(size, np.float64) / 2
@@ -304,14 +297,14 @@ class RoomGenerator:
         tw, td = rng.uniform(0.8, 1.6), rng.uniform(0.6, 1.0)
         th = rng.uniform(0.65, 0.8)
         centre = size[:2] / 2 + rng.uniform(-0.4, 0.4, 2)
-        self._table(centre, (tw, td), th, yaw_quarter=False)
+        self._table(centre, (tw, td), th)
         objects = int(rng.integers(5, 10)) if self.style == "tabletop" else int(rng.integers(3, 7))
         self._objects_on(
             (centre[0] - tw / 2, centre[1] - td / 2, centre[0] + tw / 2, centre[1] + td / 2), th, objects
         )
         return np.array([centre[0], centre[1], th]), float(np.hypot(tw, td) / 2)
 
-    def _table(self, centre, top: tuple[float, float], height: float, yaw_quarter: bool = True) -> None:
+    def _table(self, centre, top: tuple[float, float], height: float) -> None:
         tw, td = top
         wood = self.material("wood", (600, 1400))
         legs = self.material("wood", (600, 1400)) if self.rng.random() < 0.5 else wood

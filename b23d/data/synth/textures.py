@@ -61,7 +61,6 @@ class TextureLibrary:
             raise ValueError("TextureLibrary needs one TextureInfo per image and at least one image")
         self.infos = tuple(infos)
         self.size = TEXTURE_SIZE
-        self.picture = np.array([info.picture for info in infos])
         self._columns = int(np.ceil(np.sqrt(len(images))))
         self._atlases: list[np.ndarray] = []  # level l: (rows * (S_l + 2), cols * (S_l + 2), 3) uint8
         level = [_square(image) for image in images]

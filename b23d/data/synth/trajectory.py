@@ -1,9 +1,9 @@
 """Smooth handheld camera trajectories: a walk around the scene's focus, looking into the room.
 
-The path is built as a function of arc length: the camera circles the focus table back and forth at a
-slowly varying radius and height, is pushed out of furniture and walls by the free-space map, and is
-resampled at a constant ~2-4 cm per frame (a 30 Hz handheld sensor). It looks at a wandering point near the
-focus, with a slow roll and a small high-frequency shake.
+Each sequence first plans a closed loop round the focus table through free space (dynamic programming
+over angle and radius on the scene's clearance map), then walks along it at ~2-4 cm per frame (a 30 Hz
+handheld sensor), mostly one way, slowing down and turning back now and then, at a slowly varying height.
+The camera looks at a point wandering near the focus, with a slow roll and a small high-frequency shake.
 """
 
 from __future__ import annotations
@@ -27,7 +27,6 @@ class TrajectoryStyle:
     clearance: float = 0.4  # metres from walls and furniture footprints
     look_offset: float = 0.45  # how far (m) the looked-at point wanders from the focus horizontally
     min_view: float = 1.0  # least horizontal distance (m) from the camera to the looked-at point
-    max_turn_deg: float = 5.0  # largest walking heading change per frame
     roll_deg: float = 4.0
     shake_deg: float = 0.4
     shake_m: float = 0.003
@@ -60,14 +59,16 @@ def look_at(position: np.ndarray, target: np.ndarray, up: np.ndarray = UP) -> np
 def handheld_trajectory(
     scene: Scene, rng: np.random.Generator, frames: int, style: TrajectoryStyle = ROOM
 ) -> np.ndarray:
-    """(frames, 4, 4) float64 camera-to-world poses inside ``scene``."""
+    """(frames, 4, 4) float64 camera-to-world poses (OpenCV camera axes) inside ``scene``."""
     step = rng.uniform(*style.step) * (1.0 + 0.15 * smooth_noise(rng, frames, 20.0))  # (F,) metres per frame
+
+    # 1. The loop to walk along.
     track = orbit_track(scene, rng, style)  # (K, 2) closed loop, points ~1 cm apart
     segment = np.linalg.norm(np.roll(track, -1, axis=0) - track, axis=1)
     arc = np.concatenate([[0.0], np.cumsum(segment)])  # (K + 1,) arc length, last = loop length
     closed = np.concatenate([track, track[:1]])
 
-    # 1. Along the loop: mostly one way, slowing down and turning back now and then (every few metres).
+    # 2. Along it: mostly one way, slowing down and turning back now and then (every few metres).
     way = np.tanh(3.0 * smooth_noise(rng, frames, 150.0) + rng.choice([-1.0, 1.0]))
     s_along = rng.uniform(0, arc[-1]) + np.concatenate([[0.0], np.cumsum((step * way)[:-1])])
     s_along = np.mod(s_along, arc[-1])
@@ -77,7 +78,7 @@ def handheld_trajectory(
     positions = np.concatenate([xy, height[:, None]], axis=1)  # (F, 3)
     positions += style.shake_m * np.stack([smooth_noise(rng, frames, 3.0) for _ in range(3)], axis=1)
 
-    # 4. Orientation: look at a point wandering around the focus, plus roll and shake.
+    # 3. Orientation: look at a point wandering around the focus, plus roll and shake.
     offset = np.stack(
         [
             style.look_offset * smooth_noise(rng, frames, 60.0),

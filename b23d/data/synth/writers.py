@@ -122,8 +122,6 @@ class SevenScenesWriter:
             "test": ([], listed, None),
             "val": ([], [], listed),
         }[role]
-        if role == "mixed" and sequences == 1:  # a lone sequence trains rather than tests
-            train, test = listed, []
         folder = self.out / name
         for file, names in (("TrainSplit.txt", train), ("TestSplit.txt", test), ("ValSplit.txt", val)):
             if names is not None:
