@@ -24,6 +24,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from b23d.config import ModelConfig
 from b23d.data.sample import PairSample
 from b23d.metrics import MetricThresholds
 from b23d.model.outputs import B23DOutput
@@ -64,7 +65,8 @@ class Probe:
 
     Args:
         model: the network (its stages are looked up by name; a missing or None stage is skipped).
-        stop_after: a stage name: the forward pass stops once it has run, :meth:`run` returns None.
+        stop_after: a stage name: the forward pass stops once it has run (:meth:`run` then returns
+            None). Meant for :meth:`run`; any other caller of the model would see the exception.
 
     ``captured`` maps each stage name to what it returned in the latest run, plus ``"sample"`` (the
     model's input) and ``"output"`` (its :class:`B23DOutput`, absent after an early stop).
@@ -145,7 +147,7 @@ class Probe:
 
 def build_trace(
     captured: dict[str, Any],
-    config: Any,
+    config: ModelConfig,
     *,
     checkpoint: str = "",
     step: int = -1,
