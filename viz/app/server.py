@@ -246,15 +246,17 @@ class App:
 
     def _on_stage(self) -> None:
         start = time.perf_counter()
-        self.state.stage = int(self.controls.stage.value)
+        stage = int(np.clip(int(self.controls.stage.value), 0, len(STAGES) - 1))
+        if stage != self.controls.stage.value:
+            self.controls.stage.value = stage  # runs this again with the clamped value
+            return
+        self.state.stage = stage
         self.controls.stage_text.content = stage_markdown(self.state.stage)
         self._redraw_stage()
         self.timings["stage"] = time.perf_counter() - start
 
     def _on_step(self, which: str) -> None:
-        self.controls.stage.value = self.state.stage + (
-            1 if which == NEXT else -1 if which == PREVIOUS else 0
-        )
+        self.set_stage(self.state.stage + (1 if which == NEXT else -1 if which == PREVIOUS else 0))
 
     def _on_view(self) -> None:
         self.state.color_mode = self.controls.color.value
