@@ -116,3 +116,12 @@ def test_atomic_write_keeps_the_previous_file_when_the_writer_dies(tmp_path):
         atomic_write(target, dies_halfway)
     assert target.read_text() == "previous"
     assert sorted(p.name for p in tmp_path.iterdir()) == ["keep.txt"]
+
+
+def test_atomic_write_gives_the_usual_file_mode(tmp_path):
+    umask = os.umask(0o022)
+    try:
+        atomic_write(tmp_path / "f.txt", lambda tmp: tmp.write_text("x"))
+    finally:
+        os.umask(umask)
+    assert (tmp_path / "f.txt").stat().st_mode & 0o777 == 0o644
