@@ -77,6 +77,9 @@ def main() -> None:
     parser.add_argument("--output-dim", type=int, default=32)
     parser.add_argument("--group-norm", type=int, default=8)
     parser.add_argument("--neighbor-limits", type=int, nargs=4, help="default: calibrated")
+    parser.add_argument("--voxel-size", type=float, default=0.05, help="level-1 voxel (m)")
+    parser.add_argument("--init-radius", type=float, default=0.0625, help="level-0 conv radius (m)")
+    parser.add_argument("--init-sigma", type=float, default=0.05, help="level-0 kernel influence (m)")
     parser.add_argument("--threads", type=int, help="torch threads (default: torch's choice)")
     parser.add_argument("--repeats", type=int, default=7)
     parser.add_argument("--forward-only", action="store_true")
@@ -85,18 +88,21 @@ def main() -> None:
         torch.set_num_threads(args.threads)
     torch.manual_seed(0)
 
+    voxel, radius = args.voxel_size, args.init_radius
     limits = args.neighbor_limits or calibrate_neighbor_limits(
-        [synthetic_fragment(args.points, seed) for seed in range(1, 4)], 4, 0.05, 0.0625
+        [synthetic_fragment(args.points, seed) for seed in range(1, 4)], 4, voxel, radius
     )
     points = synthetic_fragment(args.points)
-    pyramid = build_point_pyramid(points, 4, 0.05, 0.0625, limits)
+    pyramid = build_point_pyramid(points, 4, voxel, radius, limits)
     print(f"points per level {pyramid.lengths}, neighbour limits {limits}, threads {torch.get_num_threads()}")
-    print(f"pyramid build      {_times(lambda: build_point_pyramid(points, 4, 0.05, 0.0625, limits), 3)}")
+    print(f"pyramid build      {_times(lambda: build_point_pyramid(points, 4, voxel, radius, limits), 3)}")
     print(f"partition          {_times(lambda: point_to_node_partition(points, pyramid.points[-1]), 3)}")
 
     model = KPConvFPN(
         output_dim=args.output_dim,
         init_dim=args.init_dim,
+        init_radius=radius,
+        init_sigma=args.init_sigma,
         group_norm=args.group_norm,
         stage_dims=args.stage_dims,
     )

@@ -95,6 +95,20 @@ def test_kpconv_matches_a_loop_reference():
     torch.testing.assert_close(out, _reference_kpconv(conv, feats, queries, support, neighbors))
 
 
+def test_kernel_weights_float32_match_the_direct_formula():
+    conv = KPConv(1, 1, kernel_size=15, radius=0.0625, sigma=0.05)
+    support = _cloud(400, extent=0.4) + torch.tensor([3.0, -2.0, 5.0])  # far from the origin
+    neighbors = radius_neighbors(support, support, 0.0625, 40)
+    weights = conv.kernel_weights(support, support, neighbors)  # (M, K, H)
+    padded = torch.cat([support, torch.full((1, 3), 1e6)]).double()
+    offsets = padded[neighbors] - support.double().unsqueeze(1)  # (M, H, 3)
+    distances = (offsets.unsqueeze(2) - conv.kernel_points.double()).norm(dim=-1)  # (M, H, K)
+    expected = torch.clamp(1.0 - distances / 0.05, min=0.0).transpose(1, 2)
+    assert weights.shape == expected.shape and float(expected.max()) > 0.9
+    torch.testing.assert_close(weights.double(), expected, atol=1e-5, rtol=0)
+    assert bool((weights[neighbors.unsqueeze(1).expand_as(weights) == len(support)] == 0).all())
+
+
 def test_kpconv_bias_and_empty_neighbourhood():
     torch.manual_seed(0)
     conv = KPConv(3, 5, kernel_size=15, radius=0.1, sigma=0.08, bias=True)
@@ -165,6 +179,19 @@ def test_maxpool_and_nearest_upsample_use_zero_shadow_rows():
     torch.testing.assert_close(pooled, torch.tensor([[1.0, 4.0], [1.0, 0.0], [0.0, 0.0]]))
     up = nearest_upsample(feats, torch.tensor([[1], [0], [2]]))
     torch.testing.assert_close(up, torch.tensor([[-3.0, 4.0], [1.0, -2.0], [0.0, 0.0]]))
+
+
+def test_maxpool_gradient_matches_autograd_of_max():
+    feats = torch.randn(30, 5, dtype=torch.float64, requires_grad=True)
+    indices = torch.randint(0, 31, (12, 4))
+    indices[:, 0] = torch.arange(12)  # no all-shadow row
+    grad = torch.randn(12, 5, dtype=torch.float64)
+    maxpool(feats, indices).backward(grad)
+    ours = feats.grad.clone()
+    feats.grad = None
+    padded = torch.cat([feats, feats.new_zeros(1, 5)])
+    padded[indices].max(dim=1).values.backward(grad)
+    torch.testing.assert_close(ours, feats.grad)
 
 
 def test_blocks_shapes():

@@ -8,7 +8,10 @@ neighbourhood), and nearest upsampling. Neighbour index tensors come from
 Departures from the reference, on purpose:
 - kernel points are one deterministic disposition (no random rotation and jitter per layer);
 - the mean over neighbours divides by the number of *valid indices*; the reference counts neighbours
-  whose features sum to more than zero, which depends on the features' signs.
+  whose features sum to more than zero, which depends on the features' signs;
+- the kernel-point influences are geometry only and carry no gradient to the coordinates, so
+  :class:`~b23d.model.point_backbone.KPConvFPN` computes them once per neighbourhood graph and shares
+  them between the blocks on that graph (:meth:`KPConv.kernel_weights`).
 """
 
 from __future__ import annotations
@@ -135,7 +138,8 @@ class KPConv(nn.Module):
         lifted_kernel = torch.cat(
             [-2.0 * kernel, torch.ones_like(kernel[:, :1]), kernel.square().sum(-1, keepdim=True)], -1
         )
-        sq_distances = lifted.flatten(0, 1) @ lifted_kernel.t()  # (M * H, K)
+        with torch.autocast(offsets.device.type, enabled=False):  # the expansion cancels: keep fp32
+            sq_distances = lifted.flatten(0, 1) @ lifted_kernel.t()  # (M * H, K)
         weights = sq_distances.clamp_(min=0.0).sqrt_().mul_(-1.0 / self.sigma).add_(1.0).clamp_(min=0.0)
         return weights.view(*neighbor_indices.shape, -1).transpose(1, 2)  # (M, K, H) view
 
