@@ -229,7 +229,7 @@ def test_kpconv_fpn_shapes(tiny_pyramid):
     assert fine.std(dim=0).mean() > 0  # geometry alone makes the points differ
 
 
-def test_kpconv_fpn_full_width_parameter_count_and_custom_stages(tiny_pyramid):
+def test_kpconv_fpn_default_widths_and_custom_stages(tiny_pyramid):
     assert KPConvFPN().stage_dims == (128, 256, 512, 1024)
     model = KPConvFPN(output_dim=16, init_dim=8, num_stages=3, stage_dims=(16, 24, 40), group_norm=8)
     pyramid = build_point_pyramid(tiny_pyramid.points[0], 3, 0.05, 0.0625, [24, 24, 24])

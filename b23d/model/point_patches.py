@@ -65,13 +65,14 @@ def point_to_node_partition(
     # to keep float32 cancellation small; then the exact distance to the chosen node.
     centre = nodes.mean(dim=0)
     points_c, nodes_c = points - centre, nodes - centre  # (N, 3), (M, 3)
-    node_sq = nodes_c.square().sum(dim=1)  # (M,)
-    point_to_node = torch.cat(
-        [
-            torch.addmm(node_sq, chunk, nodes_c.t(), alpha=-2.0).argmin(dim=1)
-            for chunk in points_c.split(chunk_size)
-        ]
-    )  # (N,); |p|^2 is the same for every node of a row, so it is left out
+    node_sq = nodes_c.square().sum(dim=1)  # (M,); |p|^2 is the same for every node of a row: left out
+    with torch.autocast(device.type, enabled=False):  # fp16 would reorder near-equal distances
+        point_to_node = torch.cat(
+            [
+                torch.addmm(node_sq, chunk, nodes_c.t(), alpha=-2.0).argmin(dim=1)
+                for chunk in points_c.split(chunk_size)
+            ]
+        )  # (N,)
     distances = (points_c - nodes_c[point_to_node]).square().sum(dim=1)  # (N,)
 
     # 2. Group points by node, nearest first: sort by distance, then stably by node.
