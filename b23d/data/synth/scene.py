@@ -16,6 +16,7 @@ from b23d.data.synth.shading import Lighting
 from b23d.data.synth.textures import TEXTURE_SIZE, TextureLibrary
 
 CLEARANCE_CELL = 0.05  # metres per cell of the free-space map
+CORRIDOR = 1.1  # metres kept free between the focus table and other furniture (chairs aside)
 
 
 @dataclass(frozen=True)
@@ -252,7 +253,7 @@ class RoomGenerator:
         if self.style == "tabletop":
             size = np.array([rng.uniform(4.5, 6.0), rng.uniform(4.0, 5.5), rng.uniform(2.5, 3.0)])
         else:
-            size = np.array([rng.uniform(4.0, 7.0), rng.uniform(3.5, 6.0), rng.uniform(2.5, 3.1)])
+            size = np.array([rng.uniform(4.5, 7.0), rng.uniform(4.0, 6.0), rng.uniform(2.5, 3.1)])
         self.size = size
         self.layout = _Layout(size)
         self._room(size)
@@ -385,10 +386,17 @@ class RoomGenerator:
                 3: ((depth / 2 + 0.02, d - t), np.pi / 2, (depth / 2, width / 2)),
             }[wall]
             rect = (centre[0] - hx, centre[1] - hy, centre[0] + hx, centre[1] + hy)
-            if self.layout.free(rect, margin=0.05):
+            if self.layout.free(rect, margin=0.05) and self._leaves_corridor(rect):
                 self.layout.footprints.append(rect)
                 return np.array(centre), yaw
         return None
+
+    def _leaves_corridor(self, rect: tuple[float, float, float, float]) -> bool:
+        """Keep a walkway round the focus table (the camera circles it)."""
+        table = self.layout.footprints[0]
+        gap_x = max(table[0] - rect[2], rect[0] - table[2], 0.0)
+        gap_y = max(table[1] - rect[3], rect[1] - table[3], 0.0)
+        return float(np.hypot(gap_x, gap_y)) >= CORRIDOR
 
     def _wall_furniture(self) -> None:
         kind = self.rng.choice(["shelf", "cabinet", "desk", "sofa"], p=[0.35, 0.3, 0.2, 0.15])
@@ -524,7 +532,11 @@ class RoomGenerator:
                 facing = -side * np.eye(2)[axis]
             half = {"chair": 0.25, "bin": 0.18, "carton": 0.3}[kind]
             rect = (xy[0] - half, xy[1] - half, xy[0] + half, xy[1] + half)
-            if not self.layout.free(rect, margin=0.05, ignore=0 if kind == "chair" else None):
+            if kind == "chair":
+                ok = self.layout.free(rect, margin=0.05, ignore=0)
+            else:
+                ok = self.layout.free(rect, margin=0.05) and self._leaves_corridor(rect)
+            if not ok:
                 continue
             self.layout.footprints.append(rect)
             if kind == "chair":

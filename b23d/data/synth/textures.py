@@ -52,8 +52,9 @@ class TextureInfo:
 class TextureLibrary:
     """Square RGB textures as mip pyramids, sampled bilinearly at a per-pixel level of detail.
 
-    Each level is one atlas image of tiles with a one-texel reflected border, so OpenCV's ``remap`` does
-    the bilinear filtering and mirrored tiling stays exact across tile edges.
+    All levels share one atlas image (level 0 on the left, the smaller levels stacked on its right), each
+    tile with a one-texel reflected border, so a single OpenCV ``remap`` does the bilinear filtering of a
+    whole image and mirrored tiling stays exact across tile edges.
     """
 
     def __init__(self, images: list[np.ndarray], infos: list[TextureInfo]):
@@ -62,23 +63,33 @@ class TextureLibrary:
         self.infos = tuple(infos)
         self.size = TEXTURE_SIZE
         self._columns = int(np.ceil(np.sqrt(len(images))))
-        self._atlases: list[np.ndarray] = []  # level l: (rows * (S_l + 2), cols * (S_l + 2), 3) uint8
-        level = [_square(image) for image in images]
+        levels = []
+        tiles = [_square(image) for image in images]
         for _ in range(MIP_LEVELS):
-            self._atlases.append(self._atlas(level))
-            s = level[0].shape[0] // 2
-            level = [cv2.resize(t, (s, s), interpolation=cv2.INTER_AREA) for t in level]
+            levels.append(self._grid(tiles))
+            s = tiles[0].shape[0] // 2
+            tiles = [cv2.resize(t, (s, s), interpolation=cv2.INTER_AREA) for t in tiles]
+        # Level l's grid starts at column origin[0][l], row origin[1][l] of the atlas.
+        x = [0] + [levels[0].shape[1]] * (MIP_LEVELS - 1)
+        y = [0, 0] + list(np.cumsum([grid.shape[0] for grid in levels[1:-1]]))
+        self._origin = (np.array(x, np.float32), np.array(y, np.float32))
+        height = max(levels[0].shape[0], y[-1] + levels[-1].shape[0])
+        self._atlas = np.zeros((height, levels[0].shape[1] + levels[1].shape[1], 3), np.uint8)
+        for lvl, grid in enumerate(levels):
+            self._atlas[y[lvl] : y[lvl] + grid.shape[0], x[lvl] : x[lvl] + grid.shape[1]] = grid
+        self._stride = np.array([(self.size >> lvl) + 2 for lvl in range(MIP_LEVELS)], np.float32)
+        self._scale = np.float32(0.5) ** np.arange(MIP_LEVELS, dtype=np.float32)
 
-    def _atlas(self, tiles: list[np.ndarray]) -> np.ndarray:
+    def _grid(self, tiles: list[np.ndarray]) -> np.ndarray:
         s = tiles[0].shape[0] + 2
         rows = int(np.ceil(len(tiles) / self._columns))
-        atlas = np.zeros((rows * s, self._columns * s, 3), np.uint8)
+        grid = np.zeros((rows * s, self._columns * s, 3), np.uint8)
         for k, tile in enumerate(tiles):
             r, c = divmod(k, self._columns)
-            atlas[r * s : (r + 1) * s, c * s : (c + 1) * s] = cv2.copyMakeBorder(
+            grid[r * s : (r + 1) * s, c * s : (c + 1) * s] = cv2.copyMakeBorder(
                 tile, 1, 1, 1, 1, cv2.BORDER_REFLECT
             )
-        return atlas
+        return grid
 
     def __len__(self) -> int:
         return len(self.infos)
@@ -92,9 +103,10 @@ class TextureLibrary:
 
     def tile(self, texture: int, level: int = 0) -> np.ndarray:
         """(S_l, S_l, 3) uint8 view of one texture at one mip level."""
-        s = (self.size >> level) + 2
+        s = int(self._stride[level])
         r, c = divmod(texture, self._columns)
-        return self._atlases[level][r * s + 1 : (r + 1) * s - 1, c * s + 1 : (c + 1) * s - 1]
+        x, y = int(self._origin[0][level]) + c * s + 1, int(self._origin[1][level]) + r * s + 1
+        return self._atlas[y : y + s - 2, x : x + s - 2]
 
     def sample(self, texture: np.ndarray, texcoords: np.ndarray, level: np.ndarray) -> np.ndarray:
         """Bilinear lookup at the nearest mip level.
@@ -106,23 +118,19 @@ class TextureLibrary:
         Returns:
             (N, 3) float32 RGB in [0, 255].
         """
-        n = len(texture)
-        out = np.empty((n, 3), np.float32)
-        lod = np.clip(np.rint(level), 0, MIP_LEVELS - 1).astype(np.int8)
-        tile = np.stack(np.divmod(texture.astype(np.int32), self._columns)[::-1]).astype(np.float32)  # (2, N)
-        for lvl in range(MIP_LEVELS):
-            sel = np.flatnonzero(lod == lvl)
-            if sel.size == 0:
-                continue
-            size = self.size >> lvl
-            # Mirrored repetition: fold the edge coordinate x + 0.5 into [0, S] with period 2S. Pictures
-            # never leave [0, S - 1] (their quads span the tile exactly), so they need no clamping.
-            edge = (texcoords[:, sel] + 0.5) * np.float32(1.0 / (1 << lvl))  # (2, M)
-            edge -= np.floor(edge * np.float32(0.5 / size)) * np.float32(2 * size)
-            xy = size - np.abs(edge - size) + 0.5  # this level's texel coordinates + the 1-texel border
-            xy += tile[:, sel] * np.float32(size + 2)
-            out[sel] = _remap_points(self._atlases[lvl], xy[0], xy[1])
-        return out
+        lod = np.clip(np.rint(level), 0, MIP_LEVELS - 1).astype(np.intp)  # (N,)
+        row, col = (t.astype(np.float32) for t in np.divmod(texture.astype(np.int32), self._columns))  # (N,)
+        scale, stride = self._scale[lod], self._stride[lod]  # (N,) each
+        maps = []
+        for axis, tile in ((0, col), (1, row)):
+            # Mirrored repetition: fold the edge coordinate u + 0.5 into [0, S] with period 2S (level-0
+            # texels). Pictures never leave [0, S - 1] (their quads span the tile exactly): no clamping.
+            edge = texcoords[axis].astype(np.float32) + np.float32(0.5)
+            edge -= np.floor(edge * np.float32(0.5 / self.size)) * np.float32(2 * self.size)
+            edge = np.float32(self.size) - np.abs(edge - np.float32(self.size))
+            # Into the level's grid: scale, skip the tile's border, offset to the tile's place in the atlas.
+            maps.append(edge * scale + (tile * stride + self._origin[axis][lod] + np.float32(0.5)))
+        return _remap_points(self._atlas, maps[0], maps[1])
 
 
 def _remap_points(image: np.ndarray, map_x: np.ndarray, map_y: np.ndarray) -> np.ndarray:

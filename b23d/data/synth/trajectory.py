@@ -25,7 +25,7 @@ class TrajectoryStyle:
     max_radius: float = 2.6
     height: tuple[float, float] = (1.1, 1.75)
     clearance: float = 0.4  # metres from walls and furniture footprints
-    look_offset: float = 0.45  # how far (m) the looked-at point wanders from the focus horizontally
+    look_offset: float = 0.5  # at most how far (m) the looked-at point wanders from the focus, per axis
     min_view: float = 1.0  # least horizontal distance (m) from the camera to the looked-at point
     roll_deg: float = 4.0
     shake_deg: float = 0.4
@@ -81,9 +81,9 @@ def handheld_trajectory(
     # 3. Orientation: look at a point wandering around the focus, plus roll and shake.
     offset = np.stack(
         [
-            style.look_offset * smooth_noise(rng, frames, 60.0),
-            style.look_offset * smooth_noise(rng, frames, 60.0),
-            0.25 * smooth_noise(rng, frames, 60.0),
+            style.look_offset * np.tanh(smooth_noise(rng, frames, 60.0)),
+            style.look_offset * np.tanh(smooth_noise(rng, frames, 60.0)),
+            0.25 * np.tanh(smooth_noise(rng, frames, 60.0)),
         ],
         axis=1,
     )
