@@ -28,7 +28,7 @@ from viz.app.assets import Sources
 from viz.app.cache import TraceCache, default_cache_dir
 from viz.app.jobs import Jobs, PairEntry
 from viz.app.panels import GapPanel, ImagePanel, MetricsPanel, ScorePanel, stage_markdown
-from viz.app.scene import SIDE_GAP, CheckpointScene, TraceGeometry
+from viz.app.scene import PLANE_FRACTION, SIDE_GAP, CheckpointScene, TraceGeometry
 from viz.app.state import (
     COLOR_MODES,
     COMPARE_LAYOUTS,
@@ -319,14 +319,17 @@ class App:
         pose = geometry.gt_camera
         rotation = _rotation(pose.wxyz)
         position = pose.position + self.scenes[slot].offset
-        k = geometry.trace.inputs.intrinsics
-        fov = 2.0 * math.atan(geometry.trace.layout.height / (2.0 * k[1, 1]))
+        k, layout = geometry.trace.inputs.intrinsics, geometry.trace.layout
+        half_height = layout.height / (2.0 * k[1, 1])  # tan of the half field of view
+        half_width = layout.width / (2.0 * k[0, 0])
         for target in self._clients(client):
+            # The whole picture in view, whatever the canvas's shape (a little margin around it).
+            fit = max(half_height, half_width / max(target.camera.aspect, 1e-3)) * 1.08
             with target.atomic():
                 target.camera.position = position
                 target.camera.look_at = position + rotation[:, 2] * geometry.plane_distance * 2.0
                 target.camera.up_direction = -rotation[:, 1]
-                target.camera.fov = fov
+                target.camera.fov = 2.0 * math.atan(fit)
 
     def reset_view(self, client: viser.ClientHandle | None = None) -> None:
         """A view from behind and above the ground-truth camera, on everything on screen."""
@@ -608,18 +611,21 @@ class App:
             self.scenes[1].place(np.zeros(3), ready[1] and self.state.show_second)
 
     def _overview(self) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+        """(position, look_at, up): over the ground-truth camera's shoulder, at the fragment's depth."""
         first = self._shown[0].geometry
         if first is None:
             return None
         rotation = _rotation(first.gt_camera.wxyz)
-        look_at = first.centre.astype(np.float64)
+        forward, up = rotation[:, 2], -rotation[:, 1]
+        depth = first.plane_distance / PLANE_FRACTION  # the fragment's median depth
+        look_at = first.gt_camera.position + forward * depth
+        back = 0.8
         if self.state.compare is not None and self.state.compare_layout == SIDE_BY_SIDE:
             second = self._shown[1].geometry
             if second is not None:
-                look_at = (look_at + second.centre + self.scenes[1].offset) / 2.0
-        size = float(np.linalg.norm(first.extent)) * (1.6 if self.state.compare is not None else 1.0)
-        up = -rotation[:, 1]
-        position = first.gt_camera.position - rotation[:, 2] * 0.35 * size + up * 0.2 * size
+                look_at = look_at + self.scenes[1].offset / 2.0
+                back = 0.8 + float(np.linalg.norm(self.scenes[1].offset)) / depth
+        position = first.gt_camera.position - forward * back * depth + up * 0.3 * depth
         return position, look_at, up
 
     def _clients(self, client: viser.ClientHandle | None) -> list[viser.ClientHandle]:
