@@ -10,6 +10,8 @@ dev=0
 
 # System libraries: open3d's import needs libusb and libgomp.
 packages=(libusb-1.0-0 libgomp1)
+# The browser test (tests/test_app_browser.py): Debian's Chromium, driven by Playwright, and a font.
+if ((dev)); then packages+=(chromium fonts-liberation); fi
 missing=()
 for p in "${packages[@]}"; do
   dpkg-query -W -f='${Status}' "$p" 2>/dev/null | grep -q "install ok installed" || missing+=("$p")
