@@ -78,10 +78,7 @@ def generate(config: SynthConfig) -> SynthSummary:
 
     out.mkdir(parents=True, exist_ok=True)
     _record_run(out, cfg, camera.as_dict(), plan)
-    library = texture_library()
-    style = ROOM if seven else TABLETOP
     total = cfg.scenes * cfg.sequences * cfg.frames
-    summaries = []
     start = time.perf_counter()
     pool = None
     if cfg.workers > 1:  # spawn: forking a process that already runs open3d / OpenCV threads can hang
@@ -91,50 +88,66 @@ def generate(config: SynthConfig) -> SynthSummary:
         with tqdm(
             total=total, unit="frame", desc="b23d synth", disable=None if cfg.progress else True
         ) as bar:
-            for name, index, seed in plan:
-                scene = rebuild_scene(cfg.layout, seed)
-                if cfg.overwrite:
-                    for path in writer.scene_paths(name):
-                        clear(path)
-                folder = writer.begin_scene(name, cfg.sequences)
-                trajectories = [
-                    handheld_trajectory(scene, np.random.default_rng([seed, 1, sequence]), cfg.frames, style)
-                    for sequence in range(1, cfg.sequences + 1)
-                ]
-                tasks = [
-                    _FrameTask(
-                        cfg.layout,
-                        name,
-                        seed,
-                        camera,
-                        cfg.depth_noise,
-                        writer,
-                        sequence,
-                        first,
-                        poses[first : first + TASK_FRAMES],
-                    )
-                    for sequence, poses in enumerate(trajectories, start=1)
-                    for first in range(0, cfg.frames, TASK_FRAMES)
-                ]
-                if pool is None:
-                    for task in tasks:
-                        bar.update(render_frames(task, scene))
-                else:
-                    for done in as_completed([pool.submit(render_frames, task) for task in tasks]):
-                        bar.update(done.result())
-                if seven:
-                    writer.finish_scene(name, cfg.sequences, cfg.role)
-                    sequences = tuple(f"seq-{s:02d}" for s in range(1, cfg.sequences + 1))
-                else:
-                    cloud_rng = np.random.default_rng([seed, 3])
-                    points, colours = sample_scene_cloud(scene, library, CLOUD_POINTS, cloud_rng)
-                    writer.finish_scene(name, trajectories[0], points, colours)
-                    sequences = (name,)
-                summaries.append(SceneSummary(name, index, seed, folder, sequences, tuple(trajectories)))
+            summaries = tuple(
+                _write_scene(cfg, writer, name, index, seed, pool, bar) for name, index, seed in plan
+            )
     finally:
         if pool is not None:
             pool.shutdown(cancel_futures=True)
-    return SynthSummary(cfg, camera, tuple(summaries), total, time.perf_counter() - start)
+    return SynthSummary(cfg, camera, summaries, total, time.perf_counter() - start)
+
+
+def _write_scene(
+    cfg: SynthConfig,
+    writer: SevenScenesWriter | RGBDV2Writer,
+    name: str,
+    index: int,
+    seed: int,
+    pool: ProcessPoolExecutor | None,
+    bar: tqdm,
+) -> SceneSummary:
+    """Build one scene, plan its trajectories, render all frames (here or in ``pool``), finish its files."""
+    seven = cfg.layout == "7scenes"
+    scene = rebuild_scene(cfg.layout, seed)
+    if cfg.overwrite:
+        for path in writer.scene_paths(name):
+            clear(path)
+    folder = writer.begin_scene(name, cfg.sequences)
+    style = ROOM if seven else TABLETOP
+    trajectories = tuple(
+        handheld_trajectory(scene, np.random.default_rng([seed, 1, sequence]), cfg.frames, style)
+        for sequence in range(1, cfg.sequences + 1)
+    )
+    tasks = [
+        _FrameTask(
+            layout=cfg.layout,
+            scene=name,
+            seed=seed,
+            camera=cfg.camera,
+            depth_noise=cfg.depth_noise,
+            writer=writer,
+            sequence=sequence,
+            first=first,
+            poses=poses[first : first + TASK_FRAMES],
+        )
+        for sequence, poses in enumerate(trajectories, start=1)
+        for first in range(0, cfg.frames, TASK_FRAMES)
+    ]
+    if pool is None:
+        for task in tasks:
+            bar.update(render_frames(task, scene))
+    else:
+        for done in as_completed([pool.submit(render_frames, task) for task in tasks]):
+            bar.update(done.result())
+    if seven:
+        writer.finish_scene(name, cfg.sequences, cfg.role)
+        sequences = tuple(f"seq-{s:02d}" for s in range(1, cfg.sequences + 1))
+    else:
+        cloud_rng = np.random.default_rng([seed, 3])
+        points, colours = sample_scene_cloud(scene, texture_library(), CLOUD_POINTS, cloud_rng)
+        writer.finish_scene(name, trajectories[0], points, colours)
+        sequences = (name,)
+    return SceneSummary(name, index, seed, folder, sequences, trajectories)
 
 
 @dataclass(frozen=True)
