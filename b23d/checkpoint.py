@@ -10,9 +10,7 @@ safetensors files in float16 with the config as JSON metadata.
 from __future__ import annotations
 
 import json
-import os
 import pickle
-import tempfile
 import zipfile
 from dataclasses import dataclass
 from pathlib import Path
@@ -24,6 +22,7 @@ from b23d.config import ModelConfig
 from b23d.config import diff as config_diff
 from b23d.config import from_dict as config_from_dict
 from b23d.config import to_dict as config_to_dict
+from b23d.fileio import atomic_write
 
 FORMAT_VERSION = 1
 
@@ -43,37 +42,6 @@ class Checkpoint:
     extra: dict[str, Any]  # optimiser / scheduler / RNG states and anything the trainer stores
 
 
-def _umask() -> int:
-    """The process umask, read without changing it (os.umask would, briefly, for every thread)."""
-    try:
-        for line in Path("/proc/self/status").read_text().splitlines():
-            if line.startswith("Umask:"):
-                return int(line.split()[1], 8)
-    except OSError:
-        pass
-    return 0o022
-
-
-def atomic_write(path: Path, write) -> None:
-    """Call ``write(tmp_path)`` and move the result over ``path`` only once it is complete.
-
-    A kill mid-write leaves the previous file intact: the rename is atomic on POSIX file systems.
-    """
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    os.close(fd)
-    os.chmod(tmp, 0o666 & ~_umask())  # mkstemp makes 0600; give the file the mode open() would
-    try:
-        write(Path(tmp))
-        with open(tmp, "rb") as handle:
-            os.fsync(handle.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-
-
 def save_checkpoint(
     path: str | Path,
     *,
@@ -90,7 +58,7 @@ def save_checkpoint(
         "step": int(step),
         "extra": extra,
     }
-    atomic_write(Path(path), lambda tmp: torch.save(payload, tmp))
+    atomic_write(path, lambda tmp: torch.save(payload, tmp), fsync=True)
     return Path(path)
 
 
@@ -112,7 +80,7 @@ def export_compact(
     }
     meta = {"format": str(FORMAT_VERSION), "config": json.dumps(config_to_dict(config)), "step": str(step)}
     meta.update(metadata or {})
-    atomic_write(Path(path), lambda tmp: save_file(tensors, str(tmp), metadata=meta))
+    atomic_write(path, lambda tmp: save_file(tensors, str(tmp), metadata=meta), fsync=True)
     return Path(path)
 
 

@@ -18,7 +18,8 @@ from typing import Any
 import numpy as np
 import torch
 
-from b23d.checkpoint import CheckpointError, atomic_write, file_digest, model_from_checkpoint
+from b23d.checkpoint import CheckpointError, file_digest, model_from_checkpoint
+from b23d.fileio import atomic_write
 from b23d.metrics import MetricsSummary, PairMetrics, aggregate, evaluate_output, format_table
 
 

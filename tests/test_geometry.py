@@ -26,7 +26,9 @@ def rigid_transforms(draw):
 @st.composite
 def intrinsics(draw):
     f = draw(st.floats(50, 1000))
-    return g.intrinsics_matrix(f, f * draw(st.floats(0.9, 1.1)), draw(st.floats(0, 640)), draw(st.floats(0, 480)))
+    return g.intrinsics_matrix(
+        f, f * draw(st.floats(0.9, 1.1)), draw(st.floats(0, 640)), draw(st.floats(0, 480))
+    )
 
 
 @settings(max_examples=60, deadline=None)
@@ -89,7 +91,9 @@ def test_torch_and_numpy_agree():
     transform = g.make_transform(cv2.Rodrigues(np.array([0.1, -0.2, 0.3]))[0], [0.1, 0.2, 0.3])
     points = np.random.default_rng(1).uniform(-1, 1, size=(10, 3)) + [0, 0, 3]
     uv_np, _ = g.project(g.apply_transform(transform, points), k)
-    uv_t, _ = g.project(g.apply_transform(torch.from_numpy(transform), torch.from_numpy(points)), torch.from_numpy(k))
+    uv_t, _ = g.project(
+        g.apply_transform(torch.from_numpy(transform), torch.from_numpy(points)), torch.from_numpy(k)
+    )
     np.testing.assert_allclose(uv_t.numpy(), uv_np, atol=1e-9)
 
 

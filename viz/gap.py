@@ -32,7 +32,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from b23d.checkpoint import atomic_write
+from b23d.fileio import atomic_write
 from viz import colors
 from viz.mmd import mmd2_unbiased
 

@@ -29,7 +29,7 @@ from pathlib import Path
 
 import numpy as np
 
-from b23d.checkpoint import atomic_write
+from b23d.fileio import atomic_write
 from b23d.geometry import apply_transform, backproject, invert_transform, project
 from viz import colors
 from viz.trace import Trace

@@ -20,7 +20,7 @@ from typing import Any
 
 import numpy as np
 
-from b23d.checkpoint import atomic_write
+from b23d.fileio import atomic_write
 from b23d.model.image_patches import ImagePatchLayout
 
 FORMAT = "b23d-trace"

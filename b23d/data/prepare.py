@@ -31,7 +31,6 @@ import io
 import os
 import shutil
 import sys
-import tempfile
 import time
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -42,7 +41,8 @@ import numpy as np
 from b23d.data.fragments import fragment_overlap, fuse_fragment
 from b23d.data.raw import rgbdv2, sevenscenes
 from b23d.data.raw.common import BadFrameError, RawFrame, RawSequence
-from b23d.data.safe_pickle import atomic_write_bytes, safe_dump_pickle
+from b23d.data.safe_pickle import safe_dump_pickle
+from b23d.fileio import atomic_write, atomic_write_bytes
 from b23d.geometry import invert_transform
 
 DATASETS = ("7scenes", "rgbdv2")
@@ -200,19 +200,14 @@ class _Writer:
         atomic_write_bytes(self.path(relative), text.encode())
 
     def link_or_copy(self, source: Path, relative: str) -> None:
-        target = self.path(relative)
-        fd, tmp = tempfile.mkstemp(dir=target.parent, prefix=f".{target.name}.", suffix=".tmp")
-        os.close(fd)
-        os.unlink(tmp)
-        try:
+        def place(tmp: Path) -> None:
+            tmp.unlink()
             try:
                 os.link(source, tmp)
             except OSError:  # other file system, or links not allowed
                 shutil.copyfile(source, tmp)
-            os.replace(tmp, target)
-        except BaseException:
-            Path(tmp).unlink(missing_ok=True)
-            raise
+
+        atomic_write(self.path(relative), place)
 
     def save_depth(self, frame: RawFrame, relative: str, depth_scale: float) -> None:
         if depth_scale == PREPARED_DEPTH_SCALE:

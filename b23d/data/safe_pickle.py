@@ -13,9 +13,10 @@ import collections
 import io
 import os
 import pickle
-import tempfile
 from pathlib import Path
 from typing import Any
+
+from b23d.fileio import atomic_write_bytes
 
 
 class UnsafePickleError(pickle.UnpicklingError, ValueError):
@@ -109,15 +110,3 @@ def safe_dump_pickle(obj: Any, path: str | os.PathLike[str], protocol: int = 4) 
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     atomic_write_bytes(path, pickle.dumps(obj, protocol=protocol))
-
-
-def atomic_write_bytes(path: Path, data: bytes) -> None:
-    """Write ``data`` to ``path`` so that readers see either the old file or the whole new one."""
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as file:
-            file.write(data)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise

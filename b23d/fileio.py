@@ -1,0 +1,59 @@
+"""Atomic file writes: a reader (or a process killed mid-write) sees the old file or the whole new one.
+
+Everything the project writes that someone may read back later (checkpoints, metadata, prepared and
+generated data, traces, recordings) goes through here: write to a temporary file in the target's folder,
+then ``os.replace`` it over the target, which is atomic on POSIX file systems.
+"""
+
+from __future__ import annotations
+
+import os
+import tempfile
+from collections.abc import Callable
+from pathlib import Path
+
+
+def _umask() -> int:
+    """The process umask, read without changing it (os.umask would, briefly, for every thread)."""
+    try:
+        for line in Path("/proc/self/status").read_text().splitlines():
+            if line.startswith("Umask:"):
+                return int(line.split()[1], 8)
+    except OSError:
+        pass
+    return 0o022
+
+
+def atomic_write(
+    path: str | os.PathLike[str], write: Callable[[Path], object], *, fsync: bool = False
+) -> Path:
+    """Call ``write(tmp_path)`` and move the result over ``path`` only once it returned.
+
+    ``fsync`` also flushes the file to disk before the rename (worth it for checkpoints, which a
+    power loss should not corrupt; not for thousands of generated images). ``write`` may replace the
+    temporary file (e.g. by a hard link) rather than write into it.
+    """
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, name = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    os.close(fd)
+    tmp = Path(name)
+    try:
+        os.chmod(tmp, 0o666 & ~_umask())  # mkstemp makes 0600; give the file the mode open() would
+        write(tmp)
+        if fsync:
+            with open(tmp, "rb") as handle:
+                os.fsync(handle.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+    return path
+
+
+def atomic_write_bytes(path: str | os.PathLike[str], data: bytes, *, fsync: bool = False) -> Path:
+    return atomic_write(path, lambda tmp: tmp.write_bytes(data), fsync=fsync)
+
+
+def atomic_write_text(path: str | os.PathLike[str], text: str, *, fsync: bool = False) -> Path:
+    return atomic_write(path, lambda tmp: tmp.write_text(text, encoding="utf-8"), fsync=fsync)
