@@ -18,17 +18,17 @@ COMMANDS: dict[str, tuple[str, str]] = {
 }
 
 
-def main(argv: list[str] | None = None) -> int:
-    argv = sys.argv[1:] if argv is None else argv
-    parser = argparse.ArgumentParser(prog="b23d", description=__doc__.splitlines()[0])
+def dispatch(prog: str, description: str, commands: dict[str, tuple[str, str]], argv: list[str]) -> int:
+    """Run ``argv[0]`` of ``commands`` ({name: (module, help)}); bad input ends in one error line."""
+    parser = argparse.ArgumentParser(prog=prog, description=description)
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
-    for name, (_, help_text) in COMMANDS.items():
+    for name, (_, help_text) in commands.items():
         sub.add_parser(name, help=help_text, add_help=False)
-    if not argv or argv[0] not in COMMANDS:
+    if not argv or argv[0] not in commands:
         parser.parse_args(argv or ["--help"])
         return 2
-    module = importlib.import_module(COMMANDS[argv[0]][0])
-    command_parser = argparse.ArgumentParser(prog=f"b23d {argv[0]}", description=COMMANDS[argv[0]][1])
+    module = importlib.import_module(commands[argv[0]][0])
+    command_parser = argparse.ArgumentParser(prog=f"{prog} {argv[0]}", description=commands[argv[0]][1])
     module.add_arguments(command_parser)
     args = command_parser.parse_args(argv[1:])
     try:
@@ -38,8 +38,12 @@ def main(argv: list[str] | None = None) -> int:
         return 130
     except (OSError, ValueError) as error:
         # Bad input ends in one line naming the file or argument, not a traceback.
-        print(f"b23d {argv[0]}: error: {error}", file=sys.stderr)
+        print(f"{prog.split()[-1]} {argv[0]}: error: {error}", file=sys.stderr)
         return 1
+
+
+def main(argv: list[str] | None = None) -> int:
+    return dispatch("b23d", __doc__.splitlines()[0], COMMANDS, sys.argv[1:] if argv is None else argv)
 
 
 if __name__ == "__main__":

@@ -6,9 +6,9 @@ imported only when chosen.
 
 from __future__ import annotations
 
-import argparse
-import importlib
 import sys
+
+from b23d.cli import dispatch
 
 COMMANDS: dict[str, tuple[str, str]] = {
     "record": ("viz.record", "write per-pair Rerun recordings that step through the pipeline"),
@@ -18,29 +18,9 @@ COMMANDS: dict[str, tuple[str, str]] = {
 
 
 def main(argv: list[str] | None = None) -> int:
-    argv = sys.argv[1:] if argv is None else argv
-    parser = argparse.ArgumentParser(prog="python -m viz", description=__doc__.splitlines()[0])
-    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
-    for name, (_, help_text) in COMMANDS.items():
-        sub.add_parser(name, help=help_text, add_help=False)
-    if not argv or argv[0] not in COMMANDS:
-        parser.parse_args(argv or ["--help"])
-        return 2
-    module = importlib.import_module(COMMANDS[argv[0]][0])
-    command_parser = argparse.ArgumentParser(
-        prog=f"python -m viz {argv[0]}", description=COMMANDS[argv[0]][1]
+    return dispatch(
+        "python -m viz", __doc__.splitlines()[0], COMMANDS, sys.argv[1:] if argv is None else argv
     )
-    module.add_arguments(command_parser)
-    args = command_parser.parse_args(argv[1:])
-    try:
-        return int(module.main(args) or 0)
-    except KeyboardInterrupt:
-        print("interrupted", file=sys.stderr)
-        return 130
-    except (OSError, ValueError) as error:
-        # Bad input ends in one line naming the file or argument, not a traceback.
-        print(f"viz {argv[0]}: error: {error}", file=sys.stderr)
-        return 1
 
 
 if __name__ == "__main__":
