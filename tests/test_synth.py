@@ -358,9 +358,9 @@ def test_encode_depth_round_trip(values, units):
     scale, invalid = units
     depth = np.array(values, np.float32)[None]
     encoded = encode_depth(depth, scale, invalid)
-    representable = (depth * scale >= 0.5) & (
-        np.rint(depth.astype(np.float64) * scale) <= 65535 - (invalid != 0)
-    )
+    # Representable: rounds to a unit in 1..65535, and not onto 65535 when that marks invalid pixels.
+    units = np.rint(depth.astype(np.float64) * scale)
+    representable = (units >= 1) & (units <= 65535 - (invalid != 0))
     assert ((encoded == invalid) == ~representable).all()
     np.testing.assert_allclose(encoded[representable] / scale, depth[representable], atol=0.5 / scale + 1e-6)
 
