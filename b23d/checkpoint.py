@@ -177,8 +177,9 @@ def model_from_checkpoint(path: str | Path, device: str | torch.device = "cpu"):
     return model.to(device).eval(), checkpoint
 
 
-def file_digest(path: str | Path, length: int = 16) -> str:
-    """Hex SHA-256 prefix of a file's content: the cache key of everything computed from a checkpoint."""
+def file_digest(path: str | Path, length: int | None = None) -> str:
+    """Hex SHA-256 of a file's content (optionally its first ``length`` digits): the cache key of
+    everything computed from a checkpoint."""
     import hashlib
 
     digest = hashlib.sha256()

@@ -79,7 +79,7 @@ def evaluate(
     )
     if len(dataset) == 0:
         raise ValueError(f"{data}: split {split!r} has no pairs")
-    cache_dir = Path(cache) / file_digest(checkpoint) if cache is not None else None
+    cache_dir = Path(cache) / file_digest(checkpoint, 16) if cache is not None else None
     count = len(dataset) if limit is None else min(limit, len(dataset))
     per_pair: list[tuple[str, PairMetrics]] = []
     for index in tqdm(range(count), desc=f"eval {split}", disable=not progress, dynamic_ncols=True):

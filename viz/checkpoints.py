@@ -2,12 +2,11 @@
 
 from __future__ import annotations
 
-import hashlib
 from pathlib import Path
 
 import torch
 
-from b23d.checkpoint import Checkpoint, load_checkpoint, load_model_state
+from b23d.checkpoint import Checkpoint, file_digest, model_from_checkpoint
 from b23d.model.b23dnet import B23DNet
 
 
@@ -20,10 +19,7 @@ def pick_device(name: str = "auto") -> torch.device:
 
 def load_model(path: str | Path, device: torch.device | str = "cpu") -> tuple[B23DNet, Checkpoint]:
     """The network a checkpoint (``.pt`` or ``.safetensors``) describes, with its weights, in eval mode."""
-    checkpoint = load_checkpoint(path)
-    model = B23DNet(checkpoint.config)
-    load_model_state(model, checkpoint)
-    return model.to(device).eval(), checkpoint
+    return model_from_checkpoint(path, device)
 
 
 def checkpoint_label(path: str | Path, step: int) -> str:
@@ -33,13 +29,9 @@ def checkpoint_label(path: str | Path, step: int) -> str:
     return f"{run} step {step}"
 
 
-def file_sha256(path: str | Path, chunk: int = 1 << 20) -> str:
-    """Hex SHA-256 of a file's bytes (what the gap cache is keyed by)."""
-    digest = hashlib.sha256()
-    with open(path, "rb") as handle:
-        while block := handle.read(chunk):
-            digest.update(block)
-    return digest.hexdigest()
+def file_sha256(path: str | Path) -> str:
+    """Hex SHA-256 of a file's bytes (what the gap and app caches are keyed by)."""
+    return file_digest(path)
 
 
 __all__ = ["checkpoint_label", "file_sha256", "load_model", "pick_device"]
