@@ -117,6 +117,8 @@ class App:
         self._gap_errors: dict[int, str] = {}
         self._shown = [_Shown(), _Shown()]
         self._viewed_pair: int | None = None
+        self.started = time.perf_counter()
+        self.first_drawn = threading.Event()  # set once the first pair is on screen
 
         with contextlib.redirect_stdout(io.StringIO()):  # viser's banner: serve() prints the URL itself
             self.server = viser.ViserServer(host=options.host, port=options.port, verbose=False)
@@ -466,6 +468,7 @@ class App:
             if slot == 0:
                 self.score_panel.show(geometry)
             self._draw_stage(slot)
+        self.first_drawn.set()
         if self._viewed_pair != self.state.pair and slot == 0:
             self._viewed_pair = self.state.pair
             self.reset_view()
@@ -701,6 +704,11 @@ def serve(sources: Sources, options: AppOptions = AppOptions()) -> int:
     app = App(sources, options)
     print(f"b23d app: {app.url}  (Ctrl-C to stop)", flush=True)
     try:
+        if app.first_drawn.wait(timeout=600):
+            print(
+                f"b23d app: first pair drawn {time.perf_counter() - app.started:.1f} s after start",
+                flush=True,
+            )
         while True:
             time.sleep(1.0)
     except KeyboardInterrupt:
