@@ -309,6 +309,13 @@ def _synth_small() -> ModelConfig:
             norm_groups=8,
         ),
         transformer=TransformerConfig(hidden=64, heads=4),
+        # The generated benchmark uses the 7-Scenes layout: its matching thresholds, gamma and lambda.
+        uhmm=UHMMConfig(gamma=15.0),
+        amam=AMAMConfig(grl_lambda=0.01),
+        matching=MatchingConfig(coarse_topk=3, coarse_max_distance=0.75, fine_topk=1),
+        # Pixel radii are the reference's 640x480 values scaled to the half-resolution image.
+        loss=LossConfig(overlap_radius_2d=4.0, fine_positive_radius_2d=4.0, fine_negative_radius_2d=6.0),
+        pose=PoseConfig(reprojection_error=4.0),
     )
 
 
