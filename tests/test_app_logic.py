@@ -325,7 +325,9 @@ def test_compare_side_by_side_then_toggled(app):
     show(app, stage=2, compare=OTHER)
     a, b = app.scenes
     assert a.frame.visible and b.frame.visible
-    assert b.offset[0] > 0 and app._shown[1].geometry.trace.info.checkpoint == OTHER
+    right = np.linalg.inv(app._shown[0].geometry.gt_camera.cloud_to_camera)[:3, 0]
+    assert b.offset @ right > 0  # B to the right of A, as the ground-truth camera looks
+    assert app._shown[1].geometry.trace.info.checkpoint == OTHER
     assert a.title.text == f"A: {GOOD}" and b.title.text == f"B: {OTHER}"
     # Both checkpoints' patch variances are on screen.
     assert app.image_panel.variances[0].visible and app.image_panel.variances[1].visible

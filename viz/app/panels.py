@@ -105,7 +105,7 @@ class GapPanel:
     def __init__(self, gui: viser.GuiApi) -> None:
         self.info = gui.add_markdown("The modality gap is computed in the background.")
         self.tsne = gui.add_plotly(_empty_figure("t-SNE"), aspect=1.0)
-        self.mmd = gui.add_plotly(_empty_figure("MMD"), aspect=1.4)
+        self.mmd = gui.add_plotly(_empty_figure("MMD"), aspect=1.6)
 
     def show(self, results: dict[int, Any], names: list[str], selected: int, errors: dict[int, str]) -> None:
         """``results`` maps checkpoint index -> :class:`viz.gap.GapResult` (those computed so far)."""

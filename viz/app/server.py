@@ -116,7 +116,7 @@ class App:
         self._gap: dict[int, Any] = {}
         self._gap_errors: dict[int, str] = {}
         self._shown = [_Shown(), _Shown()]
-        self._viewed_pair: int | None = None
+        self._framed: tuple | None = None  # what the view was last framed for (see _frame)
         self.started = time.perf_counter()
         self.first_drawn = threading.Event()  # set once the first pair is on screen
 
@@ -273,6 +273,18 @@ class App:
             self.state.compare is not None and self.state.compare_layout != SIDE_BY_SIDE
         )
         self._refresh()
+        self._frame()
+
+    def _frame(self) -> None:
+        """Reset the view once per pair and per side-by-side layout, when all its scenes are drawn;
+        otherwise leave the user's camera alone (toggling A / B keeps it identical)."""
+        side_by_side = self.state.compare is not None and self.state.compare_layout == SIDE_BY_SIDE
+        key = (self.state.pair, self.state.compare if side_by_side else None)
+        ready = all(shown.geometry is not None for shown in self._shown[: len(self.state.slots)])
+        if key != self._framed and ready:
+            self._framed = key
+            self._place_scenes()
+            self.reset_view()
 
     def _on_compare_show(self, which: str) -> None:
         self.state.show_second = which == "B"
@@ -469,9 +481,7 @@ class App:
                 self.score_panel.show(geometry)
             self._draw_stage(slot)
         self.first_drawn.set()
-        if self._viewed_pair != self.state.pair and slot == 0:
-            self._viewed_pair = self.state.pair
-            self.reset_view()
+        self._frame()
         metrics = trace.metrics
         if not metrics.get("pose_success"):
             self._message(
@@ -605,10 +615,12 @@ class App:
             self.scenes[1].hide()
             return
         if self.state.compare_layout == SIDE_BY_SIDE:
+            # B to the right of A as the ground-truth camera sees them, one scene width apart.
             second = self._shown[1].geometry or first
-            shift = (first.extent[0] + second.extent[0]) / 2.0 * (1.0 + SIDE_GAP)
+            right = _rotation(first.gt_camera.wxyz)[:, 0]
+            width = float(max(first.extent.max(), second.extent.max()))
             self.scenes[0].place(np.zeros(3), ready[0])
-            self.scenes[1].place(first.centre - second.centre + np.array([shift, 0.0, 0.0]), ready[1])
+            self.scenes[1].place(first.centre - second.centre + right * width * (1.0 + SIDE_GAP), ready[1])
         else:
             self.scenes[0].place(np.zeros(3), ready[0] and not self.state.show_second)
             self.scenes[1].place(np.zeros(3), ready[1] and self.state.show_second)
@@ -622,13 +634,14 @@ class App:
         forward, up = rotation[:, 2], -rotation[:, 1]
         depth = first.plane_distance / PLANE_FRACTION  # the fragment's median depth
         look_at = first.gt_camera.position + forward * depth
-        back = 0.8
+        back = 1.8 * depth  # from the look-at point: 0.8 depth behind the camera
         if self.state.compare is not None and self.state.compare_layout == SIDE_BY_SIDE:
-            second = self._shown[1].geometry
-            if second is not None:
-                look_at = look_at + self.scenes[1].offset / 2.0
-                back = 0.8 + float(np.linalg.norm(self.scenes[1].offset)) / depth
-        position = first.gt_camera.position - forward * back * depth + up * 0.3 * depth
+            if self._shown[1].geometry is not None:
+                offset = self.scenes[1].offset
+                look_at = look_at + offset / 2.0
+                span = float(np.linalg.norm(offset) + first.extent.max())  # both scenes, side to side
+                back = max(back, 1.4 * span)
+        position = look_at - forward * back + up * 0.3 * depth
         return position, look_at, up
 
     def _clients(self, client: viser.ClientHandle | None) -> list[viser.ClientHandle]:
