@@ -36,6 +36,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         action="store_true",
         help="do not fill in the demo-set metrics and the modality gap behind the current pair",
     )
+    parser.add_argument(
+        "--demo-pairs", type=int, default=100, help="pairs (spread over the split) of the demo-set metrics"
+    )
     return parser.parse_args(argv)
 
 
@@ -43,18 +46,19 @@ def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
     try:
         sources = resolve_sources(args.assets, data=args.data, checkpoints=args.checkpoints, split=args.split)
+        options = AppOptions(
+            host=args.host,
+            port=args.port,
+            cache=args.cache,
+            recordings=args.recordings,
+            device=args.device,
+            threads=args.threads,
+            background=not args.no_background,
+            demo_pairs=args.demo_pairs,
+        )
     except (OSError, ValueError) as error:
         print(f"app.py: error: {error}", file=sys.stderr)
         return 1
-    options = AppOptions(
-        host=args.host,
-        port=args.port,
-        cache=args.cache,
-        recordings=args.recordings,
-        device=args.device,
-        threads=args.threads,
-        background=not args.no_background,
-    )
     return serve(sources, options)
 
 

@@ -562,3 +562,12 @@ def test_app_py_without_a_manifest_says_so_in_one_line(tmp_path):
     assert result.returncode == 1
     lines = result.stderr.strip().splitlines()
     assert len(lines) == 1 and "manifest.json not found" in lines[0] and "--data" in lines[0]
+
+
+@pytest.mark.parametrize(
+    ("changes", "says"),
+    [({"port": 70000}, "--port"), ({"threads": -1}, "--threads"), ({"demo_pairs": -2}, "--demo-pairs")],
+)
+def test_bad_options_name_the_argument(changes, says):
+    with pytest.raises(ValueError, match=says):
+        AppOptions(**changes)

@@ -225,14 +225,14 @@ def score_map_image(scores: np.ndarray, offsets: tuple[int, ...]) -> np.ndarray:
 def pair_metrics_table(rows: list[tuple[str, dict[str, Any], int]]) -> str:
     """Markdown table: one column per checkpoint, the paper's metrics as rows."""
     fields = (
-        ("IR (inlier ratio)", "inlier_ratio", lambda v: _pct(v)),
-        ("correspondences", "num_correspondences", str),
+        ("IR, inlier ratio (%)", "inlier_ratio", _pct),
+        ("fine correspondences", "num_correspondences", str),
         ("RMSE (m)", "rmse", lambda v: _num(v, 3)),
         ("RRE (deg)", "rre", lambda v: _num(v, 2)),
         ("RTE (m)", "rte", lambda v: _num(v, 3)),
         ("registered (RMSE < 0.1 m)", "registered", _yes),
         ("pose estimated", "pose_success", _yes),
-        ("PIR (patch inlier ratio)", "patch_inlier_ratio", lambda v: _pct(v)),
+        ("PIR, patch inlier ratio (%)", "patch_inlier_ratio", _pct),
     )
     header = "| metric | " + " | ".join(name for name, _, _ in rows) + " |"
     rule = "|---|" + "---|" * len(rows)

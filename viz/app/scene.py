@@ -85,8 +85,8 @@ class TraceGeometry:
     coarse_colors: np.ndarray  # (K, 2, 3) uint8 green correct / red wrong
     fine_segments: np.ndarray  # (F, 2, 3) float32 lifted pixel -> point
     fine_colors: np.ndarray  # (F, 2, 3) uint8
-    centre: np.ndarray  # (3,) of the fragment and cameras
-    extent: np.ndarray  # (3,) bounding-box size of the fragment and cameras
+    centre: np.ndarray  # (3,) of the fragment and the ground-truth camera
+    extent: np.ndarray  # (3,) their bounding-box size (1st to 99th percentile of the points)
     point_size: float  # world units, from the fragment's density
     node_scores: np.ndarray = field(repr=False, default=None)  # (M,) best final similarity per node
 
@@ -138,10 +138,9 @@ class TraceGeometry:
             "neutral": neutral,
             "features": trace.backbone.point_colors,
         }
-        cameras = [gt.position] + ([] if est is None else [est.position])
-        bounds = np.concatenate([inputs.points, np.asarray(cameras, dtype=np.float32)])
-        low, high = np.percentile(bounds, 1, axis=0), np.percentile(bounds, 99, axis=0)
-        low, high = np.minimum(low, np.min(cameras, 0)), np.maximum(high, np.max(cameras, 0))
+        # Framing: the fragment and the ground-truth camera. Not the estimate: a wrong one can be far off.
+        low, high = np.percentile(inputs.points, 1, axis=0), np.percentile(inputs.points, 99, axis=0)
+        low, high = np.minimum(low, gt.position), np.maximum(high, gt.position)
         extent = np.maximum(high - low, 1e-3)
         return cls(
             trace=trace,

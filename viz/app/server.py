@@ -58,8 +58,20 @@ class AppOptions:
     device: str = "auto"
     threads: int = 0  # torch threads in the worker, 0: torch's default
     background: bool = True  # fill in the demo-set metrics and the modality gap behind the current pair
+    demo_pairs: int = 100  # the demo-set metrics run on at most this many pairs, spread over the split
     gap_pairs: int = 8  # pairs pooled for the modality gap
     gap_points: int = 1000  # features per modality in the t-SNE / MMD
+
+    def __post_init__(self) -> None:
+        if not 0 <= self.port <= 65535:
+            raise ValueError(f"--port must be in 0..65535, got {self.port}")
+        for name in ("threads", "demo_pairs"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"--{name.replace('_', '-')} must be >= 0, got {getattr(self, name)}")
+        if self.gap_pairs < 1 or self.gap_points < 2:
+            raise ValueError(
+                f"gap_pairs must be >= 1 and gap_points >= 2, got {self.gap_pairs}, {self.gap_points}"
+            )
 
 
 @dataclass
@@ -112,6 +124,7 @@ class App:
         self._geometries: OrderedDict[tuple[int, int], TraceGeometry] = OrderedDict()
         self._errors: dict[tuple[int, int], str] = {}
         self._demo: dict[int, dict[int, tuple[str, dict]]] = {}  # checkpoint -> pair -> (scene, metrics)
+        self._demo_pairs: list[int] = []  # the pairs the demo-set metrics cover
         self._requests: dict[tuple, Any] = {}  # key -> future of the jobs waiting or running
         self._gap: dict[int, Any] = {}
         self._gap_errors: dict[int, str] = {}
@@ -385,6 +398,9 @@ class App:
                 self._message(f"cannot read the pairs of {where}: {_one_line(error)}", error=True)
                 self.controls.pair.options = ["(no pairs)"]
                 return
+            from viz.gap import pair_indices
+
+            self._demo_pairs = pair_indices(len(self.pairs), self.options.demo_pairs)
             labels = [p.label for p in self.pairs]
             self.controls.pair.options = labels
             self.controls.pair.value = labels[0]
@@ -445,12 +461,13 @@ class App:
     def _trace_done(self, checkpoint: int, pair: int, future) -> None:
         if future.cancelled():
             return
-        error = future.exception()
-        trace = None if error is not None else future.result()
-        # Drawing-ready geometry is built before taking the lock: the GUI stays responsive meanwhile.
-        geometry = (
-            TraceGeometry.from_trace(trace) if trace is not None and self._wanted(checkpoint, pair) else None
-        )
+        trace = geometry = error = None
+        try:
+            trace = future.result()
+            # Drawing-ready geometry is built before taking the lock: the GUI stays responsive meanwhile.
+            geometry = TraceGeometry.from_trace(trace) if self._wanted(checkpoint, pair) else None
+        except Exception as caught:  # noqa: BLE001 - shown in the GUI
+            error = caught
         with self._lock:
             self._requests.pop(("trace", checkpoint, pair), None)
             if error is not None:
@@ -460,6 +477,8 @@ class App:
                     self._message(message, error=True)
             else:
                 self._demo.setdefault(checkpoint, {})[pair] = (trace.info.scene_name, dict(trace.metrics))
+                if geometry is None and self._wanted(checkpoint, pair):  # wanted again meanwhile
+                    geometry = TraceGeometry.from_trace(trace)
                 if geometry is not None:
                     self._remember(checkpoint, pair, geometry)
                     for slot, shown in enumerate(self._shown):
@@ -537,7 +556,7 @@ class App:
             self._request_demo(checkpoint)
 
     def _request_demo(self, checkpoint: int) -> None:
-        for pair in range(len(self.pairs)):
+        for pair in self._demo_pairs:
             if pair not in self._demo.get(checkpoint, {}) and (checkpoint, pair) not in self._errors:
                 self._request_trace(checkpoint, pair, BACKGROUND)
 
@@ -597,11 +616,12 @@ class App:
         from viz.app.state import demo_summary
 
         summaries = []
+        demo = set(self._demo_pairs)
         for checkpoint, name in enumerate(self.names):
-            done = self._demo.get(checkpoint, {})
-            failed = sum(1 for c, _ in self._errors if c == checkpoint)
+            done = {p: m for p, m in self._demo.get(checkpoint, {}).items() if p in demo}
+            failed = sum(1 for c, p in self._errors if c == checkpoint and p in demo)
             summary = demo_summary(done.values()) if done else None
-            summaries.append((name, summary, len(done), failed, len(self.pairs)))
+            summaries.append((name, summary, len(done), failed, len(demo)))
         self.metrics_panel.show_demo(summaries)
 
     def _place_scenes(self) -> None:
@@ -640,7 +660,7 @@ class App:
                 offset = self.scenes[1].offset
                 look_at = look_at + offset / 2.0
                 span = float(np.linalg.norm(offset) + first.extent.max())  # both scenes, side to side
-                back = max(back, 1.4 * span)
+                back = max(back, 1.1 * span)
         position = look_at - forward * back + up * 0.3 * depth
         return position, look_at, up
 
