@@ -15,7 +15,7 @@ match dots stay visible: pixel ``u`` maps to texel ``(u + 0.5) * s - 0.5``, the 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
 import cv2
@@ -24,6 +24,7 @@ import numpy as np
 from b23d.geometry import apply_transform, backproject, invert_transform
 from viz import colors
 from viz.app.state import (
+    BEST_NODES,
     COLOR_BY_HEIGHT,
     COLOR_BY_SCORE,
     COLOR_BY_STAGE,
@@ -88,7 +89,7 @@ class TraceGeometry:
     centre: np.ndarray  # (3,) of the fragment and the ground-truth camera
     extent: np.ndarray  # (3,) their bounding-box size (1st to 99th percentile of the points)
     point_size: float  # world units, from the fragment's density
-    node_scores: np.ndarray = field(repr=False, default=None)  # (M,) best final similarity per node
+    node_scores: np.ndarray  # (M,) best final similarity per node, NaN for invalid nodes
 
     @classmethod
     def from_trace(cls, trace: Trace) -> TraceGeometry:
@@ -245,7 +246,9 @@ class CheckpointScene:
             f"{root}/selected_patch_matches", dummy_segments, SELECTED, thickness=2.5,
             thickness_units="screen", visible=False,
         )  # fmt: skip
-        self.labels = [scene.add_label(f"{root}/best_patches/label_{i}", "", visible=False) for i in range(8)]
+        self.labels = [
+            scene.add_label(f"{root}/best_patches/label_{i}", "", visible=False) for i in range(BEST_NODES)
+        ]
         self.title = scene.add_label(f"{root}/title", "", visible=False)
         for handle, camera in (
             (self.image_plane, "gt"),
