@@ -60,11 +60,6 @@ class AppState:
     scale: int = 0  # patch scale of the variance overlay and of clicks
     selected_token: int | None = None  # the clicked image patch (layout token index)
 
-    def step(self, delta: int) -> int:
-        """Move the stage by ``delta``, clamped to the valid range; returns the new stage."""
-        self.stage = int(np.clip(self.stage + delta, 0, len(STAGES) - 1))
-        return self.stage
-
     @property
     def slots(self) -> tuple[int, ...]:
         """The checkpoints on screen: (checkpoint,) or (checkpoint, compare)."""
