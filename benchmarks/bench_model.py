@@ -10,8 +10,9 @@ Measures, each in a fresh subprocess so the peak-RSS delta belongs to one measur
   ``torch.mm`` FLOP/s on 2048x2048 float32, measured in the same run.
 
 Inputs are the synthetic plane scene of ``tests/test_model.py`` at each preset's image size and point
-budget. The loss is the project's total loss when :mod:`b23d.losses` provides it, else a proxy touching
-every output the losses read. Run it alone (the figures are wall times):
+budget. The training step uses the project's total loss (:class:`b23d.losses.total.B23DLoss`, ground
+truth built per step). Run it alone (wall times are only meaningful on an idle machine; CPU times are
+printed too):
 
     .venv/bin/python benchmarks/bench_model.py [--device cuda] [--repeats 5] [--profile]
 """
@@ -28,7 +29,6 @@ import time
 from pathlib import Path
 
 import torch
-import torch.nn.functional as F
 from torch.utils.flop_counter import FlopCounterMode
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -64,18 +64,10 @@ def matmul_flops_per_second(device: str, size: int = 2048, repeats: int = 10) ->
 
 
 def _loss(sample, out, config):
-    """The project's total loss when it exists, else a proxy on every output the losses read."""
-    try:
-        from b23d.losses import compute_losses  # type: ignore[attr-defined]
-    except ImportError:
-        compute_losses = None
-    if compute_losses is not None:
-        return compute_losses(sample, out, config).total
-    loss = out.scores.square().mean() + out.backbone.image_fine.square().mean()
-    loss = loss + out.backbone.point_fine.square().mean() + out.entropies.sum()
-    if out.amam is not None:
-        loss = loss + F.cross_entropy(out.amam.logits, out.amam.labels)
-    return loss
+    """The total training loss, targets included."""
+    from b23d.losses.total import B23DLoss
+
+    return B23DLoss(config)(out, sample).total
 
 
 def worker(preset: str, mode: str, device: str, repeats: int, profile: bool) -> dict:
@@ -120,13 +112,14 @@ def worker(preset: str, mode: str, device: str, repeats: int, profile: bool) -> 
     run()  # warm-up
     for times in stage_times.values():
         times.clear()
-    totals = []
+    totals, cpu_totals = [], []
     for _ in range(repeats):
         _sync(device)
-        start = time.perf_counter()
+        start, cpu_start = time.perf_counter(), time.process_time()
         run()
         _sync(device)
         totals.append(time.perf_counter() - start)
+        cpu_totals.append(time.process_time() - cpu_start)
     rss_after = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
     counter = FlopCounterMode(display=False)
     with counter:
@@ -135,6 +128,7 @@ def worker(preset: str, mode: str, device: str, repeats: int, profile: bool) -> 
         "preset": preset,
         "mode": mode,
         "seconds": statistics.median(totals),
+        "cpu_seconds": statistics.median(cpu_totals),  # all threads; wall ~ this / threads when idle
         "stage_ms": {k: 1e3 * statistics.median(v) for k, v in stage_times.items() if v},
         "flops": counter.get_total_flops(),
         "peak_rss_delta_mb": (rss_after - rss_before) / 1024,  # ru_maxrss is in KiB on Linux
@@ -188,7 +182,10 @@ def main() -> None:
             f"peak RSS +{r['peak_rss_delta_mb']:.0f} MB"
             + (f", CUDA peak {r['cuda_peak_mb']:.0f} MB" if r["cuda_peak_mb"] is not None else "")
         )
-        print(f"  {r['params_m']:.2f} M parameters, points per level {r['points_per_level']}")
+        print(
+            f"  CPU time {r['cpu_seconds'] * 1e3:.0f} ms (all threads), {r['params_m']:.2f} M parameters, "
+            f"points per level {r['points_per_level']}"
+        )
         stages = ", ".join(f"{k} {v:.0f}" for k, v in r["stage_ms"].items())
         print(f"  forward stages (ms): {stages}")
 

@@ -11,6 +11,7 @@ import torch.nn.functional as F
 from scipy.spatial.transform import Rotation
 
 from b23d import build_model as package_build_model
+from b23d.config import get_config
 from b23d.data.sample import PairSample
 from b23d.geometry import apply_transform, backproject, invert_transform, make_transform, pixel_grid
 from b23d.model.b23dnet import B23DNet, build_model
@@ -38,7 +39,7 @@ TINY = dict(
 )
 
 
-def plane_pair(height: int = 160, width: int = 240, num_points: int = 2000, seed: int = 0) -> PairSample:
+def plane_pair(height: int = 160, width: int = 240, num_points: int = 1500, seed: int = 0) -> PairSample:
     """A camera in front of a back wall, a floor and a left wall with a 3D checker texture."""
     rng = np.random.default_rng(seed)
     focal = 0.9 * width
@@ -69,6 +70,15 @@ def plane_pair(height: int = 160, width: int = 240, num_points: int = 2000, seed
 def tiny_model(preset: str = "synth-small", ablation: str = "full", **overrides) -> B23DNet:
     torch.manual_seed(0)
     return build_model(preset, ablation, **(TINY | overrides))
+
+
+@pytest.fixture(scope="module", autouse=True)
+def one_thread():
+    """Tiny models run faster on one intra-op thread than on a pool fighting for two shared cores."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
 
 
 @pytest.fixture(scope="module")
@@ -132,7 +142,7 @@ def test_forward_shapes_synth_small(model, sample):
 @pytest.mark.parametrize("preset", ["paper-rgbdv2", "paper-7scenes"])
 def test_forward_shapes_paper_presets_at_reduced_size(preset, sample):
     model = tiny_model(preset)
-    assert model.config.matching == build_model(preset, **TINY).config.matching
+    assert model.config.matching == get_config(preset).matching  # the preset's own matching numbers
     check_shapes(model, sample, model.predict(sample))
 
 
@@ -297,14 +307,15 @@ def test_empty_cloud_is_a_clear_error(model, sample):
         model.predict(dataclasses.replace(sample, points=torch.zeros(0, 3)))
 
 
-def test_large_cloud_is_subsampled_deterministically(model):
-    big = plane_pair(num_points=4000, seed=3)
-    first, second = model.predict(big), model.predict(big)
-    assert len(first.points) == model.config.point_backbone.max_points
+def test_large_cloud_is_subsampled_deterministically(sample):
+    model = tiny_model(point_backbone__max_points=1000)
+    first, second = model.predict(sample), model.predict(sample)
+    assert len(first.points) == 1000
     assert torch.equal(first.point_input_indices, second.point_input_indices)
-    assert torch.equal(first.points, big.points[first.point_input_indices])
-    small = model.predict(plane_pair(num_points=1000, seed=3))
-    assert small.point_input_indices is None and len(small.points) == 1000
+    assert torch.equal(first.points, sample.points[first.point_input_indices])
+    small = dataclasses.replace(sample, points=sample.points[:900])
+    out = model.predict(small)
+    assert out.point_input_indices is None and len(out.points) == 900
 
 
 def test_state_dict_holds_only_weights_and_round_trips(model, sample):
@@ -313,3 +324,76 @@ def test_state_dict_holds_only_weights_and_round_trips(model, sample):
     copy = tiny_model()
     copy.load_state_dict(model.state_dict())
     assert torch.equal(copy.predict(sample).scores, model.predict(sample).scores)
+
+
+# --------------------------------------------------------------------------- overfitting one pair
+
+
+# A 2000-point fragment is sparse for 5 cm voxels (nodes would hold ~4 points): double every radius.
+OVERFIT = {
+    "point_backbone__max_points": 2000,
+    "point_backbone__voxel_size": 0.1,
+    "point_backbone__init_radius": 0.125,
+    "point_backbone__init_sigma": 0.1,
+}
+
+
+@pytest.fixture(scope="module")
+def overfit_run(tiny_prepared, tiny_model_overrides) -> dict:
+    """150 Adam steps on one generated pair; losses and match quality before and after."""
+    from b23d.data.dataset import PairDataset
+    from b23d.losses.total import B23DLoss
+    from b23d.metrics import inlier_ratio, patch_inlier_ratio
+
+    model = tiny_model(**(tiny_model_overrides | OVERFIT))
+    config = model.config
+    pair = PairDataset(tiny_prepared, "train", image_size=config.image_size, max_points=2000)[0]
+    criterion = B23DLoss(config)
+    optimizer = torch.optim.Adam(model.parameters(), lr=1e-3)
+    generator = torch.Generator().manual_seed(0)
+
+    def match_quality() -> tuple[float, float]:
+        # An untrained net's fine features rarely reach cos 0.75: count weaker matches too.
+        model.fine_matching.min_similarity = 0.3
+        out = model.predict(pair)
+        model.fine_matching.min_similarity = config.matching.fine_min_similarity
+        fine = inlier_ratio(
+            out.fine.pixels, out.fine.points, pair.depth, pair.intrinsics, pair.cloud_to_image
+        )
+        patch_targets, _ = criterion.targets(out, pair)
+        return fine, patch_inlier_ratio(out.coarse.image_indices, out.coarse.node_indices, patch_targets)
+
+    before = match_quality()
+    history = []
+    model.train()
+    for _ in range(150):
+        optimizer.zero_grad()
+        terms = criterion(model(pair), pair, generator=generator)
+        terms.total.backward()
+        optimizer.step()
+        history.append([terms.total.item(), terms.coarse.item(), terms.fine.item()])
+    after = match_quality()
+    return {
+        "first": history[0],
+        "last": np.mean(history[-10:], axis=0).tolist(),  # (total, coarse, fine)
+        "fine_ir": (before[0], after[0]),
+        "patch_ir": (before[1], after[1]),
+    }
+
+
+@pytest.mark.slow
+def test_overfitting_one_pair_lowers_the_loss_and_improves_patch_matches(overfit_run):
+    first, last = overfit_run["first"], overfit_run["last"]
+    assert last[0] <= 0.5 * first[0], overfit_run  # total loss
+    assert last[1] < first[1] and last[2] < first[2], overfit_run  # coarse and fine circle losses
+    assert overfit_run["patch_ir"][1] > overfit_run["patch_ir"][0], overfit_run
+
+
+@pytest.mark.slow
+@pytest.mark.xfail(
+    strict=True,
+    reason="known: in 150-300 steps the fine circle loss parks at its equal-distance point (~1.08) and "
+    "the fine features do not separate, so the fine inlier ratio stays at 0 (see the model report)",
+)
+def test_overfitting_one_pair_raises_the_fine_inlier_ratio(overfit_run):
+    assert overfit_run["fine_ir"][1] > overfit_run["fine_ir"][0], overfit_run
