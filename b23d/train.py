@@ -14,6 +14,7 @@ from __future__ import annotations
 import argparse
 import importlib
 import json
+import math
 import os
 import random
 import time
@@ -67,6 +68,7 @@ class TrainConfig:
     device: str = "auto"
     optim: OptimConfig = field(default_factory=OptimConfig)
     max_bad_steps: int = 20  # consecutive non-finite losses before training stops
+    time_limit_minutes: float | None = None  # stop (with a final checkpoint) after this much wall time
     callbacks: tuple[str, ...] = ()  # "module:factory" specs, e.g. the viz package's Rerun logger
     progress: bool = True
     model_overrides: dict[str, Any] = field(default_factory=dict)
@@ -293,6 +295,11 @@ class Trainer:
             )
         steps_per_epoch = len(self.sampler)
         total_steps = config.max_steps or steps_per_epoch * config.optim.epochs
+        deadline = (
+            math.inf
+            if config.time_limit_minutes is None
+            else time.monotonic() + 60 * config.time_limit_minutes
+        )
         for callback in self.callbacks:
             if hasattr(callback, "on_start"):
                 callback.on_start(self)
@@ -337,7 +344,7 @@ class Trainer:
                             callback.on_step(self, record, output, sample)
                 if self.step % config.checkpoint_every == 0:
                     last_saved, saved_step = self.save(), self.step
-                if self.step >= total_steps:
+                if self.step >= total_steps or self._out_of_time(deadline):
                     break
             else:
                 self.epoch += 1
@@ -351,6 +358,13 @@ class Trainer:
             if hasattr(callback, "on_end"):
                 callback.on_end(self)
         return last_saved
+
+    def _out_of_time(self, deadline: float) -> bool:
+        """Whether the wall-time budget is spent; ranks agree (rank 0's clock decides)."""
+        flag = torch.tensor([float(time.monotonic() >= deadline)], device=self.device)
+        if self.distributed:
+            dist.broadcast(flag, src=0)
+        return bool(flag[0])
 
     def _skip_bad_step(self, index: int) -> None:
         self.bad_steps_total += 1
@@ -377,6 +391,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", required=True, type=Path, help="run folder: metrics.jsonl, checkpoints/")
     parser.add_argument("--ablation", default="full", choices=["BL", "M1", "M2", "M3", "full"])
     parser.add_argument("--max-steps", type=int, default=None, help="stop after this many optimiser steps")
+    parser.add_argument(
+        "--time-limit",
+        type=float,
+        default=None,
+        metavar="MINUTES",
+        help="stop after this much wall time, with a final checkpoint",
+    )
     parser.add_argument("--epochs", type=int, default=None, help="override the preset's number of epochs")
     parser.add_argument("--lr", type=float, default=None, help="override the preset's learning rate")
     parser.add_argument("--resume", action="store_true", help="continue from the newest checkpoint in --out")
@@ -431,6 +452,7 @@ def main(args: argparse.Namespace) -> int:
         out=args.out,
         ablation=args.ablation,
         max_steps=args.max_steps,
+        time_limit_minutes=args.time_limit,
         resume=args.resume,
         seed=args.seed,
         checkpoint_every=args.checkpoint_every,

@@ -148,3 +148,9 @@ def test_resume_refuses_a_checkpoint_of_another_ablation(tiny_prepared, tmp_path
     run(_config(tiny_prepared, out, max_steps=1))
     with pytest.raises(ValueError, match="ablation"):
         Trainer(_config(tiny_prepared, out, max_steps=2, resume=True, ablation="BL"))
+
+
+def test_time_limit_stops_with_a_final_checkpoint(tiny_prepared, tmp_path):
+    out = tmp_path / "timed"
+    final = run(_config(tiny_prepared, out, max_steps=50, checkpoint_every=100, time_limit_minutes=0.0))
+    assert final is not None and load_checkpoint(final).step == 1  # the budget is checked after each step
