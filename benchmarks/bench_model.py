@@ -14,7 +14,9 @@ budget. The training step uses the project's total loss (:class:`b23d.losses.tot
 truth built per step). Run it alone (wall times are only meaningful on an idle machine; CPU times are
 printed too):
 
-    .venv/bin/python benchmarks/bench_model.py [--device cuda] [--repeats 5] [--profile]
+    .venv/bin/python benchmarks/bench_model.py [--device cuda] [--repeats 5] [--threads 1] [--profile]
+
+On a shared machine ``--threads 1`` gives the steadiest figures (a contended two-thread pool spins).
 """
 
 from __future__ import annotations
@@ -152,9 +154,12 @@ def main() -> None:
     )
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--repeats", type=int, default=5)
+    parser.add_argument("--threads", type=int, default=None, help="torch intra-op threads (default: torch's)")
     parser.add_argument("--profile", action="store_true", help="print the top ops of each measurement")
     parser.add_argument("--worker", nargs=2, metavar=("PRESET", "MODE"), help=argparse.SUPPRESS)
     args = parser.parse_args()
+    if args.threads:
+        torch.set_num_threads(args.threads)
     if args.worker:
         print(json.dumps(worker(*args.worker, args.device, args.repeats, args.profile)))
         return
@@ -167,6 +172,7 @@ def main() -> None:
     for preset, mode, repeats in jobs:
         command = [sys.executable, __file__, "--worker", preset, mode, "--device", args.device]
         command += ["--repeats", str(repeats)] + (["--profile"] if args.profile else [])
+        command += ["--threads", str(torch.get_num_threads())]
         done = subprocess.run(command, capture_output=True, text=True, check=False)
         if done.returncode != 0:
             print(f"{preset} {mode}: failed\n{done.stderr}")
