@@ -302,7 +302,7 @@ def _synth_small() -> ModelConfig:
         image_backbone=ImageBackboneConfig(channels=(32, 64, 128), output_channels=32, norm_groups=8),
         point_backbone=PointBackboneConfig(
             max_points=8000,
-            neighbor_limits=(24, 28, 28, 28),
+            neighbor_limits=(7, 25, 39, 38),  # calibrate_neighbor_limits on the benchmark train split
             init_channels=16,
             widths=(32, 64, 128, 256),
             output_channels=32,
