@@ -1,0 +1,130 @@
+"""Build ``assets/``: a few test pairs of the generated benchmark and compact checkpoints, with a manifest.
+
+    .venv/bin/python scripts/make_demo_assets.py --bench runs/synth-bench --pairs 8
+
+Reads the prepared benchmark (``scripts/make_synth_benchmark.sh``) and the ``full`` and ``BL`` training
+runs inside it; writes ``assets/demo/`` (the chosen test pairs in the prepared layout, self-contained)
+and float16 safetensors of the ``full`` model untrained (its seed-0 initialisation), in training and
+trained, and of ``BL`` trained, plus ``assets/manifest.json`` saying which command made each file.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shutil
+import sys
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from b23d.checkpoint import export_compact, load_checkpoint
+from b23d.config import to_dict
+from b23d.data.safe_pickle import safe_dump_pickle, safe_load_pickle
+from b23d.fileio import atomic_write_text
+from b23d.model.b23dnet import B23DNet
+from b23d.train import latest_checkpoint
+
+TRAIN_COMMAND = (
+    "b23d train --preset synth-small --data {data} --out {run} --ablation {ablation} --seed 0 "
+    "--checkpoint-every 500 --time-limit 55"
+)
+
+
+def _pick_pairs(entries: list[dict], count: int) -> list[int]:
+    """About ``count`` pairs spread evenly over the test scenes and over each scene's sequence."""
+    by_scene: dict[str, list[int]] = {}
+    for index, entry in enumerate(entries):
+        by_scene.setdefault(entry["scene_name"], []).append(index)
+    per_scene = -(-count // len(by_scene))  # ceil
+    chosen = []
+    for indices in by_scene.values():
+        picks = np.linspace(0, len(indices) - 1, min(per_scene, len(indices))).round().astype(int)
+        chosen += [indices[i] for i in sorted(set(picks.tolist()))]
+    return sorted(chosen[:count])
+
+
+def copy_pairs(prepared: Path, out: Path, count: int) -> tuple[Path, int]:
+    metadata = prepared / "metadata" / "test-full.pkl"
+    entries = safe_load_pickle(metadata)
+    chosen = [entries[i] for i in _pick_pairs(entries, count)]
+    for entry in chosen:
+        for key in ("image_file", "depth_file", "cloud_file"):
+            target = out / "data" / entry[key]
+            target.parent.mkdir(parents=True, exist_ok=True)
+            shutil.copyfile(prepared / "data" / entry[key], target)
+        intrinsics = Path(entry["scene_name"]) / "camera-intrinsics.txt"
+        shutil.copyfile(prepared / "data" / intrinsics, out / "data" / intrinsics)
+    safe_dump_pickle(chosen, out / "metadata" / "test-full.pkl")
+    return out, len(chosen)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--bench", type=Path, default=Path("runs/synth-bench"))
+    parser.add_argument("--assets", type=Path, default=Path("assets"))
+    parser.add_argument("--pairs", type=int, default=8)
+    parser.add_argument("--in-training-step", type=int, default=500)
+    args = parser.parse_args(argv)
+    prepared = args.bench / "prepared"
+    demo = args.assets / "demo"
+    if demo.exists():
+        shutil.rmtree(demo)
+    _, pairs = copy_pairs(prepared, demo, args.pairs)
+
+    checkpoints = []
+    full_run, bl_run = args.bench / "full", args.bench / "BL"
+    trained = load_checkpoint(latest_checkpoint(full_run))
+    # Untrained: the seed-0 initialisation the full run started from (Trainer seeds torch with --seed).
+    torch.manual_seed(0)
+    untrained_state = B23DNet(trained.config).state_dict()
+    sources = [
+        (
+            "untrained",
+            untrained_state,
+            trained.config,
+            0,
+            "full",
+            "the seed-0 initialisation of " + str(full_run),
+        ),
+        (
+            "in-training",
+            *_state(full_run / "checkpoints" / f"step-{args.in_training_step:07d}.pt"),
+            "full",
+            None,
+        ),
+        ("trained", trained.model_state, trained.config, trained.step, "full", None),
+        ("BL", *_state(latest_checkpoint(bl_run)), "BL", None),
+    ]
+    for name, state, config, step, ablation, note in sources:
+        path = args.assets / f"{name}.safetensors"
+        run = full_run if ablation == "full" else bl_run
+        command = TRAIN_COMMAND.format(data=prepared, run=run, ablation=ablation)
+        export_compact(path, config=config, model_state=state, step=step)
+        checkpoints.append({
+            "name": name, "path": path.name, "ablation": ablation, "step": step,
+            "command": note or command, "size_mb": round(path.stat().st_size / 2**20, 2),
+        })  # fmt: skip
+    manifest = {
+        "data": "demo",
+        "split": "test",
+        "pairs": pairs,
+        "data_command": f"bash scripts/make_synth_benchmark.sh {args.bench} && "
+        f"python scripts/make_demo_assets.py --bench {args.bench} --pairs {args.pairs}",
+        "model": to_dict(trained.config)["name"],
+        "checkpoints": checkpoints,
+    }
+    atomic_write_text(args.assets / "manifest.json", json.dumps(manifest, indent=2) + "\n")
+    total = sum(p.stat().st_size for p in args.assets.rglob("*") if p.is_file()) / 2**20
+    print(f"wrote {args.assets}: {pairs} pairs, {len(checkpoints)} checkpoints, {total:.1f} MB in all")
+    return 0
+
+
+def _state(path: Path) -> tuple[dict, object, int]:
+    checkpoint = load_checkpoint(path)
+    return checkpoint.model_state, checkpoint.config, checkpoint.step
+
+
+if __name__ == "__main__":
+    sys.exit(main())
