@@ -2,14 +2,12 @@
 
 import os
 import pickle
-from pathlib import Path
 
 import pytest
 import torch
 
 from b23d.checkpoint import (
     CheckpointError,
-    atomic_write,
     check_compatible,
     export_compact,
     load_checkpoint,
@@ -102,26 +100,3 @@ def test_weights_that_do_not_fit_are_named(tmp_path):
     )
     with pytest.raises(CheckpointError, match="missing|unexpected"):
         load_model_state(torch.nn.Linear(2, 2), load_checkpoint(path))
-
-
-def test_atomic_write_keeps_the_previous_file_when_the_writer_dies(tmp_path):
-    target = tmp_path / "keep.txt"
-    target.write_text("previous")
-
-    def dies_halfway(tmp: Path) -> None:
-        tmp.write_text("half")
-        raise KeyboardInterrupt
-
-    with pytest.raises(KeyboardInterrupt):
-        atomic_write(target, dies_halfway)
-    assert target.read_text() == "previous"
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["keep.txt"]
-
-
-def test_atomic_write_gives_the_usual_file_mode(tmp_path):
-    umask = os.umask(0o022)
-    try:
-        atomic_write(tmp_path / "f.txt", lambda tmp: tmp.write_text("x"))
-    finally:
-        os.umask(umask)
-    assert (tmp_path / "f.txt").stat().st_mode & 0o777 == 0o644

@@ -14,14 +14,14 @@ from hypothesis import strategies as st
 
 from b23d import cli
 from b23d.data.synth import SynthConfig, generate, rebuild_scene
-from b23d.data.synth.config import CameraIntrinsics
+from b23d.data.synth.config import CameraIntrinsics, layout_camera
 from b23d.data.synth.generate import CLOUD_POINTS
 from b23d.data.synth.render import Renderer, projector_visibility
 from b23d.data.synth.scene import Material, MeshBuilder
 from b23d.data.synth.sensor_noise import kinect_depth
 from b23d.data.synth.textures import texture_library
 from b23d.data.synth.trajectory import ROOM, TABLETOP, handheld_trajectory
-from b23d.data.synth.writers import atomic_write, encode_depth
+from b23d.data.synth.writers import encode_depth
 from b23d.geometry import (
     apply_transform,
     check_rigid,
@@ -243,7 +243,7 @@ def test_trajectories_stay_in_free_space_and_look_at_the_scene(seed, layout):
     scene = rebuild_scene(layout, seed)
     style = ROOM if layout == "7scenes" else TABLETOP
     poses = handheld_trajectory(scene, np.random.default_rng(seed), 200, style)
-    camera = CameraIntrinsics.for_layout(layout, 32, 24)
+    camera = layout_camera(layout, 32, 24)
     renderer = Renderer(scene, texture_library(), camera)
     positions = poses[:, :3, 3]
     assert (positions > 0.2).all() and (positions < scene.size - 0.2).all()
@@ -299,7 +299,7 @@ def test_box_normals_point_outwards_and_match_winding():
 
 def test_projector_shadows_match_ray_casting():
     scene = rebuild_scene("7scenes", 123)
-    camera = CameraIntrinsics.for_layout("7scenes", 160, 120)
+    camera = layout_camera("7scenes", 160, 120)
     renderer = Renderer(scene, texture_library(), camera)
     pose = handheld_trajectory(scene, np.random.default_rng(0), 1)[0]
     view = renderer.render(pose, projector_baseline=0.075)
@@ -412,11 +412,3 @@ def test_api_rejects_non_integer_sizes(tmp_path):
         generate(small("7scenes", tmp_path, width=80.0))
     with pytest.raises(ValueError, match="--height"):
         generate(small("7scenes", tmp_path, height=True))
-
-
-def test_atomic_write_leaves_nothing_on_failure(tmp_path):
-    with pytest.raises(TypeError):
-        atomic_write(tmp_path / "x.bin", object())  # type: ignore[arg-type]
-    assert list(tmp_path.iterdir()) == []
-    atomic_write(tmp_path / "x.bin", b"ok")
-    assert (tmp_path / "x.bin").read_bytes() == b"ok"

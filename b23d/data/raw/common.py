@@ -8,13 +8,13 @@ for anything that makes the frame unusable, so ``prepare`` can skip it with a on
 from __future__ import annotations
 
 import json
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 from pathlib import Path
 
 import cv2
 import numpy as np
 
-from b23d.geometry import NotRigidError, check_rigid, intrinsics_matrix
+from b23d.geometry import NotRigidError, check_rigid, intrinsics_matrix, scale_intrinsics
 
 
 class BadFrameError(ValueError):
@@ -36,6 +36,15 @@ class CameraIntrinsics:
     def matrix(self) -> np.ndarray:
         """(3, 3) float64 pinhole matrix."""
         return intrinsics_matrix(self.fx, self.fy, self.cx, self.cy)
+
+    def resized(self, width: int, height: int) -> CameraIntrinsics:
+        """The same camera for an image resized to ``width`` x ``height`` (see scale_intrinsics)."""
+        k = scale_intrinsics(self.matrix, width / self.width, height / self.height)
+        return CameraIntrinsics(width, height, float(k[0, 0]), float(k[1, 1]), float(k[0, 2]), float(k[1, 2]))
+
+    def as_dict(self) -> dict[str, float | int]:
+        """``{"width", "height", "fx", "fy", "cx", "cy"}``, the ``intrinsics.json`` format."""
+        return {f.name: getattr(self, f.name) for f in fields(self)}
 
     @classmethod
     def from_json(cls, path: Path) -> CameraIntrinsics:

@@ -8,44 +8,20 @@ from pathlib import Path
 
 import numpy as np
 
-from b23d.geometry import intrinsics_matrix, scale_intrinsics
+from b23d.data.raw import rgbdv2, sevenscenes
+from b23d.data.raw.common import CameraIntrinsics
 
 LAYOUTS = ("7scenes", "rgbdv2")
 ROLES = ("mixed", "train", "val", "test")
 DEPTH_NOISE = ("kinect", "none")
 DEFAULT_WIDTH, DEFAULT_HEIGHT = 640, 480
-# Depth-camera intrinsics of the real datasets at 640x480 (DESIGN.md section 5).
-DEFAULT_FOCAL = {"7scenes": 585.0, "rgbdv2": 570.3}
-DEFAULT_CENTRE = (320.0, 240.0)
 SCENE_PREFIX = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.]*$")
 
 
-@dataclass(frozen=True)
-class CameraIntrinsics:
-    """A pinhole camera in the project's pixel-centre convention (see :mod:`b23d.geometry`)."""
-
-    width: int
-    height: int
-    fx: float
-    fy: float
-    cx: float
-    cy: float
-
-    @classmethod
-    def for_layout(cls, layout: str, width: int = DEFAULT_WIDTH, height: int = DEFAULT_HEIGHT):
-        """The real dataset's camera, scaled to ``width`` x ``height`` when that is not 640x480."""
-        f = DEFAULT_FOCAL[layout]
-        k = intrinsics_matrix(f, f, *DEFAULT_CENTRE)
-        k = scale_intrinsics(k, width / DEFAULT_WIDTH, height / DEFAULT_HEIGHT)
-        return cls(width, height, float(k[0, 0]), float(k[1, 1]), float(k[0, 2]), float(k[1, 2]))
-
-    @property
-    def matrix(self) -> np.ndarray:
-        """(3, 3) float64 pinhole matrix."""
-        return intrinsics_matrix(self.fx, self.fy, self.cx, self.cy)
-
-    def as_dict(self) -> dict[str, float | int]:
-        return {f.name: getattr(self, f.name) for f in fields(self)}
+def layout_camera(layout: str, width: int = DEFAULT_WIDTH, height: int = DEFAULT_HEIGHT) -> CameraIntrinsics:
+    """The real dataset's camera (its readers' defaults), scaled to ``width`` x ``height``."""
+    default = {"7scenes": sevenscenes.DEFAULT_INTRINSICS, "rgbdv2": rgbdv2.DEFAULT_INTRINSICS}[layout]
+    return default if (width, height) == (default.width, default.height) else default.resized(width, height)
 
 
 @dataclass(frozen=True)
@@ -124,7 +100,7 @@ class SynthConfig:
 
     @property
     def camera(self) -> CameraIntrinsics:
-        return CameraIntrinsics.for_layout(self.layout, self.width, self.height)
+        return layout_camera(self.layout, self.width, self.height)
 
     @property
     def default_size(self) -> bool:

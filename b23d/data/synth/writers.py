@@ -3,37 +3,19 @@
 from __future__ import annotations
 
 import json
-import os
 import shutil
-import tempfile
 from pathlib import Path
 
 import cv2
 import numpy as np
 
 from b23d.data.synth.config import CameraIntrinsics
+from b23d.fileio import atomic_write_bytes, atomic_write_text
 from b23d.geometry import rotation_to_quaternion
 
 SEVEN_SCENES_INVALID = 65535  # 7-Scenes marks missing depth with 65535 (millimetres otherwise)
 # Huffman-only deflate: lossless, the fastest to encode here, and smaller than level 1 on noisy images.
 PNG_FLAGS = [cv2.IMWRITE_PNG_COMPRESSION, 1, cv2.IMWRITE_PNG_STRATEGY, cv2.IMWRITE_PNG_STRATEGY_HUFFMAN_ONLY]
-
-
-def atomic_write(path: Path, data: bytes) -> None:
-    """Write via a temporary file in the same folder and ``os.replace``: a kill leaves no half file."""
-    path = Path(path)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as handle:
-            handle.write(data)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-
-
-def atomic_write_text(path: Path, text: str) -> None:
-    atomic_write(path, text.encode("utf-8"))
 
 
 def png_bytes(image: np.ndarray, path: Path) -> bytes:
@@ -45,7 +27,7 @@ def png_bytes(image: np.ndarray, path: Path) -> bytes:
 
 def write_colour(path: Path, rgb: np.ndarray) -> None:
     """(H, W, 3) uint8 RGB -> 8-bit PNG (OpenCV writes BGR)."""
-    atomic_write(path, png_bytes(np.ascontiguousarray(rgb[:, :, ::-1]), path))
+    atomic_write_bytes(path, png_bytes(np.ascontiguousarray(rgb[:, :, ::-1]), path))
 
 
 def encode_depth(depth: np.ndarray, units_per_metre: float, invalid: int) -> np.ndarray:
@@ -58,7 +40,7 @@ def encode_depth(depth: np.ndarray, units_per_metre: float, invalid: int) -> np.
 
 
 def write_depth(path: Path, depth: np.ndarray, units_per_metre: float, invalid: int) -> None:
-    atomic_write(path, png_bytes(encode_depth(depth, units_per_metre, invalid), path))
+    atomic_write_bytes(path, png_bytes(encode_depth(depth, units_per_metre, invalid), path))
 
 
 def write_intrinsics(folder: Path, camera: CameraIntrinsics) -> None:
@@ -80,7 +62,7 @@ def write_ply(path: Path, points: np.ndarray, colours: np.ndarray) -> None:
         f"element vertex {len(points)}\nproperty float x\nproperty float y\nproperty float z\n"
         "property uchar red\nproperty uchar green\nproperty uchar blue\nend_header\n"
     )
-    atomic_write(path, header.encode("ascii") + records.tobytes())
+    atomic_write_bytes(path, header.encode("ascii") + records.tobytes())
 
 
 def clear(path: Path) -> None:
