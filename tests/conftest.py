@@ -7,9 +7,19 @@
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 import pytest
+
+
+def pytest_configure(config) -> None:
+    # The tests run tiny models, for which torch's inter-op threads cost more than they give (and on a
+    # busy 2-core machine, busy-waiting threads make a step several times slower).
+    if "OMP_NUM_THREADS" not in os.environ:
+        import torch
+
+        torch.set_num_threads(1)
 
 TINY_MODEL_OVERRIDES = {
     "image_size": (120, 160),
