@@ -1,0 +1,122 @@
+"""The paper's claim on the uncertainty layer, measured: do wrongly matched image patches get higher variance?
+
+    python -m viz.uncertainty_auroc --checkpoint CK --data DIR [--split test] [--pairs N] [--json OUT]
+
+For every coarse match of every pair (eval mode, the variance is the model's, its correctness the ground
+truth's: the patches overlap), the matched image patch's variance (channel mean, on its own scale's map)
+scores how likely the match is wrong. The AUROC of that score against the ground truth is 0.5 for a
+variance that says nothing and 1.0 when every wrong match has a higher variance than every correct one.
+Scales are pooled after normalising each scale's variances by their median over the split, since the
+three layers' variances live on different ranges.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+
+
+@dataclass
+class AurocResult:
+    checkpoint: str
+    split: str
+    pairs: int
+    matches: int
+    wrong: int
+    auroc: float | None  # pooled over scales; None when all matches are right or all wrong
+    auroc_per_scale: dict[str, float | None]
+    mean_variance_correct: float | None
+    mean_variance_wrong: float | None
+
+
+def _auroc(score: np.ndarray, positive: np.ndarray) -> float | None:
+    from sklearn.metrics import roc_auc_score
+
+    if positive.all() or not positive.any():
+        return None
+    return float(roc_auc_score(positive, score))
+
+
+def match_variances(trace) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(K,) variance of each coarse match's image patch, (K,) its scale, (K,) bool wrong."""
+    layout, coarse = trace.layout, trace.coarse
+    variance = np.full(len(coarse.image_indices), np.nan)
+    for scale, maps in enumerate(trace.uhmm.variance_maps):
+        if maps is None:
+            continue
+        at = coarse.scales == scale
+        variance[at] = maps.ravel()[coarse.image_indices[at] - layout.offsets[scale]]
+    return variance, coarse.scales, ~coarse.correct
+
+
+def measure(
+    checkpoint: str | Path, data: str | Path, split: str = "test", pairs: int | None = None
+) -> AurocResult:
+    import torch
+
+    from b23d.data import PairDataset
+    from viz.checkpoints import load_model
+    from viz.probe import Probe
+
+    model, ckpt = load_model(checkpoint)
+    if not ckpt.config.uhmm.use_uncertainty:
+        raise ValueError(f"{checkpoint}: ablation {ckpt.config.ablation} has no uncertainty layer")
+    dataset = PairDataset(
+        data, split, image_size=ckpt.config.image_size, max_points=ckpt.config.point_backbone.max_points
+    )
+    count = len(dataset) if pairs is None else min(pairs, len(dataset))
+    variances, scales, wrong = [], [], []
+    with torch.no_grad(), Probe(model) as probe:
+        for index in range(count):
+            probe.run(dataset[index])
+            v, s, w = match_variances(probe.trace(checkpoint=str(checkpoint), step=ckpt.step))
+            variances.append(v)
+            scales.append(s)
+            wrong.append(w)
+    variance, scale, is_wrong = (np.concatenate(x) for x in (variances, scales, wrong))
+    keep = np.isfinite(variance)
+    variance, scale, is_wrong = variance[keep], scale[keep], is_wrong[keep]
+    normalised = variance.copy()
+    per_scale = {}
+    for s in np.unique(scale):
+        at = scale == s
+        normalised[at] = variance[at] / np.median(variance[at])
+        per_scale[str(int(s))] = _auroc(variance[at], is_wrong[at])
+    return AurocResult(
+        checkpoint=str(checkpoint),
+        split=split,
+        pairs=count,
+        matches=int(len(variance)),
+        wrong=int(is_wrong.sum()),
+        auroc=_auroc(normalised, is_wrong),
+        auroc_per_scale=per_scale,
+        mean_variance_correct=float(variance[~is_wrong].mean()) if (~is_wrong).any() else None,
+        mean_variance_wrong=float(variance[is_wrong].mean()) if is_wrong.any() else None,
+    )
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(
+        prog="python -m viz.uncertainty_auroc", description=__doc__.splitlines()[0]
+    )
+    parser.add_argument("--checkpoint", required=True, type=Path)
+    parser.add_argument("--data", required=True, type=Path)
+    parser.add_argument("--split", default="test")
+    parser.add_argument("--pairs", type=int, default=None)
+    parser.add_argument("--json", type=Path, default=None)
+    args = parser.parse_args(argv)
+    result = measure(args.checkpoint, args.data, args.split, args.pairs)
+    print(json.dumps(asdict(result), indent=2))
+    if args.json is not None:
+        from b23d.fileio import atomic_write_text
+
+        atomic_write_text(args.json, json.dumps(asdict(result), indent=2) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
