@@ -302,7 +302,13 @@ def _synth_small() -> ModelConfig:
         image_backbone=ImageBackboneConfig(channels=(32, 64, 128), output_channels=32, norm_groups=8),
         point_backbone=PointBackboneConfig(
             max_points=8000,
-            neighbor_limits=(7, 25, 39, 38),  # calibrate_neighbor_limits on the benchmark train split
+            # Twice the reference's voxels and radii, as the image is half its size: nodes of 0.4 m hold
+            # ~40 of the 8k points (0.2 m nodes would hold ~12, a fifth of them too few to match), and a
+            # node stays about twice a scale-0 image patch across, as in the reference.
+            voxel_size=0.1,
+            init_radius=0.125,
+            init_sigma=0.1,
+            neighbor_limits=(38, 38, 37, 34),  # calibrate_neighbor_limits on the benchmark train split
             init_channels=16,
             widths=(32, 64, 128, 256),
             output_channels=32,
