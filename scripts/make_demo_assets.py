@@ -28,7 +28,7 @@ from b23d.train import latest_checkpoint
 
 TRAIN_COMMAND = (
     "b23d train --preset synth-small --data {data} --out {run} --ablation {ablation} --seed 0 "
-    "--checkpoint-every 500 --time-limit 55"
+    "--checkpoint-every 500 --time-limit 45"
 )
 
 
