@@ -33,17 +33,10 @@ from pathlib import Path
 import torch
 from torch.utils.flop_counter import FlopCounterMode
 
+from b23d.model.b23dnet import STAGE_MODULES
+
 ROOT = Path(__file__).resolve().parents[1]
-STAGES = (
-    "image_backbone",
-    "point_backbone",
-    "transformer",
-    "amam",
-    "uhmm",
-    "coarse_matching",
-    "fine_matching",
-    "pose_estimator",
-)
+STAGES = STAGE_MODULES
 
 
 def _sync(device: str) -> None:

@@ -27,6 +27,7 @@ from torch import nn
 from b23d.config import ModelConfig
 from b23d.data.sample import PairSample
 from b23d.metrics import MetricThresholds
+from b23d.model.b23dnet import STAGE_MODULES
 from b23d.model.outputs import B23DOutput
 from viz.correctness import evaluate_matches
 from viz.trace import (
@@ -42,17 +43,7 @@ from viz.trace import (
     UHMMTrace,
 )
 
-# B23DNet's stage submodules, in pipeline order (amam is None when disabled, and runs in training only).
-STAGES = (
-    "image_backbone",
-    "point_backbone",
-    "transformer",
-    "amam",
-    "uhmm",
-    "coarse_matching",
-    "fine_matching",
-    "pose_estimator",
-)
+STAGES = STAGE_MODULES
 PCA_FIT_ROWS = 20000  # rows per modality the feature PCA is fitted on
 
 

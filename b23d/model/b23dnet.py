@@ -38,6 +38,19 @@ from b23d.model.positional_encoding import normalize_pixel_coordinates
 from b23d.model.transformer import CrossModalTransformer
 from b23d.model.uhmm import UHMM
 
+# The named submodules of the pipeline's stages, in order; each one's forward output is the matching
+# field of B23DOutput (``amam`` is None when disabled and runs in training only).
+STAGE_MODULES = (
+    "image_backbone",
+    "point_backbone",
+    "transformer",
+    "amam",
+    "uhmm",
+    "coarse_matching",
+    "fine_matching",
+    "pose_estimator",
+)
+
 
 class B23DNet(nn.Module):
     """B2-3Dnet for one image / point-cloud pair at a time (batch size 1, as the reference trains).
@@ -234,4 +247,4 @@ def build_model(preset: str = "synth-small", ablation: str = "full", **overrides
     return B23DNet(get_config(preset, ablation, **overrides))
 
 
-__all__ = ["B23DNet", "build_model"]
+__all__ = ["STAGE_MODULES", "B23DNet", "build_model"]

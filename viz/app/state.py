@@ -15,21 +15,12 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from b23d.geometry import apply_transform, project
+from viz.record import STAGES
 
 if TYPE_CHECKING:
     from viz.trace import Trace
 
-# The Rerun recording's stages (viz.record.STAGES), with the short names the stage slider shows.
-STAGES = (
-    "inputs",
-    "backbone features",
-    "variance maps",
-    "score maps",
-    "coarse matches",
-    "fine matches",
-    "RANSAC inliers",
-    "pose and metrics",
-)
+# The Rerun recording's stages, with the short names the stage slider shows.
 STAGE_MARKS = ("in", "feat", "var", "score", "coarse", "fine", "inl", "pose")
 
 # How the fragment's points are coloured.
