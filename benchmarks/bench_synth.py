@@ -22,7 +22,7 @@ import numpy as np
 def stage_breakdown(layout: str, frames: int) -> dict[str, tuple[float, float]]:
     """Median (wall, cpu) seconds per frame of each stage of one scene's frame loop."""
     from b23d.data.synth import rebuild_scene, scene_seed
-    from b23d.data.synth.config import CameraIntrinsics
+    from b23d.data.synth.config import layout_camera
     from b23d.data.synth.render import Renderer
     from b23d.data.synth.sensor_noise import colour_camera, kinect_depth
     from b23d.data.synth.textures import texture_library
@@ -31,7 +31,7 @@ def stage_breakdown(layout: str, frames: int) -> dict[str, tuple[float, float]]:
 
     seed = scene_seed(0, "bench")
     scene = rebuild_scene(layout, seed)
-    camera = CameraIntrinsics.for_layout(layout)
+    camera = layout_camera(layout)
     renderer = Renderer(scene, texture_library(), camera)
     poses = handheld_trajectory(
         scene, np.random.default_rng(seed), frames, ROOM if layout == "7scenes" else TABLETOP
