@@ -167,11 +167,23 @@ def load_model_state(model: torch.nn.Module, checkpoint: Checkpoint) -> None:
         raise CheckpointError(f"{checkpoint.path}: weights do not fit the model: " + ", ".join(parts))
 
 
-def model_from_checkpoint(path: str | Path, device: str | torch.device = "cpu"):
-    """Build the model a checkpoint was made for and load its weights; returns ``(model, checkpoint)``."""
+def model_from_checkpoint(
+    path: str | Path, device: str | torch.device = "cpu", overrides: dict[str, Any] | None = None
+):
+    """Build the model a checkpoint was made for and load its weights; returns ``(model, checkpoint)``.
+
+    ``overrides`` (``section__field=value``) change inference settings such as matching thresholds;
+    the returned checkpoint's config is the one the model runs with.
+    """
+    from dataclasses import replace
+
+    from b23d.config import replace_fields
     from b23d.model.b23dnet import B23DNet
 
     checkpoint = load_checkpoint(path, map_location="cpu")
+    if overrides:
+        updates = {key.replace("__", "."): value for key, value in overrides.items()}
+        checkpoint = replace(checkpoint, config=replace_fields(checkpoint.config, updates))
     model = B23DNet(checkpoint.config)
     load_model_state(model, checkpoint)
     return model.to(device).eval(), checkpoint

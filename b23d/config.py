@@ -354,6 +354,20 @@ def get_config(preset: str, ablation: str = "full", **overrides: Any) -> ModelCo
     return replace_fields(config, updates)
 
 
+def parse_overrides(items: list[str]) -> dict[str, Any]:
+    """``["a__b=4", "image_size=[120,160]"]`` -> ``{"a__b": 4, "image_size": [120, 160]}``."""
+    overrides: dict[str, Any] = {}
+    for item in items:
+        key, sep, text = item.partition("=")
+        if not sep or not key:
+            raise ValueError(f"--override {item!r}: expected SECTION__FIELD=VALUE")
+        try:
+            overrides[key] = json.loads(text)
+        except json.JSONDecodeError:
+            overrides[key] = text  # a bare string such as a mode name
+    return overrides
+
+
 def replace_fields(config: ModelConfig, updates: Mapping[str, Any]) -> ModelConfig:
     """Copy of ``config`` with dotted-path fields replaced (``{"matching.coarse_topk": 3}``), validated."""
     as_dict = to_dict(config)

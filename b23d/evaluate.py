@@ -19,6 +19,7 @@ import numpy as np
 import torch
 
 from b23d.checkpoint import CheckpointError, file_digest, model_from_checkpoint
+from b23d.config import parse_overrides
 from b23d.fileio import atomic_write
 from b23d.metrics import MetricsSummary, PairMetrics, aggregate, evaluate_output, format_table
 
@@ -65,6 +66,7 @@ def evaluate(
     cache: str | Path | None = None,
     limit: int | None = None,
     progress: bool = True,
+    overrides: dict[str, Any] | None = None,
 ) -> EvaluationResult:
     """Evaluate ``checkpoint`` on ``split`` of the prepared root ``data``."""
     from tqdm import tqdm
@@ -72,14 +74,15 @@ def evaluate(
     from b23d.data import PairDataset
     from b23d.losses.targets import build_patch_targets
 
-    model, ckpt = model_from_checkpoint(checkpoint, device)
+    model, ckpt = model_from_checkpoint(checkpoint, device, overrides)
     config = ckpt.config
     dataset = PairDataset(
         data, split, image_size=config.image_size, max_points=config.point_backbone.max_points
     )
     if len(dataset) == 0:
         raise ValueError(f"{data}: split {split!r} has no pairs")
-    cache_dir = Path(cache) / file_digest(checkpoint, 16) if cache is not None else None
+    cache_key = file_digest(checkpoint, 16) + (f"-{_overrides_key(overrides)}" if overrides else "")
+    cache_dir = Path(cache) / cache_key if cache is not None else None
     count = len(dataset) if limit is None else min(limit, len(dataset))
     per_pair: list[tuple[str, PairMetrics]] = []
     for index in tqdm(range(count), desc=f"eval {split}", disable=not progress, dynamic_ncols=True):
@@ -102,6 +105,12 @@ def evaluate(
     return EvaluationResult(aggregate(per_pair), per_pair, str(checkpoint), split)
 
 
+def _overrides_key(overrides: dict[str, Any]) -> str:
+    import hashlib
+
+    return hashlib.sha256(json.dumps(overrides, sort_keys=True).encode()).hexdigest()[:8]
+
+
 def _save_npz(path: Path, arrays: dict[str, np.ndarray]) -> None:
     with open(path, "wb") as handle:
         np.savez_compressed(handle, **arrays)
@@ -117,6 +126,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--cache", type=Path, default=None, metavar="DIR", help="keep one npz per pair")
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--limit", type=int, default=None, help="evaluate only the first N pairs")
+    parser.add_argument(
+        "--override",
+        action="append",
+        default=[],
+        metavar="SECTION__FIELD=VALUE",
+        help="change an inference setting, e.g. matching__fine_min_similarity=0.5 (JSON values)",
+    )
     parser.add_argument("--no-progress", action="store_true")
 
 
@@ -133,6 +149,7 @@ def main(args: argparse.Namespace) -> int:
             cache=args.cache,
             limit=args.limit,
             progress=not args.no_progress,
+            overrides=parse_overrides(args.override),
         )
     except CheckpointError as error:
         raise ValueError(str(error)) from None

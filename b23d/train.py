@@ -30,7 +30,7 @@ import torch.distributed as dist
 from torch.utils.data import DistributedSampler
 
 from b23d.checkpoint import Checkpoint, CheckpointError, check_compatible, load_checkpoint, save_checkpoint
-from b23d.config import ModelConfig, get_config
+from b23d.config import ModelConfig, get_config, parse_overrides
 
 CHECKPOINT_GLOB = "step-*.pt"
 
@@ -419,20 +419,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="change one model config field, e.g. loss__overlap_radius_2d=4 (JSON values)",
     )
     parser.add_argument("--no-progress", action="store_true")
-
-
-def parse_overrides(items: list[str]) -> dict[str, Any]:
-    """``["a__b=4", "image_size=[120,160]"]`` -> ``{"a__b": 4, "image_size": [120, 160]}``."""
-    overrides: dict[str, Any] = {}
-    for item in items:
-        key, sep, text = item.partition("=")
-        if not sep or not key:
-            raise ValueError(f"--override {item!r}: expected SECTION__FIELD=VALUE")
-        try:
-            overrides[key] = json.loads(text)
-        except json.JSONDecodeError:
-            overrides[key] = text  # a bare string such as a mode name
-    return overrides
 
 
 def main(args: argparse.Namespace) -> int:

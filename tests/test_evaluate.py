@@ -1,0 +1,51 @@
+"""b23d eval: the paper's table and JSON from a checkpoint, per-pair caches, inference overrides."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from b23d.cli import main as b23d_main
+from b23d.evaluate import evaluate
+
+pytest_plugins = ["tests.viz_support"]
+
+
+def test_eval_cli_writes_the_table_json_and_caches(viz_checkpoints, tiny_prepared, tmp_path, capsys):
+    out, cache = tmp_path / "eval.json", tmp_path / "cache"
+    args = ["--checkpoint", str(viz_checkpoints[1]), "--data", str(tiny_prepared), "--split", "test"]
+    code = b23d_main(
+        ["eval", *args, "--json", str(out), "--cache", str(cache), "--limit", "3", "--no-progress"]
+    )
+    assert code == 0
+    printed = capsys.readouterr().out
+    assert "Registration Recall" in printed and "Patch Inlier Ratio" in printed
+    result = json.loads(out.read_text())
+    assert result["split"] == "test" and result["checkpoint"] == str(viz_checkpoints[1])
+    assert sum(scene["pairs"] for scene in result["scenes"].values()) == 3 == result["mean"]["pairs"]
+    for metrics in [*result["scenes"].values(), result["mean"]]:
+        for key in ("IR", "FMR", "RR", "PIR"):
+            assert metrics[key] is None or 0.0 <= metrics[key] <= 1.0
+    files = sorted(cache.glob("*/test/*.npz"))
+    assert [f.name for f in files] == ["00000.npz", "00001.npz", "00002.npz"]
+    with np.load(files[0]) as arrays:
+        assert arrays["fine_pixels"].shape[1] == 2 and arrays["pose"].shape == (4, 4)
+        assert len(arrays["inliers"]) in (0, len(arrays["fine_pixels"]))
+
+
+def test_overrides_change_inference_only(viz_checkpoints, tiny_prepared):
+    strict = evaluate(viz_checkpoints[0], tiny_prepared, "test", limit=2, progress=False,
+                      overrides={"matching__fine_min_similarity": 1.01})  # fmt: skip
+    assert all(m.num_correspondences == 0 for _, m in strict.pairs)  # no cosine reaches 1.01
+    loose = evaluate(viz_checkpoints[0], tiny_prepared, "test", limit=2, progress=False,
+                     overrides={"matching__fine_min_similarity": -1.0})  # fmt: skip
+    assert all(m.num_correspondences > 0 for _, m in loose.pairs)
+
+
+def test_bad_arguments_are_one_line_errors(viz_checkpoints, tiny_prepared, tmp_path, capsys):
+    assert b23d_main(["eval", "--checkpoint", str(tmp_path / "nope.pt"), "--data", str(tiny_prepared)]) == 1
+    assert "nope.pt" in capsys.readouterr().err
+    with pytest.raises(ValueError, match="unknown config field 'matching.nope'"):
+        evaluate(viz_checkpoints[0], tiny_prepared, limit=1, progress=False, overrides={"matching__nope": 1})
