@@ -16,7 +16,6 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import torch
 
 from b23d.checkpoint import CheckpointError, file_digest, model_from_checkpoint
 from b23d.config import parse_overrides
@@ -139,7 +138,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def main(args: argparse.Namespace) -> int:
     if args.limit is not None and args.limit <= 0:
         raise ValueError(f"--limit must be positive, got {args.limit}")
-    torch.set_grad_enabled(False)
     try:
         result = evaluate(
             args.checkpoint,

@@ -6,6 +6,7 @@ import json
 
 import numpy as np
 import pytest
+import torch
 
 from b23d.cli import main as b23d_main
 from b23d.evaluate import evaluate
@@ -20,6 +21,7 @@ def test_eval_cli_writes_the_table_json_and_caches(viz_checkpoints, tiny_prepare
         ["eval", *args, "--json", str(out), "--cache", str(cache), "--limit", "3", "--no-progress"]
     )
     assert code == 0
+    assert torch.is_grad_enabled()  # the command leaves the process's autograd mode alone
     printed = capsys.readouterr().out
     assert "Registration Recall" in printed and "Patch Inlier Ratio" in printed
     result = json.loads(out.read_text())
