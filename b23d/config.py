@@ -94,7 +94,9 @@ class UHMMConfig:
     num_scales: int = 3
     use_interaction: bool = True
     use_uncertainty: bool = True
-    gamma: float = 10.0  # L_sig threshold; not in the paper, the released code's value
+    # L_sig threshold; not in the paper, the released code's value. Its meaning depends on the width D and
+    # the number of layers: the per-channel variance floor is hinge_variance(gamma, D, layers).
+    gamma: float = 10.0
     variance_eps: float = 1e-6  # added after the softplus so variances never reach zero
     variance_kernel: int = 3  # conv predicting the variance
     mean_kernel: int = 1  # 1: the mean is the patch feature itself; k: its k x k local average
@@ -315,8 +317,12 @@ def _synth_small() -> ModelConfig:
             norm_groups=8,
         ),
         transformer=TransformerConfig(hidden=64, heads=4),
-        # The generated benchmark uses the 7-Scenes layout: its matching thresholds, gamma and lambda.
-        uhmm=UHMMConfig(gamma=15.0),
+        # The generated benchmark uses the 7-Scenes layout: its matching thresholds and lambda. Not its
+        # gamma: gamma = 15 puts L_sig's floor at a per-channel noise std of 0.26 (hinge_variance), against
+        # patch features of RMS 0.7-1.1, and that noise kept the coarse loss at its equal-distance plateau
+        # when overfitting one pair (it also undid matches learned without it). gamma = -170 puts the floor
+        # at variance 0.01 (std 0.1) for 64 channels x 3 layers; see docs/RESULTS.md.
+        uhmm=UHMMConfig(gamma=-170.0),
         amam=AMAMConfig(grl_lambda=0.01),
         matching=MatchingConfig(coarse_topk=3, coarse_max_distance=0.75, fine_topk=1),
         # Pixel radii are the reference's 640x480 values scaled to the half-resolution image.

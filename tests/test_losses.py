@@ -395,7 +395,8 @@ def make_output(
 
 @pytest.fixture(scope="module")
 def config():
-    return get_config("synth-small")
+    # gamma 10: the standalone UHMM below starts at zero entropy, so L_sig is positive and testable.
+    return get_config("synth-small", uhmm__gamma=10.0)
 
 
 def test_total_loss_smoke_and_gradients(config):

@@ -198,6 +198,15 @@ def test_training_mode_samples_the_uncertainty(model, sample):
     assert first.amam is not None
 
 
+@pytest.mark.parametrize("gamma", [15.0, -170.0])
+def test_untrained_model_starts_at_the_uncertainty_hinge(gamma, sample):
+    # The variance conv's weights start near zero, so every patch sits at L_sig's hinge: total entropy
+    # gamma, L_sig ~ 0 (a start below it made Adam overshoot to variances that stall the matching).
+    model = tiny_model(uhmm__gamma=gamma)
+    out = model.predict(sample)
+    assert abs(out.uhmm.entropies.sum().item() - gamma) < 0.5
+
+
 def test_estimate_pose_flag(sample):
     out = tiny_model(estimate_pose=False).predict(sample)
     assert out.pose_estimate is None and out.pose is None
@@ -390,10 +399,6 @@ def test_overfitting_one_pair_lowers_the_loss_and_improves_patch_matches(overfit
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(
-    strict=True,
-    reason="known: in 150-300 steps the fine circle loss parks at its equal-distance point (~1.08) and "
-    "the fine features do not separate, so the fine inlier ratio stays at 0 (see the model report)",
-)
 def test_overfitting_one_pair_raises_the_fine_inlier_ratio(overfit_run):
-    assert overfit_run["fine_ir"][1] > overfit_run["fine_ir"][0], overfit_run
+    # Measured: 0.0 -> 0.09 in 150 steps (it stayed at 0 while L_sig's floor noise was std 0.26).
+    assert overfit_run["fine_ir"][1] > overfit_run["fine_ir"][0] + 0.02, overfit_run

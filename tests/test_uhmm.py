@@ -18,6 +18,7 @@ from b23d.model.uncertainty import (
     ZERO_ENTROPY_VARIANCE,
     UncertaintyEstimation,
     gaussian_entropy,
+    hinge_variance,
     layer_entropy,
     total_entropy,
     uncertainty_loss,
@@ -328,3 +329,20 @@ def test_uhmm_runs_on_the_inputs_device() -> None:
     out = model(tokens, points, GRID)
     assert out.scores.device.type == out.entropies.device.type == "meta"
     out.scores.sum().backward()
+
+
+@pytest.mark.parametrize(
+    ("gamma", "layers", "with_e"), [(15.0, 3, True), (-170.0, 3, True), (10.0, 2, False)]
+)
+def test_hinge_variance_is_where_l_sig_starts_to_bite(gamma: float, layers: int, with_e: bool) -> None:
+    variance = hinge_variance(gamma, D, layers, with_e)
+    maps = [torch.full((1, D, 2, 3), variance, dtype=torch.float64)] * layers
+    entropies = torch.stack([layer_entropy(v, with_e) for v in maps])
+    torch.testing.assert_close(entropies.sum(), torch.tensor(gamma, dtype=torch.float64))
+    below = [0.9 * v for v in maps]
+    assert uncertainty_loss(torch.stack([layer_entropy(v, with_e) for v in below]), gamma) > 0
+
+
+def test_hinge_variance_rejects_empty_layers() -> None:
+    with pytest.raises(ValueError, match="num_layers"):
+        hinge_variance(15.0, D, 0)

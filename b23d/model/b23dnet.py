@@ -37,6 +37,7 @@ from b23d.model.pose import PnPRansac
 from b23d.model.positional_encoding import normalize_pixel_coordinates
 from b23d.model.transformer import CrossModalTransformer
 from b23d.model.uhmm import UHMM
+from b23d.model.uncertainty import hinge_variance
 
 # The named submodules of the pipeline's stages, in order; each one's forward output is the matching
 # field of B23DOutput (``amam`` is None when disabled and runs in training only).
@@ -106,6 +107,10 @@ class B23DNet(nn.Module):
             mean_mode=uh.mean_mode,
             mean_kernel=uh.mean_kernel,
             variance_kernel=uh.variance_kernel,
+            # Start at L_sig's hinge: below it the hinge's gradient is large and Adam overshoots it.
+            init_variance=hinge_variance(
+                uh.gamma, tr.hidden, max(len(set(uh.uncertainty_scales)), 1), uh.entropy_with_e
+            ),
             variance_eps=uh.variance_eps,
             entropy_with_e=uh.entropy_with_e,
             norm_groups=uh.norm_groups,

@@ -10,7 +10,13 @@ only reading under which the sample follows ``N(mu, Sigma)``. In eval mode it ou
 
 Entropy of one patch: ``q = 0.5 * log det(2 pi e Sigma) = 0.5 * sum_d log(2 pi e sigma_d^2)``. A layer's
 ``q^(x)`` is the *mean* over its patches, so the threshold gamma of ``L_sig = max(0, gamma - sum_x q^(x))``
-does not depend on the image size.
+does not depend on the image size. It does depend on the width D and the number of layers: the hinge sits
+at the per-channel variance :func:`hinge_variance` ``(gamma, D, layers)``, and that floor is what sets
+the training noise. Measured on synth-small (64 channels, patch features of RMS 0.7-1.1): gamma = 15 (floor
+std 0.26) kept the coarse loss at its equal-distance plateau while overfitting one pair, and switching
+that noise on after the matches were learned undid them; a floor of std 0.1 learns as fast as the
+baseline without uncertainty. Nothing in L_sig bounds the variance from above: at that plateau the
+matching loss itself raises it (noise shrinks every similarity, and negatives outnumber positives).
 
 Released-code switches (DESIGN.md section 4): ``mean_mode="global"`` (one averaged vector per layer) and
 ``entropy_with_e=False`` (the ``e`` dropped). Its dropout at inference and map-sized variance conv are
@@ -52,6 +58,14 @@ def layer_entropy(variance: torch.Tensor, with_e: bool = True) -> torch.Tensor:
 def total_entropy(variances: Sequence[torch.Tensor], with_e: bool = True) -> torch.Tensor:
     """``sum_x q^(x)`` over the layers' (1, D, h_x, w_x) variance maps -> scalar."""
     return torch.stack([layer_entropy(v, with_e) for v in variances]).sum()
+
+
+def hinge_variance(gamma: float, dim: int, num_layers: int, with_e: bool = True) -> float:
+    """The per-channel variance at which ``num_layers`` layers of ``dim`` channels have total entropy
+    ``gamma``: where L_sig's hinge sits. A variance below it is penalised; nothing penalises one above."""
+    if dim < 1 or num_layers < 1:
+        raise ValueError(f"hinge_variance: dim ({dim}) and num_layers ({num_layers}) must be >= 1")
+    return math.exp(2.0 * gamma / (dim * num_layers)) / (2.0 * math.pi * (math.e if with_e else 1.0))
 
 
 def uncertainty_loss(entropies: torch.Tensor | Sequence[torch.Tensor], gamma: float) -> torch.Tensor:
