@@ -414,6 +414,8 @@ def test_total_loss_smoke_and_gradients(config):
     )
     assert terms.num_positive_patch_pairs > 0 and terms.num_patch_pairs >= terms.num_positive_patch_pairs
     assert terms.num_fine_sampled == min(256, terms.num_fine_correspondences)
+    assert sum(terms.score_map_shares) == pytest.approx(1.0)
+    assert "score_map_share_0" in terms.scalars()
     terms.total.backward()
     for leaf in leaves:
         assert leaf.grad is not None and leaf.grad.abs().sum() > 0 and torch.isfinite(leaf.grad).all()
@@ -449,3 +451,14 @@ def test_total_loss_ablation_terms_are_zero_not_missing(config):
     full = B23DLoss(config)(make_output(sample)[0], sample).scalars()
     assert set(terms.scalars()) == set(full)  # one log schema across ablations
     assert all(isinstance(v, float) for v in full.values())
+
+
+def test_score_map_shares_count_where_each_initial_map_wins():
+    from b23d.losses.total import _winner_shares
+
+    maps = torch.zeros(3, 2, 4)
+    maps[1, :, :3] = 1.0  # map 1 wins 6 of 8 entries
+    maps[2, :, 3] = 2.0  # map 2 the other 2
+    assert _winner_shares(maps) == pytest.approx((0.0, 0.75, 0.25))
+    shares = _winner_shares(torch.zeros(3, 5, 0))
+    assert len(shares) == 3 and all(math.isnan(x) for x in shares)

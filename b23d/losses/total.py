@@ -38,6 +38,9 @@ class LossTerms:
     num_fine_sampled: int  # of which the fine loss used
     fine_recall: float  # nan when the sample held no positive
     domain_accuracy: float  # nan without AMAM
+    # Share of the final score map's entries taken from each initial map (the element-wise max's winner):
+    # a map that wins everywhere while staying flat is how the full model's coarse matching stalls.
+    score_map_shares: tuple[float, ...] = ()
 
     def scalars(self) -> dict[str, float]:
         """Plain floats for logging; the total is under ``"loss"``."""
@@ -50,6 +53,7 @@ class LossTerms:
             "fine_sampled": float(self.num_fine_sampled),
             "fine_recall": self.fine_recall,
             "domain_accuracy": self.domain_accuracy,
+            **{f"score_map_share_{k}": share for k, share in enumerate(self.score_map_shares)},
         }
 
 
@@ -151,7 +155,18 @@ class B23DLoss(nn.Module):
             num_fine_sampled=fine.num_sampled,
             fine_recall=fine.recall,
             domain_accuracy=accuracy,
+            score_map_shares=_winner_shares(output.uhmm.initial_scores),
         )
+
+
+def _winner_shares(initial_scores: torch.Tensor) -> tuple[float, ...]:
+    """(K, T, M) initial maps -> K shares of the entries where each map is the maximum (nan if empty)."""
+    count = initial_scores.shape[0]
+    if initial_scores[0].numel() == 0:
+        return (float("nan"),) * count
+    winners = initial_scores.detach().argmax(dim=0).flatten()  # (T * M,)
+    shares = torch.bincount(winners, minlength=count).float() / winners.numel()
+    return tuple(float(s) for s in shares)
 
 
 __all__ = ["B23DLoss", "LossTerms"]
