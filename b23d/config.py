@@ -5,7 +5,8 @@ Presets:
 - ``paper-rgbdv2`` / ``paper-7scenes``: the paper's setting on RGB-D Scenes V2 / 7-Scenes, with the numbers
   of the 2D3D-MATR code B2-3Dnet is built on (DESIGN.md section 3). The paper gives neither the
   uncertainty threshold gamma nor the GRL lambda (only the range 0.001-0.1 for lambda); the values here
-  (gamma 10 / 15, lambda 0.003 / 0.01) are those of the authors' released code.
+  (gamma 10 / 15, lambda 0.003 / 0.01) are those of the authors' released code. ``synth-small`` measures
+  its own (gamma -170, lambda 0.001; see its comments).
 - ``synth-small``: a narrow network on 240x320 images and <= 8k points, sized for a CPU training step of
   about half a second; for the synthetic scenes, tests and the debugger.
 
@@ -317,13 +318,15 @@ def _synth_small() -> ModelConfig:
             norm_groups=8,
         ),
         transformer=TransformerConfig(hidden=64, heads=4),
-        # The generated benchmark uses the 7-Scenes layout: its matching thresholds and lambda. Not its
-        # gamma: gamma = 15 puts L_sig's floor at a per-channel noise std of 0.26 (hinge_variance), against
-        # patch features of RMS 0.7-1.1, and that noise kept the coarse loss at its equal-distance plateau
-        # when overfitting one pair (it also undid matches learned without it). gamma = -170 puts the floor
-        # at variance 0.01 (std 0.1) for 64 channels x 3 layers; see docs/RESULTS.md.
+        # The generated benchmark uses the 7-Scenes layout: its matching thresholds. Not its gamma:
+        # gamma = 15 puts L_sig's floor at a per-channel noise std of 0.26 (hinge_variance), against patch
+        # features of RMS 0.7-1.1, and that noise kept the coarse loss at its equal-distance plateau when
+        # overfitting one pair (it also undid matches learned without it). gamma = -170 puts the floor at
+        # variance 0.01 (std 0.1) for 64 channels x 3 layers. Nor its lambda: with 0.01 the full model's
+        # coarse loss stayed at its plateau for 2000 benchmark steps (one flat interaction map won the
+        # score map's max everywhere); 0.001, the low end of the paper's range, trained. docs/RESULTS.md.
         uhmm=UHMMConfig(gamma=-170.0),
-        amam=AMAMConfig(grl_lambda=0.01),
+        amam=AMAMConfig(grl_lambda=0.001),
         matching=MatchingConfig(coarse_topk=3, coarse_max_distance=0.75, fine_topk=1),
         # Pixel radii are the reference's 640x480 values scaled to the half-resolution image.
         loss=LossConfig(overlap_radius_2d=4.0, fine_positive_radius_2d=4.0, fine_negative_radius_2d=6.0),

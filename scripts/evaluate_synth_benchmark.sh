@@ -1,8 +1,9 @@
 #!/usr/bin/env bash
 # Measure the benchmark runs the way docs/RESULTS.md reports them:
 #   bash scripts/evaluate_synth_benchmark.sh [ROOT]      (default ROOT: runs/synth-bench)
-# Test-split tables of the full and BL runs' final checkpoints, the modality gap (MMD, t-SNE) along the
-# full run's checkpoints and of BL's last one, and the AUROC of patch variance for wrong coarse matches.
+# Test-split tables of every run's final checkpoint (full, BL, and M1-M3 where they exist), with the
+# reference's fine threshold and without it, the modality gap (MMD, t-SNE) along the full and BL runs'
+# checkpoints, and the AUROC of patch variance for wrong coarse matches of the full run.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 root=${1:-runs/synth-bench}
@@ -10,18 +11,26 @@ out="$root/results"
 mkdir -p "$out"
 export OMP_NUM_THREADS=1
 last() { ls "$1"/checkpoints/step-*.pt | sort | tail -1; }
-full=$(last "$root/full")
-bl=$(last "$root/BL")
-.venv/bin/b23d eval --checkpoint "$full" --data "$root/prepared" --split test --json "$out/eval-full.json" \
-  --cache "$out/cache" --no-progress > "$out/eval-full.txt" &
-.venv/bin/b23d eval --checkpoint "$bl" --data "$root/prepared" --split test --json "$out/eval-BL.json" \
-  --cache "$out/cache" --no-progress > "$out/eval-BL.txt" &
+runs=()
+for run in full BL M1 M2 M3; do [[ -d "$root/$run/checkpoints" ]] && runs+=("$run"); done
+evaluate() {  # run, suffix, extra args...
+  local run=$1 suffix=$2
+  shift 2
+  .venv/bin/b23d eval --checkpoint "$(last "$root/$run")" --data "$root/prepared" --split test \
+    --json "$out/eval-$run$suffix.json" --no-progress "$@" > "$out/eval-$run$suffix.txt"
+}
+for run in "${runs[@]}"; do
+  evaluate "$run" "" --cache "$out/cache" &
+  evaluate "$run" "-nothreshold" --override matching__fine_min_similarity=0 &
+  wait
+done
+for run in full BL; do
+  .venv/bin/python -m viz gap --checkpoints $(ls "$root/$run"/checkpoints/step-*.pt | sort) \
+    --data "$root/prepared" --split test --pairs 8 --out "$out/gap-$run.rrd" --json "$out/gap-$run.json" \
+    > "$out/gap-$run.txt" &
+done
 wait
-.venv/bin/python -m viz gap --checkpoints $(ls "$root"/full/checkpoints/step-*.pt | sort) --data "$root/prepared" \
-  --split test --pairs 8 --out "$out/gap-full.rrd" --json "$out/gap-full.json" > "$out/gap-full.txt" &
-.venv/bin/python -m viz gap --checkpoints $(ls "$root"/BL/checkpoints/step-*.pt | sort) --data "$root/prepared" \
-  --split test --pairs 8 --out "$out/gap-BL.rrd" --json "$out/gap-BL.json" > "$out/gap-BL.txt" &
-.venv/bin/python -m viz.uncertainty_auroc --checkpoint "$full" --data "$root/prepared" --split test \
-  --json "$out/auroc-full.json" > /dev/null &
-wait
-cat "$out"/eval-full.txt "$out"/eval-BL.txt "$out"/gap-full.txt "$out"/gap-BL.txt "$out"/auroc-full.json
+.venv/bin/python -m viz.uncertainty_auroc --checkpoint "$(last "$root/full")" --data "$root/prepared" \
+  --split test --json "$out/auroc-full.json" > /dev/null
+for run in "${runs[@]}"; do cat "$out/eval-$run.txt" "$out/eval-$run-nothreshold.txt"; done
+cat "$out"/gap-full.txt "$out"/gap-BL.txt "$out"/auroc-full.json

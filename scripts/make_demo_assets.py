@@ -26,10 +26,16 @@ from b23d.fileio import atomic_write_text
 from b23d.model.b23dnet import B23DNet
 from b23d.train import latest_checkpoint
 
-TRAIN_COMMAND = (
+_TRAIN = (
     "b23d train --preset synth-small --data {data} --out {run} --ablation {ablation} --seed 0 "
-    "--checkpoint-every 500 --time-limit 45"
+    "--checkpoint-every 500"
 )
+# How each run was made (docs/RESULTS.md): BL's first 45 minutes predate synth-small's gamma change,
+# which BL does not use, so its resume names the gamma its checkpoints were saved with.
+TRAIN_COMMANDS = {
+    "full": _TRAIN + " --time-limit 60",
+    "BL": _TRAIN + " --time-limit 45, then again with --resume --time-limit 15 --override uhmm__gamma=15",
+}
 
 
 def _pick_pairs(entries: list[dict], count: int) -> list[int]:
@@ -100,7 +106,7 @@ def main(argv: list[str] | None = None) -> int:
     for name, state, config, step, ablation, note in sources:
         path = args.assets / f"{name}.safetensors"
         run = full_run if ablation == "full" else bl_run
-        command = TRAIN_COMMAND.format(data=prepared, run=run, ablation=ablation)
+        command = TRAIN_COMMANDS[ablation].format(data=prepared, run=run, ablation=ablation)
         export_compact(path, config=config, model_state=state, step=step)
         checkpoints.append({
             "name": name, "path": path.name, "ablation": ablation, "step": step,

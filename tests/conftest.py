@@ -21,6 +21,7 @@ def pytest_configure(config) -> None:
 
         torch.set_num_threads(1)
 
+
 TINY_MODEL_OVERRIDES = {
     "image_size": (120, 160),
     "uhmm__patch_size": 10,  # patch grids 12x16, 6x8, 3x4 on a 120x160 image
