@@ -1,0 +1,126 @@
+"""Retake docs/APP.md's screenshots from the real app in headless Chromium, on the bundled assets.
+
+    .venv/bin/python scripts/take_app_screenshots.py                 # assets/ -> docs/img/app-*.jpg
+    .venv/bin/python scripts/take_app_screenshots.py --assets DIR --out DIR --checkpoint trained
+
+The app runs in this process (as the browser test drives it); its state is set through the same public
+actions the controls call, and Chromium only renders the page, so every picture shows exactly the state
+named in SHOTS. The trace cache is a fresh temporary folder: the model runs on the checkpoints shipped,
+never on a stale trace. Needs ``bash setup.sh --dev`` (Playwright and Debian's chromium).
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+from tests.test_app_browser import CHROMIUM, CHROMIUM_ARGS, _decode  # noqa: E402
+from viz.app.assets import DEFAULT_ASSETS, read_manifest  # noqa: E402
+from viz.app.server import App, AppOptions  # noqa: E402
+
+VIEWPORT = {"width": 1600, "height": 1000}  # the size docs/img has always used
+STAGE = {"variance": 2, "coarse": 4, "fine": 5}
+# (file, stage, inspector tab, compare with the second checkpoint, click the patch at the principal point)
+SHOTS = (
+    ("app-variance.jpg", STAGE["variance"], "Image", False, False),
+    ("app-fine-matches.jpg", STAGE["fine"], "Image", False, False),
+    ("app-patch-click.jpg", STAGE["coarse"], "Scores", False, True),
+    ("app-compare.jpg", STAGE["fine"], "Image", True, False),
+    ("app-modality-gap.jpg", STAGE["variance"], "Gap", False, False),
+    ("app-metrics.jpg", STAGE["fine"], "Metrics", False, False),
+)
+
+
+def _settle(page, seconds: float = 20.0) -> None:
+    """Wait until two canvas screenshots half a second apart agree (the 3D view has drawn)."""
+    canvas = page.locator("canvas").first
+    deadline = time.monotonic() + seconds
+    shot = _decode(canvas.screenshot())
+    while time.monotonic() < deadline:
+        time.sleep(0.5)
+        again = _decode(canvas.screenshot())
+        if np.mean(np.abs(again.astype(int) - shot.astype(int)).max(axis=-1) > 30) < 0.0005:
+            return
+        shot = again
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--assets", type=Path, default=DEFAULT_ASSETS, help="folder with manifest.json")
+    parser.add_argument("--out", type=Path, default=REPO / "docs" / "img")
+    parser.add_argument("--checkpoint", default="trained", help="manifest name shown as checkpoint A")
+    parser.add_argument("--compare", default="untrained", help="manifest name of checkpoint B")
+    parser.add_argument("--pair", type=int, default=0, help="index of the pair in the split")
+    parser.add_argument("--quality", type=int, default=85, help="JPEG quality")
+    args = parser.parse_args(argv)
+    if not CHROMIUM.is_file():
+        parser.error(f"{CHROMIUM} not found: `bash setup.sh --dev` installs Debian's chromium")
+    sources = read_manifest(args.assets)
+    names = [c.name for c in sources.checkpoints]
+    for flag, name in (("--checkpoint", args.checkpoint), ("--compare", args.compare)):
+        if name not in names:
+            parser.error(f"{flag} {name!r} is not in {args.assets / 'manifest.json'} ({', '.join(names)})")
+    args.out.mkdir(parents=True, exist_ok=True)
+
+    from playwright.sync_api import sync_playwright
+
+    with tempfile.TemporaryDirectory() as tmp:
+        options = AppOptions(port=0, cache=Path(tmp) / "cache", recordings=Path(tmp) / "recordings")
+        app = App(sources, options)
+        try:
+            with sync_playwright() as playwright:
+                browser = playwright.chromium.launch(
+                    executable_path=str(CHROMIUM), args=CHROMIUM_ARGS, headless=True
+                )
+                page = browser.new_page(viewport=VIEWPORT)
+                page.goto(app.url)
+                page.get_by_text("Connected").wait_for(timeout=60_000)
+                controls = app.controls
+                if not app.first_drawn.wait(600):
+                    raise SystemExit("take_app_screenshots: no pair was drawn in 10 minutes")
+                if not 0 <= args.pair < len(app.pairs):
+                    parser.error(f"--pair {args.pair}: the split has {len(app.pairs)} pairs")
+                controls.checkpoint.value = args.checkpoint
+                controls.pair.value = app.pairs[args.pair].label
+                # The background jobs (demo-set metrics, every checkpoint's modality gap) fill the Gap and
+                # Metrics tabs; wait for them so those shots are complete.
+                if not app.wait_idle(1800):
+                    raise SystemExit("take_app_screenshots: the app's jobs did not finish in 30 minutes")
+                for file, stage, tab, compare, click in SHOTS:
+                    controls.compare.value = args.compare if compare else "none"
+                    app.wait_idle(600)
+                    app.select_pixel(None)
+                    app.set_stage(stage)
+                    if click:
+                        app.look_through()
+                        principal = app._shown[0].geometry.trace.inputs.intrinsics[:2, 2]
+                        app.select_pixel(principal)
+                    else:
+                        app.reset_view()
+                    page.get_by_role("tab", name=tab).click()
+                    _settle(page)
+                    shot = _decode(page.screenshot())
+                    target = args.out / file
+                    cv2.imwrite(str(target), shot, [cv2.IMWRITE_JPEG_QUALITY, args.quality])
+                    print(f"wrote {target}")
+                browser.close()
+        finally:
+            app.close()
+    errors = [m for m in app.messages if m.startswith("error")]
+    if errors:
+        print("take_app_screenshots: the app reported: " + "; ".join(errors), file=sys.stderr)
+        return 1
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
