@@ -2,8 +2,9 @@
 # Measure the benchmark runs the way docs/RESULTS.md reports them:
 #   bash scripts/evaluate_synth_benchmark.sh [ROOT]      (default ROOT: runs/synth-bench)
 # Test-split tables of every run's final checkpoint (full, BL, and M1-M3 where they exist), with the
-# reference's fine threshold and without it, the modality gap (MMD, t-SNE) along the full and BL runs'
-# checkpoints, and the AUROC of patch variance for wrong coarse matches of the full run.
+# reference's fine threshold and without it, a learning curve of full and BL (steps 2000 and 10000, no
+# fine threshold), the modality gap (MMD, t-SNE) along their checkpoints, and the AUROC of patch
+# variance for wrong coarse matches of the full run.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 root=${1:-runs/synth-bench}
@@ -22,6 +23,16 @@ evaluate() {  # run, suffix, extra args...
 for run in "${runs[@]}"; do
   evaluate "$run" "" --cache "$out/cache" &
   evaluate "$run" "-nothreshold" --override matching__fine_min_similarity=0 &
+  wait
+done
+# Learning curve of full and BL, without the fine threshold.
+for step in 2000 10000; do
+  for run in full BL; do
+    ckpt=$(printf "%s/%s/checkpoints/step-%07d.pt" "$root" "$run" "$step")
+    [[ -f "$ckpt" ]] || continue
+    .venv/bin/b23d eval --checkpoint "$ckpt" --data "$root/prepared" --split test --no-progress \
+      --override matching__fine_min_similarity=0 --json "$out/curve-$run-$step.json" > /dev/null &
+  done
   wait
 done
 for run in full BL; do
