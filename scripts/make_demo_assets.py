@@ -1,11 +1,14 @@
 """Build ``assets/``: a few test pairs of the generated benchmark and compact checkpoints, with a manifest.
 
-    .venv/bin/python scripts/make_demo_assets.py --bench runs/synth-bench --pairs 8
+    .venv/bin/python scripts/make_demo_assets.py --bench runs/synth-bench --pairs 8 --fine-min-similarity 0
 
 Reads the prepared benchmark (``scripts/make_synth_benchmark.sh``) and the ``full`` and ``BL`` training
 runs inside it; writes ``assets/demo/`` (the chosen test pairs in the prepared layout, self-contained)
 and float16 safetensors of the ``full`` model untrained (its seed-0 initialisation), in training and
 trained, and of ``BL`` trained, plus ``assets/manifest.json`` saying which command made each file.
+``--fine-min-similarity 0`` stores a fine threshold of 0 in the exported configs (the manifest says so):
+at the reference's 0.75 the benchmark's trained models keep no fine match (docs/RESULTS.md), and the
+debugger would have nothing to show after the coarse stage.
 """
 
 from __future__ import annotations
@@ -20,7 +23,7 @@ import numpy as np
 import torch
 
 from b23d.checkpoint import export_compact, load_checkpoint
-from b23d.config import to_dict
+from b23d.config import replace_fields, to_dict
 from b23d.data.safe_pickle import safe_dump_pickle, safe_load_pickle
 from b23d.fileio import atomic_write_text
 from b23d.model.b23dnet import B23DNet
@@ -30,11 +33,14 @@ _TRAIN = (
     "b23d train --preset synth-small --data {data} --out {run} --ablation {ablation} --seed 0 "
     "--checkpoint-every 500"
 )
-# How each run was made (docs/RESULTS.md): BL's first 45 minutes predate synth-small's gamma change,
-# which BL does not use, so its resume names the gamma its checkpoints were saved with.
+# How each run was made (docs/RESULTS.md), the resumes included. BL's first 45 minutes predate
+# synth-small's gamma and lambda changes, which BL does not use, so its resumes name the values its
+# checkpoints were saved with.
 TRAIN_COMMANDS = {
-    "full": _TRAIN + " --time-limit 60",
-    "BL": _TRAIN + " --time-limit 45, then again with --resume --time-limit 15 --override uhmm__gamma=15",
+    "full": _TRAIN + " --time-limit 60, then again with --resume --time-limit 80",
+    "BL": _TRAIN
+    + " --time-limit 45, then again with --resume --time-limit 15 --override uhmm__gamma=15, then with"
+    " --resume --time-limit 79 --override uhmm__gamma=15 --override amam__grl_lambda=0.01",
 }
 
 
@@ -71,7 +77,13 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--bench", type=Path, default=Path("runs/synth-bench"))
     parser.add_argument("--assets", type=Path, default=Path("assets"))
     parser.add_argument("--pairs", type=int, default=8)
-    parser.add_argument("--in-training-step", type=int, default=500)
+    parser.add_argument("--in-training-step", type=int, default=3000)
+    parser.add_argument(
+        "--fine-min-similarity",
+        type=float,
+        help="store this fine-matching threshold in the exported configs (the manifest says so); default: "
+        "the trained config's",
+    )
     args = parser.parse_args(argv)
     prepared = args.bench / "prepared"
     demo = args.assets / "demo"
@@ -106,18 +118,28 @@ def main(argv: list[str] | None = None) -> int:
     for name, state, config, step, ablation, note in sources:
         path = args.assets / f"{name}.safetensors"
         run = full_run if ablation == "full" else bl_run
-        command = TRAIN_COMMANDS[ablation].format(data=prepared, run=run, ablation=ablation)
+        command = note or TRAIN_COMMANDS[ablation].format(data=prepared, run=run, ablation=ablation)
+        if args.fine_min_similarity is not None:
+            changed = {"matching.fine_min_similarity": args.fine_min_similarity}
+            config = replace_fields(config, changed)
+            command += f"; exported with {_overrides(changed)} (docs/RESULTS.md)"
         export_compact(path, config=config, model_state=state, step=step)
         checkpoints.append({
             "name": name, "path": path.name, "ablation": ablation, "step": step,
-            "command": note or command, "size_mb": round(path.stat().st_size / 2**20, 2),
+            "command": command, "size_mb": round(path.stat().st_size / 2**20, 2),
         })  # fmt: skip
+    data_command = (
+        f"bash scripts/make_synth_benchmark.sh {args.bench} && "
+        f"python scripts/make_demo_assets.py --bench {args.bench} --pairs {args.pairs} "
+        f"--in-training-step {args.in_training_step}"
+    )
+    if args.fine_min_similarity is not None:
+        data_command += f" --fine-min-similarity {args.fine_min_similarity:g}"
     manifest = {
         "data": "demo",
         "split": "test",
         "pairs": pairs,
-        "data_command": f"bash scripts/make_synth_benchmark.sh {args.bench} && "
-        f"python scripts/make_demo_assets.py --bench {args.bench} --pairs {args.pairs}",
+        "data_command": data_command,
         "model": to_dict(trained.config)["name"],
         "checkpoints": checkpoints,
     }
@@ -125,6 +147,10 @@ def main(argv: list[str] | None = None) -> int:
     total = sum(p.stat().st_size for p in args.assets.rglob("*") if p.is_file()) / 2**20
     print(f"wrote {args.assets}: {pairs} pairs, {len(checkpoints)} checkpoints, {total:.1f} MB in all")
     return 0
+
+
+def _overrides(changed: dict) -> str:
+    return ", ".join(f"{key}={value:g}" for key, value in changed.items())
 
 
 def _state(path: Path) -> tuple[dict, object, int]:
