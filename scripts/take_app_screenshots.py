@@ -34,9 +34,9 @@ SHOTS = (
     ("app-variance.jpg", STAGE["variance"], "Image", False, False),
     ("app-fine-matches.jpg", STAGE["fine"], "Image", False, False),
     ("app-patch-click.jpg", STAGE["coarse"], "Scores", False, True),
-    ("app-compare.jpg", STAGE["fine"], "Image", True, False),
     ("app-modality-gap.jpg", STAGE["variance"], "Gap", False, False),
     ("app-metrics.jpg", STAGE["fine"], "Metrics", False, False),
+    ("app-compare.jpg", STAGE["fine"], "Image", True, False),  # last: the status line then names B
 )
 
 
@@ -51,6 +51,12 @@ def _settle(page, seconds: float = 20.0) -> None:
         if np.mean(np.abs(again.astype(int) - shot.astype(int)).max(axis=-1) > 30) < 0.0005:
             return
         shot = again
+
+
+def _dismiss_notifications(page) -> None:
+    """Close viser's notifications (headless Chromium gets "Software WebGL rendering detected")."""
+    for button in page.locator(".mantine-Notification-closeButton").all():
+        button.click()
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -91,6 +97,8 @@ def main(argv: list[str] | None = None) -> int:
                     parser.error(f"--pair {args.pair}: the split has {len(app.pairs)} pairs")
                 controls.checkpoint.value = args.checkpoint
                 controls.pair.value = app.pairs[args.pair].label
+                for index in range(len(names)):  # the Metrics tab's demo-set table, every checkpoint
+                    app.request_demo_metrics(index)
                 # The background jobs (demo-set metrics, every checkpoint's modality gap) fill the Gap and
                 # Metrics tabs; wait for them so those shots are complete.
                 if not app.wait_idle(1800):
@@ -107,6 +115,7 @@ def main(argv: list[str] | None = None) -> int:
                     else:
                         app.reset_view()
                     page.get_by_role("tab", name=tab).click()
+                    _dismiss_notifications(page)
                     _settle(page)
                     shot = _decode(page.screenshot())
                     target = args.out / file
