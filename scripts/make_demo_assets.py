@@ -120,9 +120,10 @@ def main(argv: list[str] | None = None) -> int:
         run = full_run if ablation == "full" else bl_run
         command = note or TRAIN_COMMANDS[ablation].format(data=prepared, run=run, ablation=ablation)
         if args.fine_min_similarity is not None:
-            changed = {"matching.fine_min_similarity": args.fine_min_similarity}
-            config = replace_fields(config, changed)
-            command += f"; exported with {_overrides(changed)} (docs/RESULTS.md)"
+            config = replace_fields(config, {"matching.fine_min_similarity": args.fine_min_similarity})
+            command += (
+                f"; exported with matching.fine_min_similarity={args.fine_min_similarity:g} (docs/RESULTS.md)"
+            )
         export_compact(path, config=config, model_state=state, step=step)
         checkpoints.append({
             "name": name, "path": path.name, "ablation": ablation, "step": step,
@@ -147,10 +148,6 @@ def main(argv: list[str] | None = None) -> int:
     total = sum(p.stat().st_size for p in args.assets.rglob("*") if p.is_file()) / 2**20
     print(f"wrote {args.assets}: {pairs} pairs, {len(checkpoints)} checkpoints, {total:.1f} MB in all")
     return 0
-
-
-def _overrides(changed: dict) -> str:
-    return ", ".join(f"{key}={value:g}" for key, value in changed.items())
 
 
 def _state(path: Path) -> tuple[dict, object, int]:

@@ -14,18 +14,16 @@ from __future__ import annotations
 import argparse
 import sys
 import tempfile
-import time
 from pathlib import Path
 
 import cv2
-import numpy as np
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from tests.test_app_browser import CHROMIUM, CHROMIUM_ARGS, _decode  # noqa: E402
+from tests.test_app_browser import CHROMIUM, CHROMIUM_ARGS, _decode, _settled_shot  # noqa: E402
 from viz.app.assets import DEFAULT_ASSETS, read_manifest  # noqa: E402
-from viz.app.server import App, AppOptions  # noqa: E402
+from viz.app.server import NO_COMPARISON, App, AppOptions  # noqa: E402
 
 VIEWPORT = {"width": 1600, "height": 1000}  # the size docs/img has always used
 STAGE = {"variance": 2, "coarse": 4, "fine": 5}
@@ -38,19 +36,6 @@ SHOTS = (
     ("app-metrics.jpg", STAGE["fine"], "Metrics", False, False),
     ("app-compare.jpg", STAGE["fine"], "Image", True, False),  # last: the status line then names B
 )
-
-
-def _settle(page, seconds: float = 20.0) -> None:
-    """Wait until two canvas screenshots half a second apart agree (the 3D view has drawn)."""
-    canvas = page.locator("canvas").first
-    deadline = time.monotonic() + seconds
-    shot = _decode(canvas.screenshot())
-    while time.monotonic() < deadline:
-        time.sleep(0.5)
-        again = _decode(canvas.screenshot())
-        if np.mean(np.abs(again.astype(int) - shot.astype(int)).max(axis=-1) > 30) < 0.0005:
-            return
-        shot = again
 
 
 def _dismiss_notifications(page) -> None:
@@ -104,7 +89,7 @@ def main(argv: list[str] | None = None) -> int:
                 if not app.wait_idle(1800):
                     raise SystemExit("take_app_screenshots: the app's jobs did not finish in 30 minutes")
                 for file, stage, tab, compare, click in SHOTS:
-                    controls.compare.value = args.compare if compare else "none"
+                    controls.compare.value = args.compare if compare else NO_COMPARISON
                     app.wait_idle(600)
                     app.select_pixel(None)
                     app.set_stage(stage)
@@ -116,7 +101,7 @@ def main(argv: list[str] | None = None) -> int:
                         app.reset_view()
                     page.get_by_role("tab", name=tab).click()
                     _dismiss_notifications(page)
-                    _settle(page)
+                    _settled_shot(page.locator("canvas").first, None)  # the 3D view has drawn
                     shot = _decode(page.screenshot())
                     target = args.out / file
                     cv2.imwrite(str(target), shot, [cv2.IMWRITE_JPEG_QUALITY, args.quality])
