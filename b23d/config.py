@@ -161,6 +161,9 @@ class LossConfig:
     fine_positive_radius_2d: float = 8.0
     fine_negative_radius_3d: float = 0.1
     fine_negative_radius_2d: float = 12.0
+    # Weight of L_fine_patch, each pixel against the points of its own patch (b23d.losses.fine_patch_loss).
+    # Not in the paper: 0 in every preset; the term is measured (fine_patch_recall) either way.
+    fine_patch_weight: float = 0.0
 
 
 @dataclass(frozen=True)

@@ -30,7 +30,7 @@ import torch.distributed as dist
 from torch.utils.data import DistributedSampler
 
 from b23d.checkpoint import Checkpoint, CheckpointError, check_compatible, load_checkpoint, save_checkpoint
-from b23d.config import ModelConfig, get_config, parse_overrides
+from b23d.config import ModelConfig, config_diff, get_config, parse_overrides
 
 CHECKPOINT_GLOB = "step-*.pt"
 
@@ -63,6 +63,10 @@ class TrainConfig:
     ablation: str = "full"
     max_steps: int | None = None
     resume: bool = False
+    # Start a new run from another run's checkpoint (weights, optimiser, schedule, RNG, step), e.g. to
+    # continue under another loss; only ``loss`` fields may differ. ``resume`` takes precedence once this
+    # run has checkpoints of its own.
+    init_from: Path | None = None
     seed: int = 0
     checkpoint_every: int = 500
     device: str = "auto"
@@ -187,8 +191,9 @@ class Trainer:
         self.epoch = 0
         self.bad_steps_total = 0
         self._bad_streak = 0
-        if config.resume:
-            self._resume()
+        resumed = config.resume and self._resume()
+        if config.init_from is not None and not resumed:
+            self._init_from(Path(config.init_from))
         self.ddp_model: torch.nn.Module = self.model
         if self.distributed:
             self.ddp_model = torch.nn.parallel.DistributedDataParallel(
@@ -197,14 +202,37 @@ class Trainer:
         self.callbacks = _load_callbacks(config.callbacks, self.run_dir) if self.is_main else []
 
     # ----------------------------------------------------------------------------------------------
-    def _resume(self) -> None:
+    def _resume(self) -> bool:
+        """Load the newest checkpoint of this run; False when there is none."""
         path = latest_checkpoint(self.run_dir)
         if path is None:
             if self.is_main:
-                print(f"--resume: no checkpoint in {self.run_dir / 'checkpoints'}; starting from scratch")
-            return
+                start = f"--init-from {self.config.init_from}" if self.config.init_from else "scratch"
+                print(f"--resume: no checkpoint in {self.run_dir / 'checkpoints'}; starting from {start}")
+            return False
         checkpoint: Checkpoint = load_checkpoint(path, map_location=self.device)
         check_compatible(checkpoint, self.model_config)
+        self._load_state(checkpoint)
+        if self.is_main:
+            print(f"resumed from {path} (step {self.step}, epoch {self.epoch})")
+        return True
+
+    def _init_from(self, path: Path) -> None:
+        if not path.is_file():
+            raise CheckpointError(f"--init-from {path}: no such checkpoint file")
+        checkpoint: Checkpoint = load_checkpoint(path, map_location=self.device)
+        differences = config_diff(checkpoint.config, self.model_config)
+        other = [line for line in differences if not line.startswith("loss.")]
+        if other:
+            raise CheckpointError(
+                f"--init-from {path}: only loss fields may differ; differs in " + "; ".join(other)
+            )
+        self._load_state(checkpoint)
+        if self.is_main:
+            changed = "; ".join(differences) or "nothing"
+            print(f"started from {path} (step {self.step}, epoch {self.epoch}); config changed: {changed}")
+
+    def _load_state(self, checkpoint: Checkpoint) -> None:
         self.model.load_state_dict(checkpoint.model_state)
         self.optimizer.load_state_dict(checkpoint.extra["optimizer"])
         self.scheduler.load_state_dict(checkpoint.extra["scheduler"])
@@ -215,8 +243,6 @@ class Trainer:
         self.step = checkpoint.step
         self.epoch = int(checkpoint.extra["epoch"])
         self.bad_steps_total = int(checkpoint.extra.get("bad_steps", 0))
-        if self.is_main:
-            print(f"resumed from {path} (step {self.step}, epoch {self.epoch})")
 
     def save(self) -> Path | None:
         """Write ``checkpoints/step-XXXXXXX.pt`` (rank 0 only) with everything needed to resume."""
@@ -401,6 +427,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--epochs", type=int, default=None, help="override the preset's number of epochs")
     parser.add_argument("--lr", type=float, default=None, help="override the preset's learning rate")
     parser.add_argument("--resume", action="store_true", help="continue from the newest checkpoint in --out")
+    parser.add_argument(
+        "--init-from",
+        type=Path,
+        default=None,
+        metavar="CK",
+        help="start from another run's checkpoint (state and step); only loss fields may differ",
+    )
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--checkpoint-every", type=int, default=500, metavar="N")
     parser.add_argument("--device", default="auto", help="auto | cpu | cuda | cuda:N")
@@ -440,6 +473,7 @@ def main(args: argparse.Namespace) -> int:
         max_steps=args.max_steps,
         time_limit_minutes=args.time_limit,
         resume=args.resume,
+        init_from=args.init_from,
         seed=args.seed,
         checkpoint_every=args.checkpoint_every,
         device=args.device,

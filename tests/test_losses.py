@@ -15,7 +15,8 @@ from b23d.geometry import apply_transform, backproject, intrinsics_matrix, inver
 from b23d.losses.circle_loss import circle_loss
 from b23d.losses.coarse_loss import coarse_distances, coarse_loss
 from b23d.losses.fine_loss import fine_loss
-from b23d.losses.targets import FineTargets, PatchTargets, build_fine_targets
+from b23d.losses.fine_patch_loss import fine_patch_loss
+from b23d.losses.targets import FineTargets, PatchTargets, build_fine_targets, build_patch_candidates
 from b23d.losses.total import B23DLoss, LossTerms
 from b23d.model.amam import AMAM
 from b23d.model.image_patches import ImagePatchLayout
@@ -357,6 +358,69 @@ def test_fine_loss_bad_features_raise(plane):
         fine_loss(image[None], point, targets, LOSS)
 
 
+def test_circle_loss_without_columns_is_the_row_mean():
+    d, pos, neg, scales = random_problem(seed=4)
+    rows_only = circle_loss(d, pos, neg, COARSE, scales, columns=False)
+    # Repeating every column of a one-row problem leaves its row term unchanged: the rows' own mean.
+    per_row = [
+        float(
+            circle_loss(
+                d[i : i + 1], pos[i : i + 1], neg[i : i + 1], COARSE, scales[i : i + 1], columns=False
+            )
+        )
+        for i in range(len(d))
+        if pos[i].any() and neg[i].any()
+    ]
+    assert float(rows_only) == pytest.approx(np.mean(per_row), rel=1e-9)
+    assert float(rows_only) != pytest.approx(float(circle_loss(d, pos, neg, COARSE, scales)), rel=1e-3)
+
+
+@pytest.fixture(scope="module")
+def plane_patches(plane):
+    sample, targets = plane
+    patches = point_to_node_partition(sample.points, sample.points[::30], max_points=64, min_points=2)
+    return patches, build_patch_candidates(sample, sample.points, patches, targets)
+
+
+def test_fine_patch_loss_rewards_features_that_tell_neighbours_apart(plane, plane_patches):
+    _, targets = plane
+    patches, candidates = plane_patches
+    sampled = torch.arange(256)
+    image, point = feature_pair(targets, perfect=True)  # each pixel equals its own point, all distinct
+    sharp = fine_patch_loss(image, point, targets, candidates, LOSS, sampled)
+    assert sharp.recall == 1.0
+    sharp.loss.backward()
+    assert point.grad is not None and point.grad.abs().sum() > 0
+    # Every point of a patch shares one feature: the patch is matched, its points are not told apart.
+    blurred = point.detach().clone()
+    for node in range(len(patches.node_masks)):
+        members = patches.knn_indices[node][patches.knn_masks[node]]
+        if len(members):
+            blurred[members] = blurred[members[0]].clone()
+    image_b, _ = feature_pair(targets)
+    flat = image_b.detach()[0].flatten(1)
+    flat[:, targets.flat_pixels] = blurred[targets.point_indices].T
+    flat_loss = fine_patch_loss(image_b, blurred, targets, candidates, LOSS, sampled)
+    assert float(flat_loss.loss) > float(sharp.loss) + 0.1
+    # The paper's L_fine, over the whole image, barely sees the difference: its negatives are far away.
+    paper_sharp = fine_loss(image, point, targets, LOSS, generator=torch.Generator().manual_seed(0))
+    paper_flat = fine_loss(image_b, blurred, targets, LOSS, generator=torch.Generator().manual_seed(0))
+    assert float(paper_flat.loss) - float(paper_sharp.loss) < float(flat_loss.loss) - float(sharp.loss)
+
+
+def test_fine_patch_loss_edge_cases(plane, plane_patches):
+    _, targets = plane
+    _, candidates = plane_patches
+    image, point = feature_pair(targets)
+    with pytest.raises(ValueError, match="candidate rows"):
+        fine_patch_loss(image, point, targets, candidates.__class__(
+            **{k: v[:5] for k, v in candidates.__dict__.items()}
+        ), LOSS, torch.arange(3))  # fmt: skip
+    none = fine_patch_loss(image, point, targets, candidates, LOSS, torch.zeros(0, dtype=torch.long))
+    none.loss.backward()
+    assert float(none.loss) == 0.0 and math.isnan(none.recall)
+
+
 # ----------------------------------------------------------------------------- total loss
 
 
@@ -440,6 +504,24 @@ def test_total_loss_weights(config):
     expected = 2.0 * plain.coarse + 0.5 * plain.fine + 3.0 * plain.domain
     assert float(terms.total) == pytest.approx(float(expected), rel=1e-6)
     assert float(terms.sigma) == pytest.approx(float(plain.sigma))  # logged even with weight 0
+
+
+def test_fine_patch_term_is_measured_at_weight_zero_and_added_when_weighted(config):
+    sample = plane_sample()
+    output, _ = make_output(sample)
+    targets = B23DLoss(config).targets(output, sample)
+    generator = lambda: torch.Generator().manual_seed(0)  # noqa: E731
+    paper = B23DLoss(config)(output, sample, targets, generator())
+    assert config.loss.fine_patch_weight == 0.0
+    assert not paper.fine_patch.requires_grad and float(paper.fine_patch) > 0
+    assert 0.0 <= paper.fine_patch_recall <= 1.0
+    assert float(paper.total) == pytest.approx(float(paper.coarse + paper.fine + paper.sigma + paper.domain))
+    weighted = B23DLoss(replace_fields(config, {"loss.fine_patch_weight": 2.0}))(
+        output, sample, targets, generator()
+    )
+    assert weighted.fine_patch.requires_grad
+    assert float(weighted.fine_patch) == pytest.approx(float(paper.fine_patch))  # same sample, same term
+    assert float(weighted.total) == pytest.approx(float(paper.total + 2.0 * paper.fine_patch), rel=1e-6)
 
 
 def test_total_loss_ablation_terms_are_zero_not_missing(config):

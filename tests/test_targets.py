@@ -16,7 +16,13 @@ from b23d.geometry import (
     pixel_grid,
     project,
 )
-from b23d.losses.targets import FineTargets, PatchTargets, build_fine_targets, build_patch_targets
+from b23d.losses.targets import (
+    FineTargets,
+    PatchTargets,
+    build_fine_targets,
+    build_patch_candidates,
+    build_patch_targets,
+)
 from b23d.model.image_patches import ImagePatchLayout
 from b23d.model.point_patches import PointPatches, point_to_node_partition
 
@@ -168,6 +174,46 @@ def test_matches_brute_force_on_a_cluttered_scene(stride):
     np.testing.assert_array_equal(got, expected)
     np.testing.assert_allclose(targets.dense(targets.image_ratios).numpy(), image_ratio * expected, atol=1e-6)
     np.testing.assert_allclose(targets.dense(targets.point_ratios).numpy(), point_ratio * expected, atol=1e-6)
+
+
+def test_patch_candidates_are_the_members_of_each_points_patch():
+    rng = np.random.default_rng(5)
+    uv = pixel_grid(HEIGHT, WIDTH)
+    depth = (1.5 + 0.4 * uv[:, 0] / WIDTH).reshape(HEIGHT, WIDTH)
+    depth[5:20, 10:30] = 0.9
+    pick = rng.choice(len(uv), 700, replace=False)
+    camera = backproject(uv[pick] + rng.uniform(-0.5, 0.5, (700, 2)), depth.ravel()[pick], K)
+    sample = make_sample(depth, camera)
+    nodes = sample.points[rng.choice(len(camera), 20, replace=False)]
+    patches = point_to_node_partition(sample.points, nodes, max_points=32, min_points=5)
+    fine = build_fine_targets(sample, sample.points)
+    candidates = build_patch_candidates(sample, sample.points, patches, fine)
+    assert len(candidates) == len(fine) > 300
+
+    camera_f = apply_transform(CLOUD_TO_IMAGE, sample.points.double().numpy())
+    projected, _ = project(camera_f, K)
+    node_of = patches.point_to_node.numpy()
+    members = {
+        m: set(patches.knn_indices[m][patches.knn_masks[m]].tolist())
+        for m in range(len(nodes))
+        if patches.node_masks[m]
+    }
+    checked = 0
+    for c in range(len(fine)):
+        point = int(fine.point_indices[c])
+        got = set(candidates.point_indices[c][candidates.masks[c]].tolist())
+        expected = members.get(int(node_of[point]), set())
+        expected = expected if point in expected else set()  # a point cut from its patch has none
+        assert got == expected
+        if not got:
+            continue
+        checked += 1
+        index = candidates.point_indices[c][candidates.masks[c]].numpy()
+        d3 = np.linalg.norm(camera_f[index] - fine.pixel_points[c].double().numpy(), axis=1)
+        d2 = np.linalg.norm(projected[index] - fine.pixels[c].double().numpy(), axis=1)
+        np.testing.assert_allclose(candidates.dist_3d[c][candidates.masks[c]].numpy(), d3, atol=1e-5)
+        np.testing.assert_allclose(candidates.dist_2d[c][candidates.masks[c]].numpy(), d2, atol=1e-3)
+    assert checked > 200  # most correspondences have a patch, their own point among the candidates
 
 
 def test_fine_targets_on_plane(plane_block):

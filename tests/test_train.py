@@ -7,12 +7,13 @@ import os
 import signal
 import subprocess
 import sys
+from dataclasses import replace
 from pathlib import Path
 
 import pytest
 import torch
 
-from b23d.checkpoint import load_checkpoint
+from b23d.checkpoint import CheckpointError, load_checkpoint
 from b23d.train import TrainConfig, Trainer, TrainingError, latest_checkpoint, run
 from tests.conftest import TINY_MODEL_OVERRIDES
 
@@ -148,6 +149,28 @@ def test_resume_refuses_a_checkpoint_of_another_ablation(tiny_prepared, tmp_path
     run(_config(tiny_prepared, out, max_steps=1))
     with pytest.raises(ValueError, match="ablation"):
         Trainer(_config(tiny_prepared, out, max_steps=2, resume=True, ablation="BL"))
+
+
+def test_init_from_continues_another_runs_checkpoint_under_another_loss(tiny_prepared, tmp_path):
+    source = tmp_path / "source"
+    start = run(_config(tiny_prepared, source, max_steps=2))
+    out = tmp_path / "patch"
+    overrides = {**TINY_MODEL_OVERRIDES, "loss__fine_patch_weight": 1.0}
+    config = _config(tiny_prepared, out, max_steps=3, init_from=start, resume=True)
+    final = run(replace(config, model_overrides=overrides))
+    records = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in records] == [3]  # the step count goes on from the source's
+    assert records[0]["fine_patch"] > 0
+    checkpoint = load_checkpoint(final)
+    assert checkpoint.step == 3 and checkpoint.config.loss.fine_patch_weight == 1.0
+    # Rerunning the same command resumes this run's own checkpoint rather than the source.
+    again = Trainer(replace(config, model_overrides=overrides, max_steps=4))
+    assert again.step == 3
+    other = _config(tiny_prepared, tmp_path / "other", init_from=start)
+    with pytest.raises(CheckpointError, match=r"only loss fields.*matching.fine_topk"):
+        Trainer(replace(other, model_overrides={**TINY_MODEL_OVERRIDES, "matching__fine_topk": 7}))
+    with pytest.raises(CheckpointError, match="no such checkpoint"):
+        Trainer(_config(tiny_prepared, tmp_path / "missing", init_from=tmp_path / "nope.pt"))
 
 
 def test_time_limit_stops_with_a_final_checkpoint(tiny_prepared, tmp_path):

@@ -46,6 +46,7 @@ def circle_loss(
     negative_scales: torch.Tensor | None = None,
     *,
     reference_padding: bool = False,
+    columns: bool = True,
 ) -> torch.Tensor:
     """Weighted circle loss in both directions of an (R, C) distance matrix.
 
@@ -55,6 +56,8 @@ def circle_loss(
         config: margins, optima and log-scale gamma.
         positive_scales, negative_scales: (R, C) lambda factors (default 1).
         reference_padding: count entries outside a set as exp(0) = 1, as GeoTransformer's code does.
+        columns: also average over the columns as anchors; False when a column is not one entity (each row
+            has its own candidates, :mod:`b23d.losses.fine_patch_loss`).
 
     Returns:
         () scalar; 0 (still attached to the graph, never NaN) when no row or column has both a positive
@@ -81,7 +84,7 @@ def circle_loss(
     )
 
     valid_rows = positive_mask.any(dim=1) & negative_mask.any(dim=1)  # (R,)
-    valid_cols = positive_mask.any(dim=0) & negative_mask.any(dim=0)  # (C,)
+    valid_cols = positive_mask.any(dim=0) & negative_mask.any(dim=0) & columns  # (C,)
     terms = [
         term
         for term in (

@@ -25,9 +25,10 @@ class FineLossOutput:
     num_sampled: int  # correspondences drawn (<= fine_num_correspondences)
     num_positives: int  # positive (pixel, point) pairs among them, the diagonal included
     recall: float  # share of sampled pixels whose nearest point in feature space is a positive (nan: none)
+    sampled: torch.Tensor  # (S,) int64 the sampled correspondences, indices into the targets
 
 
-def _pixel_features(image_features: torch.Tensor) -> torch.Tensor:
+def flat_pixel_features(image_features: torch.Tensor) -> torch.Tensor:
     """(H*W, C) row-major pixel features from (1, C, H, W), (C, H, W) or (H*W, C)."""
     if image_features.ndim == 4:
         if image_features.shape[0] != 1:
@@ -62,7 +63,7 @@ def fine_loss(
         generator: CPU generator for the sampling (default: torch's global one).
         reference_padding: see :func:`b23d.losses.circle_loss.circle_loss`.
     """
-    pixel_features = _pixel_features(image_features)  # (H*W, C)
+    pixel_features = flat_pixel_features(image_features)  # (H*W, C)
     if pixel_features.shape[1] != point_features.shape[1]:
         raise ValueError(
             f"fine_loss: image features have {pixel_features.shape[1]} channels, "
@@ -95,7 +96,7 @@ def fine_loss(
         nearest = distances.argmin(dim=1) if len(pick) else pick
         hits = positive_mask[torch.arange(len(pick), device=device), nearest]
         recall = float(hits[anchors].float().mean()) if bool(anchors.any()) else float("nan")
-    return FineLossOutput(loss, len(pick), int(positive_mask.sum()), recall)
+    return FineLossOutput(loss, len(pick), int(positive_mask.sum()), recall, pick)
 
 
-__all__ = ["FineLossOutput", "fine_loss"]
+__all__ = ["FineLossOutput", "fine_loss", "flat_pixel_features"]

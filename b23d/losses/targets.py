@@ -96,6 +96,20 @@ class FineTargets(TensorContainer):
         return self.pixels[:, 1] * self.image_width + self.pixels[:, 0]
 
 
+@dataclass
+class PatchCandidates(TensorContainer):
+    """For each fine correspondence, the points of its point's patch (node): the set test-time fine
+    matching (:mod:`b23d.model.fine_matching`) weighs the correspondence's pixel against."""
+
+    point_indices: torch.Tensor  # (C, K) int64 candidate points, padded with N
+    masks: torch.Tensor  # (C, K) bool, True for real candidates
+    dist_3d: torch.Tensor  # (C, K) float32 candidate (camera frame) to the pixel's back-projection, metres
+    dist_2d: torch.Tensor  # (C, K) float32 candidate's projection to the pixel, px (inf behind the camera)
+
+    def __len__(self) -> int:
+        return int(self.point_indices.shape[0])
+
+
 def _numpy(x: torch.Tensor | np.ndarray, dtype: type) -> np.ndarray:
     if isinstance(x, torch.Tensor):
         x = x.detach().cpu().numpy()
@@ -322,4 +336,46 @@ def build_fine_targets(sample: PairSample, points: torch.Tensor, *, radius_3d: f
     )
 
 
-__all__ = ["FineTargets", "PatchTargets", "PointPatchesLike", "build_fine_targets", "build_patch_targets"]
+def build_patch_candidates(
+    sample: PairSample, points: torch.Tensor, patches: PointPatchesLike, fine: FineTargets
+) -> PatchCandidates:
+    """Candidates of every correspondence in ``fine``: the members of its point's patch (a point in no
+    valid patch has none), with their 3D and 2D distances to the correspondence's pixel.
+
+    Args:
+        sample: the pair (intrinsics and ground-truth ``cloud_to_image``).
+        points: (N, 3) cloud-frame points that ``patches`` and ``fine`` index.
+        patches: the point-to-node partition of ``points``.
+        fine: the pair's ground-truth correspondences (:func:`build_fine_targets`).
+    """
+    num_points = int(points.shape[0])
+    point_node, _ = _point_to_node(patches, num_points)
+    knn_indices = _numpy(patches.knn_indices, np.int64)
+    knn_masks = _numpy(patches.knn_masks, bool) & (knn_indices < num_points)
+    nodes = point_node[_numpy(fine.point_indices, np.int64)]  # (C,) -1: no patch
+    candidates = knn_indices[nodes.clip(min=0)]  # (C, K)
+    masks = knn_masks[nodes.clip(min=0)] & (nodes >= 0)[:, None]
+    camera, uv, z = _camera_points(sample, points)
+    uv = np.where((z > 1e-6)[:, None], uv, np.inf)
+    safe = np.where(masks, candidates, 0)
+    dist_3d = np.linalg.norm(camera[safe] - _numpy(fine.pixel_points, np.float64)[:, None], axis=-1)
+    dist_2d = np.linalg.norm(uv[safe] - _numpy(fine.pixels, np.float64)[:, None], axis=-1)
+
+    device = points.device
+    return PatchCandidates(
+        point_indices=torch.as_tensor(candidates, dtype=torch.long, device=device),
+        masks=torch.as_tensor(masks, device=device),
+        dist_3d=torch.as_tensor(dist_3d, dtype=torch.float32, device=device),
+        dist_2d=torch.as_tensor(dist_2d, dtype=torch.float32, device=device),
+    )
+
+
+__all__ = [
+    "FineTargets",
+    "PatchCandidates",
+    "PatchTargets",
+    "PointPatchesLike",
+    "build_fine_targets",
+    "build_patch_candidates",
+    "build_patch_targets",
+]

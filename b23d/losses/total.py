@@ -1,5 +1,8 @@
 """The total training loss L = w_c L_coarse + w_f L_fine + w_sig L_sig + w_d L_d (paper, Model Training).
 
+An optional ``+ w_fp L_fine_patch`` (:mod:`b23d.losses.fine_patch_loss`, not in the paper) has weight 0 in
+every preset; it is then computed without a graph, for its recall only.
+
 :class:`B23DLoss` turns a training-mode :class:`b23d.model.outputs.B23DOutput` and its
 :class:`b23d.data.sample.PairSample` into :class:`LossTerms`. Ground truth is built here, from the sample,
 never inside the model's forward. A term whose module is off (no uncertainty layer, no AMAM, eval mode)
@@ -17,7 +20,14 @@ from b23d.config import ModelConfig
 from b23d.data.sample import PairSample
 from b23d.losses.coarse_loss import coarse_loss
 from b23d.losses.fine_loss import fine_loss
-from b23d.losses.targets import FineTargets, PatchTargets, build_fine_targets, build_patch_targets
+from b23d.losses.fine_patch_loss import fine_patch_loss
+from b23d.losses.targets import (
+    FineTargets,
+    PatchTargets,
+    build_fine_targets,
+    build_patch_candidates,
+    build_patch_targets,
+)
 from b23d.model.amam import domain_loss
 from b23d.model.outputs import B23DOutput
 from b23d.model.uncertainty import uncertainty_loss
@@ -30,6 +40,7 @@ class LossTerms:
     total: torch.Tensor
     coarse: torch.Tensor
     fine: torch.Tensor
+    fine_patch: torch.Tensor  # L_fine_patch, detached when its weight is 0
     sigma: torch.Tensor  # L_sig
     domain: torch.Tensor  # L_d
     num_patch_pairs: int  # ground-truth patch pairs with overlap > 0
@@ -37,6 +48,7 @@ class LossTerms:
     num_fine_correspondences: int  # ground-truth pixel-point correspondences of the pair
     num_fine_sampled: int  # of which the fine loss used
     fine_recall: float  # nan when the sample held no positive
+    fine_patch_recall: float  # the same against the pixel's own patch (what test-time matching faces)
     domain_accuracy: float  # nan without AMAM
     # Share of the final score map's entries taken from each initial map (the element-wise max's winner):
     # a map that wins everywhere while staying flat is how the full model's coarse matching stalls.
@@ -44,7 +56,13 @@ class LossTerms:
 
     def scalars(self) -> dict[str, float]:
         """Plain floats for logging; the total is under ``"loss"``."""
-        terms = {"loss": self.total, "coarse": self.coarse, "fine": self.fine, "sigma": self.sigma}
+        terms = {
+            "loss": self.total,
+            "coarse": self.coarse,
+            "fine": self.fine,
+            "fine_patch": self.fine_patch,
+            "sigma": self.sigma,
+        }
         return {
             **{name: float(value.detach()) for name, value in (terms | {"domain": self.domain}).items()},
             "patch_pairs": float(self.num_patch_pairs),
@@ -52,6 +70,7 @@ class LossTerms:
             "fine_correspondences": float(self.num_fine_correspondences),
             "fine_sampled": float(self.num_fine_sampled),
             "fine_recall": self.fine_recall,
+            "fine_patch_recall": self.fine_patch_recall,
             "domain_accuracy": self.domain_accuracy,
             **{f"score_map_share_{k}": share for k, share in enumerate(self.score_map_shares)},
         }
@@ -128,6 +147,17 @@ class B23DLoss(nn.Module):
             generator=generator,
             reference_padding=self.reference_padding,
         )
+        # 2b. L_fine_patch, the same features against each pixel's own patch (measured even at weight 0).
+        candidates = build_patch_candidates(sample, output.points, output.point_patches, fine_targets)
+        with torch.set_grad_enabled(torch.is_grad_enabled() and config.fine_patch_weight > 0):
+            fine_patch = fine_patch_loss(
+                output.backbone.image_fine,
+                output.backbone.point_fine,
+                fine_targets,
+                candidates,
+                config,
+                fine.sampled,
+            )
         # 3. L_sig = max(0, gamma - sum_x q^(x)) over the scales with an uncertainty layer, if any.
         with_uncertainty = any(v is not None for v in output.uhmm.variances)
         sigma = uncertainty_loss(output.uhmm.entropies, self.gamma) if with_uncertainty else zero
@@ -140,6 +170,7 @@ class B23DLoss(nn.Module):
         total = (
             config.coarse_weight * coarse.loss
             + config.fine_weight * fine.loss
+            + (config.fine_patch_weight * fine_patch.loss if config.fine_patch_weight else zero)
             + config.sigma_weight * sigma
             + config.domain_weight * domain
         )
@@ -147,6 +178,7 @@ class B23DLoss(nn.Module):
             total=total,
             coarse=coarse.loss,
             fine=fine.loss,
+            fine_patch=fine_patch.loss,
             sigma=sigma,
             domain=domain,
             num_patch_pairs=len(patch_targets),
@@ -154,6 +186,7 @@ class B23DLoss(nn.Module):
             num_fine_correspondences=len(fine_targets),
             num_fine_sampled=fine.num_sampled,
             fine_recall=fine.recall,
+            fine_patch_recall=fine_patch.recall,
             domain_accuracy=accuracy,
             score_map_shares=_winner_shares(output.uhmm.initial_scores),
         )
