@@ -4,7 +4,8 @@
 # Test-split tables of every run's final checkpoint (full, BL, and M1-M3 where they exist), with the
 # reference's fine threshold and without it, a learning curve of full and BL (steps 2000 and 10000, no
 # fine threshold), the modality gap (MMD, t-SNE) along their checkpoints, and the AUROC of patch
-# variance for wrong coarse matches of the full run.
+# variance for wrong coarse matches of the full run. full-patch (full continued from step 11949 with
+# L_fine_patch, docs/RESULTS.md) is evaluated like the others, and against full at their last common step.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 root=${1:-runs/synth-bench}
@@ -13,7 +14,7 @@ mkdir -p "$out"
 export OMP_NUM_THREADS=1
 last() { ls "$1"/checkpoints/step-*.pt | sort | tail -1; }
 runs=()
-for run in full BL M1 M2 M3; do [[ -d "$root/$run/checkpoints" ]] && runs+=("$run"); done
+for run in full BL M1 M2 M3 full-patch; do [[ -d "$root/$run/checkpoints" ]] && runs+=("$run"); done
 evaluate() {  # run, suffix, extra args...
   local run=$1 suffix=$2
   shift 2
@@ -35,6 +36,19 @@ for step in 2000 10000; do
   done
   wait
 done
+# full-patch against full at the newest step both have a checkpoint of.
+if [[ -d "$root/full-patch/checkpoints" ]]; then
+  step=$(comm -12 <(ls "$root/full/checkpoints" | sort) <(ls "$root/full-patch/checkpoints" | sort) | tail -1)
+  for run in full full-patch; do
+    .venv/bin/b23d eval --checkpoint "$root/$run/checkpoints/$step" --data "$root/prepared" --split test \
+      --no-progress --override matching__fine_min_similarity=0 --json "$out/same-step-$run.json" \
+      > "$out/same-step-$run.txt" &
+  done
+  wait
+  .venv/bin/python benchmarks/fine_recall.py --data "$root/prepared" --split val \
+    --checkpoints "$root/full/checkpoints/step-0011949.pt" "$root/full/checkpoints/$step" \
+    "$root/full-patch/checkpoints/$step" > "$out/fine-recall.txt"
+fi
 for run in full BL; do
   .venv/bin/python -m viz gap --checkpoints $(ls "$root/$run"/checkpoints/step-*.pt | sort) \
     --data "$root/prepared" --split test --pairs 8 --out "$out/gap-$run.rrd" --json "$out/gap-$run.json" \
@@ -44,4 +58,5 @@ wait
 .venv/bin/python -m viz.uncertainty_auroc --checkpoint "$(last "$root/full")" --data "$root/prepared" \
   --split test --json "$out/auroc-full.json" > /dev/null
 for run in "${runs[@]}"; do cat "$out/eval-$run.txt" "$out/eval-$run-nothreshold.txt"; done
+[[ -f "$out/fine-recall.txt" ]] && cat "$out"/same-step-full.txt "$out"/same-step-full-patch.txt "$out/fine-recall.txt"
 cat "$out"/gap-full.txt "$out"/gap-BL.txt "$out"/auroc-full.json
