@@ -36,15 +36,18 @@ for step in 2000 10000; do
   done
   wait
 done
-# full-patch against full at the newest step both have a checkpoint of.
+# full-patch against full at the five newest steps both have checkpoints of (RR moves by several points
+# between checkpoints 500 steps apart, so one checkpoint per run would not do).
 if [[ -d "$root/full-patch/checkpoints" ]]; then
-  step=$(comm -12 <(ls "$root/full/checkpoints" | sort) <(ls "$root/full-patch/checkpoints" | sort) | tail -1)
-  for run in full full-patch; do
-    .venv/bin/b23d eval --checkpoint "$root/$run/checkpoints/$step" --data "$root/prepared" --split test \
-      --no-progress --override matching__fine_min_similarity=0 --json "$out/same-step-$run.json" \
-      > "$out/same-step-$run.txt" &
+  steps=$(comm -12 <(ls "$root/full/checkpoints" | sort) <(ls "$root/full-patch/checkpoints" | sort) | tail -5)
+  for step in $steps; do
+    for run in full full-patch; do
+      .venv/bin/b23d eval --checkpoint "$root/$run/checkpoints/$step" --data "$root/prepared" --split test \
+        --no-progress --override matching__fine_min_similarity=0 --json "$out/same-step-$run-${step%.pt}.json" \
+        > /dev/null &
+    done
+    wait
   done
-  wait
   .venv/bin/python benchmarks/fine_recall.py --data "$root/prepared" --split val \
     --checkpoints "$root/full/checkpoints/step-0011949.pt" "$root/full/checkpoints/$step" \
     "$root/full-patch/checkpoints/$step" > "$out/fine-recall.txt"
@@ -58,5 +61,9 @@ wait
 .venv/bin/python -m viz.uncertainty_auroc --checkpoint "$(last "$root/full")" --data "$root/prepared" \
   --split test --json "$out/auroc-full.json" > /dev/null
 for run in "${runs[@]}"; do cat "$out/eval-$run.txt" "$out/eval-$run-nothreshold.txt"; done
-[[ -f "$out/fine-recall.txt" ]] && cat "$out"/same-step-full.txt "$out"/same-step-full-patch.txt "$out/fine-recall.txt"
+if [[ -f "$out/fine-recall.txt" ]]; then
+  .venv/bin/python benchmarks/summarize_evals.py "$out"/same-step-full-step-*.json
+  .venv/bin/python benchmarks/summarize_evals.py "$out"/same-step-full-patch-step-*.json
+  cat "$out/fine-recall.txt"
+fi
 cat "$out"/gap-full.txt "$out"/gap-BL.txt "$out"/auroc-full.json
