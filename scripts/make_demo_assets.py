@@ -37,7 +37,8 @@ _TRAIN = (
 # synth-small's gamma and lambda changes, which BL does not use, so its resumes name the values its
 # checkpoints were saved with.
 TRAIN_COMMANDS = {
-    "full": _TRAIN + " --time-limit 60, then again with --resume --time-limit 80",
+    "full": _TRAIN
+    + " --time-limit 60, then again with --resume --time-limit 80, then with --resume --time-limit 100",
     "BL": _TRAIN
     + " --time-limit 45, then again with --resume --time-limit 15 --override uhmm__gamma=15, then with"
     " --resume --time-limit 79 --override uhmm__gamma=15 --override amam__grl_lambda=0.01",

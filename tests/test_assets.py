@@ -74,5 +74,5 @@ def test_trained_checkpoint_matches_patches_better_than_untrained(manifest, entr
         return result.summary.mean.patch_inlier_ratio
 
     untrained, trained = pir("untrained"), pir("trained")
-    # Measured on the bundled assets: 0.03 untrained, 0.73 trained (step 11949).
+    # Measured on the bundled assets: 0.03 untrained, 0.80 trained (step 21132).
     assert trained > untrained + 0.4, (untrained, trained)
