@@ -95,6 +95,18 @@ class FineTargets(TensorContainer):
         """(C,) int64 row-major pixel index ``v * W + u``."""
         return self.pixels[:, 1] * self.image_width + self.pixels[:, 0]
 
+    def select(self, index: torch.Tensor) -> FineTargets:
+        """The correspondences at ``index`` ((S,) int64), in that order."""
+        index = index.to(self.pixels.device)
+        return FineTargets(
+            pixels=self.pixels[index],
+            point_indices=self.point_indices[index],
+            pixel_points=self.pixel_points[index],
+            point_points=self.point_points[index],
+            point_pixels=self.point_pixels[index],
+            image_width=self.image_width,
+        )
+
 
 @dataclass
 class PatchCandidates(TensorContainer):

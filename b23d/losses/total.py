@@ -148,15 +148,17 @@ class B23DLoss(nn.Module):
             reference_padding=self.reference_padding,
         )
         # 2b. L_fine_patch, the same features against each pixel's own patch (measured even at weight 0).
-        candidates = build_patch_candidates(sample, output.points, output.point_patches, fine_targets)
+        # Candidates of L_fine's sample only: building them for every correspondence costs ~15x more.
+        sampled = fine_targets.select(fine.sampled)
+        candidates = build_patch_candidates(sample, output.points, output.point_patches, sampled)
         with torch.set_grad_enabled(torch.is_grad_enabled() and config.fine_patch_weight > 0):
             fine_patch = fine_patch_loss(
                 output.backbone.image_fine,
                 output.backbone.point_fine,
-                fine_targets,
+                sampled,
                 candidates,
                 config,
-                fine.sampled,
+                torch.arange(len(sampled), device=sampled.pixels.device),
             )
         # 3. L_sig = max(0, gamma - sum_x q^(x)) over the scales with an uncertainty layer, if any.
         with_uncertainty = any(v is not None for v in output.uhmm.variances)
