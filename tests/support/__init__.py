@@ -1,0 +1,1 @@
+"""Helpers the tests, benchmarks and scripts share (instead of tests importing each other)."""
