@@ -91,7 +91,8 @@ class TransformerConfig:
 class UHMMConfig:
     """Uncertainty-aware Hierarchical Matching Module (:class:`b23d.model.uhmm.UHMM`)."""
 
-    patch_size: int = 20  # scale-s patches are patch_size * 2^s pixels wide
+    patch_size: int = 20  # scale-s patches are patch_size * 2^s pixels wide; the reference: H / 24
+    patch_pixel_stride: int = 2  # a patch's pixels for fine matching and ground truth: every 2nd row / col
     num_scales: int = 3
     use_interaction: bool = True
     use_uncertainty: bool = True
@@ -126,7 +127,7 @@ class MatchingConfig:
     coarse_max_distance: float = 0.85  # on sqrt(2 - 2 cos)
     coarse_min_matches: int = 96  # the best mutual candidates kept even above the distance threshold
     fine_topk: int = 2
-    fine_min_similarity: float = 0.75
+    fine_min_similarity: float = 0.75  # on 0.5 (1 + cos) of the fine features, strictly above (reference)
     node_max_points: int = 128  # points per node patch (point-to-node partition)
     node_min_points: int = 5  # a node is valid when it holds MORE than this many points
 
@@ -211,7 +212,8 @@ class ModelConfig:
     def layout(self) -> ImagePatchLayout:
         """The three-scale image patch tiling of ``image_size``."""
         height, width = self.image_size
-        return ImagePatchLayout(height, width, self.uhmm.patch_size, self.uhmm.num_scales)
+        uh = self.uhmm
+        return ImagePatchLayout(height, width, uh.patch_size, uh.num_scales, uh.patch_pixel_stride)
 
     @property
     def coarse_shape(self) -> tuple[int, int]:
@@ -304,7 +306,7 @@ def _paper_7scenes() -> ModelConfig:
 def _synth_small() -> ModelConfig:
     return ModelConfig(
         name="synth-small",
-        image_size=(240, 320),  # patch grids 12x16, 6x8, 3x4 with 20 px patches
+        image_size=(240, 320),
         image_backbone=ImageBackboneConfig(channels=(32, 64, 128), output_channels=32, norm_groups=8),
         point_backbone=PointBackboneConfig(
             max_points=8000,
@@ -328,7 +330,8 @@ def _synth_small() -> ModelConfig:
         # variance 0.01 (std 0.1) for 64 channels x 3 layers. Nor its lambda: with 0.01 the full model's
         # coarse loss stayed at its plateau for 2000 benchmark steps (one flat interaction map won the
         # score map's max everywhere); 0.001, the low end of the paper's range, trained. docs/RESULTS.md.
-        uhmm=UHMMConfig(gamma=-170.0),
+        # 10 px patches: the reference's fixed 24x32 / 12x16 / 6x8 patch grids at half its image size.
+        uhmm=UHMMConfig(gamma=-170.0, patch_size=10),
         amam=AMAMConfig(grl_lambda=0.001),
         matching=MatchingConfig(coarse_topk=3, coarse_max_distance=0.75, fine_topk=1),
         # Pixel radii are the reference's 640x480 values scaled to the half-resolution image.

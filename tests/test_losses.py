@@ -445,6 +445,7 @@ def make_output(
         point_input_indices=None,
         point_pyramid=None,
         point_patches=patches,
+        token_masks=torch.ones(layout.num_tokens, dtype=torch.bool),
         backbone=BackboneFeatures(torch.zeros(1, 1, 4, 8), image_fine, torch.zeros(num_nodes, 1), point_fine),
         transformer=TransformerFeatures(image_tokens, node_feats),
         amam=amam,

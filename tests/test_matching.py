@@ -8,7 +8,7 @@ import torch
 
 from b23d.config import MatchingConfig
 from b23d.model.coarse_matching import CoarseMatching, mutual_topk_mask
-from b23d.model.fine_matching import FineMatching, sampled_token_pixels, unique_pairs
+from b23d.model.fine_matching import FineMatching, unique_pairs
 from b23d.model.image_patches import ImagePatchLayout
 from b23d.model.outputs import CoarseMatches
 
@@ -69,7 +69,17 @@ def test_coarse_threshold_and_order():
     assert out.image_indices.tolist() == [0, 1]
     assert out.node_indices.tolist() == [0, 1]
     assert torch.allclose(out.scores, torch.tensor([0.9, 0.8]))
-    assert torch.allclose(out.distances, torch.sqrt(torch.tensor([0.2, 0.4])))
+    assert torch.allclose(out.distances, torch.sqrt(torch.tensor([0.2, 0.4]) + 1e-8))
+
+
+def test_coarse_threshold_branch_keeps_row_major_order():
+    # Enough candidates within the distance: all of them, in (token, node) order, not by score.
+    out = coarse(topk=2, max_distance=2.0, min_matches=1)(
+        SCORES, torch.zeros(4, dtype=torch.long), torch.ones(3, dtype=bool)
+    )
+    pairs_found = list(zip(out.image_indices.tolist(), out.node_indices.tolist(), strict=True))
+    assert pairs_found == sorted(pairs_found) and len(pairs_found) > 2
+    assert not torch.all(out.scores[:-1] >= out.scores[1:])
 
 
 def test_coarse_min_matches_keeps_best_candidates_above_threshold():
@@ -111,32 +121,26 @@ def test_coarse_no_valid_nodes_gives_no_matches():
 # --------------------------------------------------------------------------- fine matching helpers
 
 
-def test_sampled_pixels_scale0_are_the_token_pixels():
-    layout = ImagePatchLayout(40, 80, patch_size=5, num_scales=3)
-    sampled = sampled_token_pixels(layout)
-    assert sampled.shape == (layout.num_tokens, 25)
-    for token in range(layout.offsets[1]):
-        assert sorted(sampled[token].tolist()) == sorted(layout.token_pixel_indices(token).tolist())
-
-
-@pytest.mark.parametrize("scale", [1, 2])
-def test_sampled_pixels_coarser_scales_are_a_strided_grid_inside_the_patch(scale):
-    layout = ImagePatchLayout(40, 80, patch_size=5, num_scales=3)
-    sampled = sampled_token_pixels(layout).numpy()
-    stride = 2**scale
-    for token in range(layout.offsets[scale], layout.offsets[scale + 1]):
-        u, v = sampled[token] % layout.width, sampled[token] // layout.width
+@pytest.mark.parametrize("scale", [0, 1, 2])
+def test_token_pixels_are_the_stride_2_grid_from_the_patch_corner(scale):
+    layout = ImagePatchLayout(48, 64, patch_size=4, num_scales=3)
+    table = layout.token_pixels(scale)
+    side = layout.patch_pixels(scale) // 2
+    assert table.shape == (layout.offsets[scale + 1] - layout.offsets[scale], side * side)
+    for row, token in enumerate(range(layout.offsets[scale], layout.offsets[scale + 1])):
+        u, v = table[row] % layout.width, table[row] // layout.width
         u0, v0, u1, v1 = layout.token_boxes[token]
         assert np.all((u >= u0) & (u < u1) & (v >= v0) & (v < v1))
-        assert len(set(sampled[token].tolist())) == 25
-        assert np.all((u - u0) % stride == stride // 2) and np.all((v - v0) % stride == stride // 2)
+        assert np.all((u - u0) % 2 == 0) and np.all((v - v0) % 2 == 0)
+        assert table[row, 0] == v0 * layout.width + u0  # row-major from the top-left pixel
+        assert len(set(table[row].tolist())) == side * side
 
 
-def test_unique_pairs_keeps_highest_score_once():
+def test_unique_pairs_keeps_highest_score_once_ordered_by_key():
     keys = torch.tensor([7, 3, 7, 5, 3])
     scores = torch.tensor([0.8, 0.9, 0.95, 0.7, 0.85])
     keep = unique_pairs(keys, scores)
-    assert keep.tolist() == [2, 1, 3]  # key 7 -> 0.95, key 3 -> 0.9, key 5 -> 0.7, by decreasing score
+    assert keep.tolist() == [1, 3, 2]  # key 3 -> 0.9, key 5 -> 0.7, key 7 -> 0.95
 
 
 def test_unique_pairs_empty():
@@ -145,15 +149,16 @@ def test_unique_pairs_empty():
 
 # --------------------------------------------------------------------------- fine matching
 
-# 8x16 image, 2 px patches: grids 4x8, 2x4, 1x2. Scale-1 samples odd pixels, scale 2 pixels 2 and 6 mod 8.
+# 8x16 image, 2 px patches: grids 4x8, 2x4, 1x2; a token's pixels are its even-(u, v) pixels: 1 at
+# scale 0, 4 at scale 1, 16 at scale 2.
 LAYOUT = ImagePatchLayout(8, 16, patch_size=2, num_scales=3)
 EYE = torch.eye(6)
 
 
 def fine_setup():
     image = EYE[0].repeat(8, 16, 1)  # (H, W, C): background pixels all e0
-    image[1, 3] = EYE[1]  # pixel (u=3, v=1): in scale-0 token 1 and scale-1 token 32
-    image[0, 5] = EYE[3]  # pixel (u=5, v=0): scale-0 token 2
+    image[0, 2] = EYE[1]  # pixel (u=2, v=0): scale-0 token 1, scale-1 token 32
+    image[0, 4] = EYE[3]  # pixel (u=4, v=0): scale-0 token 2
     image = image.permute(2, 0, 1)[None]  # (1, C, H, W)
     point_fine = torch.stack([EYE[1], EYE[2], EYE[3], EYE[2]])  # (4, C)
     points = torch.arange(12, dtype=torch.float32).reshape(4, 3)
@@ -175,35 +180,40 @@ def make_coarse(tokens, nodes) -> CoarseMatches:
 def test_fine_matches_known_answer_and_dedup_across_scales():
     matcher = FineMatching(MatchingConfig(fine_topk=1, fine_min_similarity=0.75), LAYOUT)
     out = matcher(make_coarse([1, 32, 2], [0, 0, 1]), *fine_setup())
-    found = {
+    found = [
         (tuple(p), i, c)
         for p, i, c in zip(
             out.pixels.long().tolist(), out.point_indices.tolist(), out.coarse_indices.tolist(), strict=True
         )
-    }
-    # (3, 1) <-> point 0 is found through the scale-0 and the scale-1 patch, and kept once.
-    assert found == {((3, 1), 0, 0), ((5, 0), 2, 2)}
+    ]
+    # (2, 0) <-> point 0 is found through the scale-0 and the scale-1 patch, and kept once; the result is
+    # ordered by (pixel, point).
+    assert found == [((2, 0), 0, 0), ((4, 0), 2, 2)]
     assert torch.equal(out.points, fine_setup()[2][out.point_indices])
-    assert torch.allclose(out.scores, torch.ones(2))
+    assert torch.allclose(out.scores, torch.ones(2))  # plain cosine
     assert out.scales.tolist() == [0, 0]
-    assert out.flat_pixels(LAYOUT.width).tolist() == [1 * 16 + 3, 0 * 16 + 5]
+    assert out.flat_pixels(LAYOUT.width).tolist() == [2, 4]
 
 
 def test_fine_match_only_through_the_coarser_scale_keeps_that_scale():
     matcher = FineMatching(MatchingConfig(fine_topk=1, fine_min_similarity=0.75), LAYOUT)
     out = matcher(make_coarse([32], [0]), *fine_setup())
-    assert out.pixels.long().tolist() == [[3, 1]] and out.scales.tolist() == [1]
+    assert out.pixels.long().tolist() == [[2, 0]] and out.scales.tolist() == [1]
 
 
-def test_fine_similarity_threshold():
+def test_fine_threshold_applies_strictly_to_half_one_plus_cosine():
     image, point_fine, points, knn_indices, knn_masks = fine_setup()
-    point_fine = point_fine.clone()
-    point_fine[0] = EYE[1] + EYE[4] * 1.5  # cos with the e1 pixel = 1 / sqrt(3.25) = 0.55
-    matcher = FineMatching(MatchingConfig(fine_topk=1, fine_min_similarity=0.75), LAYOUT)
-    out = matcher(make_coarse([1], [0]), image, point_fine, points, knn_indices, knn_masks)
-    assert len(out) == 0
-    loose = FineMatching(MatchingConfig(fine_topk=1, fine_min_similarity=0.5), LAYOUT)
-    assert len(loose(make_coarse([1], [0]), image, point_fine, points, knn_indices, knn_masks)) >= 1
+
+    def matched(point: torch.Tensor, threshold: float) -> int:
+        feats = point_fine.clone()
+        feats[0] = point
+        matcher = FineMatching(MatchingConfig(fine_topk=1, fine_min_similarity=threshold), LAYOUT)
+        return len(matcher(make_coarse([1], [0]), image, feats, points, knn_indices, knn_masks))
+
+    tilted = EYE[1] + EYE[4] * 1.5  # cos with the e1 pixel 0.555, score 0.777
+    assert matched(tilted, 0.75) == 1 and matched(tilted, 0.78) == 0
+    exact = EYE[0] + EYE[1] + EYE[2] + EYE[5]  # unit norm 2: cos with e1 is 0.5 exactly
+    assert matched(exact, 0.75) == 0  # cos 0.5 exactly: score 0.75 is not above 0.75
 
 
 def test_fine_masked_points_are_never_matched():
@@ -227,7 +237,7 @@ def test_fine_matching_in_chunks_equals_one_block():
     matches = CoarseMatches(
         tokens, nodes, torch.ones(len(tokens)), torch.from_numpy(LAYOUT.token_scales)[tokens]
     )
-    config = MatchingConfig(fine_topk=2, fine_min_similarity=0.3)
+    config = MatchingConfig(fine_topk=2, fine_min_similarity=0.6)
     args = (matches, image, point_fine, points, knn_indices, knn_masks)
     one = FineMatching(config, LAYOUT, chunk_size=10_000)(*args)
     many = FineMatching(config, LAYOUT, chunk_size=7)(*args)
@@ -235,8 +245,7 @@ def test_fine_matching_in_chunks_equals_one_block():
     for name in ("pixels", "point_indices", "scores", "coarse_indices"):
         assert torch.equal(getattr(one, name), getattr(many, name))
     keys = one.flat_pixels(LAYOUT.width) * 100 + one.point_indices
-    assert len(torch.unique(keys)) == len(one)  # no duplicate pixel-point pair
-    assert torch.all(one.scores[:-1] >= one.scores[1:])
+    assert torch.all(keys[1:] > keys[:-1])  # one pair each, in (pixel, point) order
 
 
 def test_fine_no_coarse_matches():

@@ -132,7 +132,8 @@ def check_shapes(model: B23DNet, sample: PairSample, out: B23DOutput) -> None:
         boxes = torch.from_numpy(layout.token_boxes)[coarse.image_indices[fine.coarse_indices]]
         assert torch.all((fine.pixels >= boxes[:, :2]) & (fine.pixels < boxes[:, 2:]))
         assert torch.equal(fine.points, out.points[fine.point_indices])
-        assert bool(torch.all(fine.scores >= config.matching.fine_min_similarity))
+        # scores are cosines; the threshold applies to 0.5 (1 + cos), strictly
+        assert bool(torch.all(0.5 * (1 + fine.scores) > config.matching.fine_min_similarity))
 
 
 def test_forward_shapes_synth_small(model, sample):

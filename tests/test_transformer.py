@@ -8,8 +8,7 @@ import math
 import pytest
 import torch
 
-from b23d.model.image_patches import ImagePatchLayout
-from b23d.model.positional_encoding import FourierEmbedding, PositionalEncoding, normalize_pixel_coordinates
+from b23d.model.positional_encoding import FourierEmbedding, PositionalEncoding, grid_coordinates
 from b23d.model.transformer import CrossModalTransformer, MultiHeadAttention
 
 D = 32
@@ -34,21 +33,13 @@ def _inputs(ni: int = 32, np_: int = 20, seed: int = 1) -> tuple[torch.Tensor, .
 # ----------------------------------------------------------------------------- positional encoding
 
 
-def test_normalized_pixel_coordinates_use_pixel_centres() -> None:
-    uv = torch.tensor([[0.0, 0.0], [159.0, 79.0], [79.5, 39.5], [-0.5, -0.5]])
-    out = normalize_pixel_coordinates(uv, height=80, width=160)
-    torch.testing.assert_close(out[0], torch.tensor([-1 + 1 / 160, -1 + 1 / 80]))
-    torch.testing.assert_close(out[1], torch.tensor([1 - 1 / 160, 1 - 1 / 80]))
-    torch.testing.assert_close(out[2], torch.zeros(2))  # image centre
-    torch.testing.assert_close(out[3], torch.tensor([-1.0, -1.0]))  # the border of pixel (0, 0)
-
-
-def test_layout_token_centres_normalise_inside_the_image() -> None:
-    layout = ImagePatchLayout(80, 160, 20)
-    uv = torch.from_numpy(layout.token_centers).float()
-    out = normalize_pixel_coordinates(uv, 80, 160)
-    assert out.abs().max() < 1
-    torch.testing.assert_close(out[: layout.offsets[1]].mean(0), torch.zeros(2), atol=1e-6, rtol=0)
+def test_grid_coordinates_are_a_row_major_unit_meshgrid() -> None:
+    out = grid_coordinates(3, 5)
+    assert out.shape == (15, 2)
+    torch.testing.assert_close(out[0], torch.tensor([0.0, 0.0]))  # (row, col), both ends included
+    torch.testing.assert_close(out[4], torch.tensor([0.0, 1.0]))
+    torch.testing.assert_close(out[5], torch.tensor([0.5, 0.0]))
+    torch.testing.assert_close(out[-1], torch.tensor([1.0, 1.0]))
 
 
 def test_fourier_embedding_values() -> None:
@@ -56,10 +47,11 @@ def test_fourier_embedding_values() -> None:
     x = torch.tensor([[0.25, -0.5]])
     out = embed(x)
     assert out.shape == (1, 2 * 7) and embed.output_dim(2) == 14
-    freqs = [math.pi, 2 * math.pi, 4 * math.pi]
+    # The reference's order: the input, then per frequency 2^l (no pi) the sin, then the cos, of all
+    # coordinates.
     expected = [0.25, -0.5]
-    expected += [math.sin(f * c) for c in (0.25, -0.5) for f in freqs]
-    expected += [math.cos(f * c) for c in (0.25, -0.5) for f in freqs]
+    for f in (1.0, 2.0, 4.0):
+        expected += [math.sin(f * 0.25), math.sin(f * -0.5), math.cos(f * 0.25), math.cos(f * -0.5)]
     torch.testing.assert_close(out[0], torch.tensor(expected))
 
 
@@ -134,6 +126,21 @@ def test_permuting_image_tokens_permutes_outputs(transformer64: CrossModalTransf
     torch.testing.assert_close(pts_b, pts_a, atol=1e-10, rtol=1e-10)
 
 
+def test_cross_block_points_attend_to_the_updated_image_tokens() -> None:
+    # One cross block: the point update must see the image tokens this block already updated.
+    torch.manual_seed(0)
+    model = CrossModalTransformer(48, 40, hidden_dim=D, num_heads=4, blocks=("cross",)).eval()
+    img_feats, img_coords, pts_feats, pts_coords = _inputs()
+    img, pts = model(img_feats, img_coords, pts_feats, pts_coords)
+    img0 = model.image_proj(img_feats) + model.image_pos(img_coords)
+    pts0 = model.point_proj(pts_feats) + model.point_pos(pts_coords)
+    layer = model.layers[0]
+    img1 = layer(img0, pts0)
+    torch.testing.assert_close(img, model.out_proj(img1))
+    torch.testing.assert_close(pts, model.out_proj(layer(pts0, img1)))
+    assert (pts - model.out_proj(layer(pts0, img0))).abs().max() > 1e-4
+
+
 def test_cross_blocks_mix_the_modalities(transformer: CrossModalTransformer) -> None:
     img_feats, img_coords, pts_feats, pts_coords = _inputs()
     img_a, _ = transformer(img_feats, img_coords, pts_feats, pts_coords)
@@ -187,5 +194,4 @@ def test_runs_on_the_inputs_device(transformer: CrossModalTransformer) -> None:
     model = copy.deepcopy(transformer).to("meta")
     img, pts = model(*(x.to("meta") for x in _inputs()))
     assert img.device.type == pts.device.type == "meta"
-    uv = normalize_pixel_coordinates(torch.zeros(3, 2, device="meta"), 80, 160)
-    assert uv.device.type == "meta"
+

@@ -37,6 +37,7 @@ def coarse_loss(
     *,
     negatives_from_min: bool = False,
     reference_padding: bool = False,
+    token_masks: torch.Tensor | None = None,
 ) -> CoarseLossOutput:
     """Circle loss of the coarse score map.
 
@@ -46,6 +47,8 @@ def coarse_loss(
         config: overlap thresholds and the coarse circle-loss settings.
         negatives_from_min: take negatives by the min overlap, as the released 2D3D-MATR code does.
         reference_padding: see :func:`b23d.losses.circle_loss.circle_loss`.
+        token_masks: (T,) bool tokens that take part (2D3D-MATR leaves out the tokens without depth,
+            as coarse matching does); all when None.
     """
     if scores.shape != (targets.num_tokens, targets.num_nodes):
         raise ValueError(
@@ -55,6 +58,13 @@ def coarse_loss(
     targets = targets.to(scores.device)
     overlaps = targets.dense()  # (T, M)
     negative_overlaps = overlaps if negatives_from_min else targets.dense(targets.max_overlaps)
+    if token_masks is not None:
+        token_masks = token_masks.to(scores.device)
+        scores, overlaps, negative_overlaps = (
+            scores[token_masks],
+            overlaps[token_masks],
+            negative_overlaps[token_masks],
+        )
     positive_mask = overlaps > config.coarse_positive_overlap
     negative_mask = negative_overlaps < config.coarse_negative_overlap
     loss = circle_loss(

@@ -79,7 +79,8 @@ class LossTerms:
 class B23DLoss(nn.Module):
     """Args:
     config: the model's configuration (``loss`` section, ``uhmm.gamma``, the image layout).
-    pixel_stride: pixel grid of the patch-overlap ground truth (see :mod:`b23d.losses.targets`).
+    pixel_stride: pixel grid of the patch-overlap ground truth (see :mod:`b23d.losses.targets`); None
+        takes the model's (its patch layout's), the reference's stride 2.
     negatives_from_min, reference_padding: 2D3D-MATR's code behaviour, see the coarse / circle losses.
     """
 
@@ -87,14 +88,14 @@ class B23DLoss(nn.Module):
         self,
         config: ModelConfig,
         *,
-        pixel_stride: int = 2,
+        pixel_stride: int | None = None,
         negatives_from_min: bool = False,
         reference_padding: bool = False,
     ) -> None:
         super().__init__()
         self.config = config.loss
         self.gamma = config.uhmm.gamma
-        self.pixel_stride = pixel_stride
+        self.pixel_stride = config.layout.pixel_stride if pixel_stride is None else pixel_stride
         self.negatives_from_min = negatives_from_min
         self.reference_padding = reference_padding
 
@@ -137,6 +138,7 @@ class B23DLoss(nn.Module):
             config,
             negatives_from_min=self.negatives_from_min,
             reference_padding=self.reference_padding,
+            token_masks=output.token_masks,
         )
         # 2. L_fine on the full-resolution features of sampled ground-truth correspondences.
         fine = fine_loss(

@@ -29,12 +29,13 @@ from b23d.model.amam import AMAM
 from b23d.model.coarse_matching import CoarseMatching
 from b23d.model.fine_matching import FineMatching
 from b23d.model.image_backbone import ImageBackbone
+from b23d.model.image_patches import token_depth_masks
 from b23d.model.outputs import B23DOutput, BackboneFeatures, TransformerFeatures
 from b23d.model.point_backbone import KPConvFPN
 from b23d.model.point_patches import point_to_node_partition
-from b23d.model.point_pyramid import build_point_pyramid
+from b23d.model.point_pyramid import PointPyramid, build_point_pyramid
 from b23d.model.pose import PnPRansac
-from b23d.model.positional_encoding import normalize_pixel_coordinates
+from b23d.model.positional_encoding import grid_coordinates
 from b23d.model.transformer import CrossModalTransformer
 from b23d.model.uhmm import UHMM
 from b23d.model.uncertainty import hinge_variance
@@ -125,23 +126,22 @@ class B23DNet(nn.Module):
             min_correspondences=config.pose.min_correspondences,
         )
         # Patch-grid constants, as buffers so they follow the model to its device.
-        height, width = config.image_size
-        centres = torch.from_numpy(layout.token_centers[: layout.offsets[1]]).float()  # (h*w, 2)
-        self.register_buffer(
-            "token_coords", normalize_pixel_coordinates(centres, height, width), persistent=False
-        )
+        self.register_buffer("token_coords", grid_coordinates(*config.coarse_shape), persistent=False)
         self.register_buffer("token_scales", torch.from_numpy(layout.token_scales), persistent=False)
 
     @property
     def device(self) -> torch.device:
         return self.token_scales.device
 
-    def forward(self, sample: PairSample) -> B23DOutput:
+    def forward(self, sample: PairSample, pyramid: PointPyramid | None = None) -> B23DOutput:
         """Register one pair.
 
         Args:
-            sample: image (H, W) mean-subtracted grayscale with H, W = ``config.image_size``; points
-                (N, 3) in the cloud frame; intrinsics (3, 3) (used by the pose step only).
+            sample: image (H, W) mean-subtracted grayscale with H, W = ``config.image_size``; depth (H, W)
+                (only which pixels have depth is read: patches without are not matched); points (N, 3) in
+                the cloud frame; intrinsics (3, 3) (used by the pose step only).
+            pyramid: the point pyramid of ``sample.points``, when built beforehand (a data-loader worker,
+                or the reference's own pyramid); built here when None.
 
         Returns:
             :class:`B23DOutput`; ``amam`` only in training mode, ``pose`` only in eval mode.
@@ -152,10 +152,18 @@ class B23DNet(nn.Module):
         pb, m = config.point_backbone, config.matching
 
         # 1. Backbones.
-        with torch.no_grad():
-            pyramid = build_point_pyramid(
-                points, pb.num_stages, pb.voxel_size, pb.init_radius, pb.neighbor_limits
-            )
+        if pyramid is None:
+            with torch.no_grad():
+                pyramid = build_point_pyramid(
+                    points, pb.num_stages, pb.voxel_size, pb.init_radius, pb.neighbor_limits
+                )
+        else:
+            pyramid = pyramid.to(self.device)
+            if pyramid.lengths[0] != len(points):
+                raise ValueError(
+                    f"pyramid: level 0 holds {pyramid.lengths[0]} points, the sample {len(points)} (after "
+                    f"subsampling to at most {pb.max_points})"
+                )
         nodes = pyramid.points[-1]  # (M, 3)
         patches = point_to_node_partition(points, nodes, m.node_max_points, m.node_min_points)
         image_coarse, image_fine = self.image_backbone(
@@ -177,8 +185,11 @@ class B23DNet(nn.Module):
         # 4. UHMM: patch pyramid, uncertainty, interaction, score maps.
         uhmm = self.uhmm(image_t, points_t, grid_shape=config.coarse_shape)  # scores (T, M)
 
-        # 5. Coarse matching.
-        coarse = self.coarse_matching(uhmm.scores.detach(), self.token_scales, patches.node_masks)
+        # 5. Coarse matching, over the image patches with depth and the nodes with enough points.
+        token_masks = token_depth_masks(layout, sample.depth)  # (T,)
+        coarse = self.coarse_matching(
+            uhmm.scores.detach(), self.token_scales, patches.node_masks, token_masks
+        )
 
         # 6. Fine matching.
         fine = self.fine_matching(
@@ -202,6 +213,7 @@ class B23DNet(nn.Module):
             point_input_indices=point_input_indices,
             point_pyramid=pyramid,
             point_patches=patches,
+            token_masks=token_masks,
             backbone=backbone,
             transformer=transformer,
             amam=amam,
@@ -213,12 +225,12 @@ class B23DNet(nn.Module):
         )
 
     @torch.no_grad()
-    def predict(self, sample: PairSample) -> B23DOutput:
+    def predict(self, sample: PairSample, pyramid: PointPyramid | None = None) -> B23DOutput:
         """Eval-mode inference without the autograd graph (deterministic for a fixed input)."""
         was_training = self.training
         self.eval()
         try:
-            return self(sample)
+            return self(sample, pyramid)
         finally:
             self.train(was_training)
 

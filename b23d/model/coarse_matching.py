@@ -1,4 +1,12 @@
-"""Coarse (patch-level) matching: mutual top-k on the final score map (the paper's psi_c)."""
+"""Coarse (patch-level) matching: mutual top-k on the final score map (the paper's psi_c).
+
+As 2D3D-MATR does it (docs/REFERENCE.md): the distance of an image token and a point node is
+``sqrt(max(2 - 2 cos, 0) + 1e-8)``; masked tokens and nodes are removed; a pair is a candidate when each
+is among the other's ``k`` nearest (mutual top-k). If at least ``min(min_matches, #candidates)``
+candidates lie within ``max_distance``, all of those are kept, in row-major (token, node) order;
+otherwise the ``min(min_matches, #candidates)`` nearest are kept, nearest first. So a pair with a poor
+score map still reaches PnP with enough patches.
+"""
 
 from __future__ import annotations
 
@@ -7,6 +15,7 @@ from torch import nn
 
 from b23d.config import MatchingConfig
 from b23d.model.outputs import CoarseMatches
+from b23d.model.score_maps import patch_distances
 
 
 def mutual_topk_mask(scores: torch.Tensor, k_rows: int, k_cols: int) -> torch.Tensor:
@@ -24,12 +33,7 @@ def mutual_topk_mask(scores: torch.Tensor, k_rows: int, k_cols: int) -> torch.Te
 
 
 class CoarseMatching(nn.Module):
-    """Mutual top-k image-patch / point-node pairs, kept by distance threshold or rank.
-
-    Distance is ``sqrt(2 - 2 cos)`` (the L2 distance of unit vectors). Of the mutual candidates, those
-    with distance ``<= max_distance`` are kept, and the best ``min_matches`` are kept regardless, so a
-    pair with a poor score map still gets enough patches for PnP.
-    """
+    """Mutual top-k image-token / point-node pairs, kept by distance threshold or rank."""
 
     def __init__(self, config: MatchingConfig) -> None:
         super().__init__()
@@ -51,26 +55,33 @@ class CoarseMatching(nn.Module):
             scores: (T, M) cosine similarity of image tokens (all scales) and point nodes.
             token_scales: (T,) int64 scale of each image token.
             node_masks: (M,) bool, nodes with enough points.
-            token_masks: (T,) bool usable image tokens; all when None.
+            token_masks: (T,) bool usable image tokens (with depth); all when None.
 
         Returns:
-            CoarseMatches sorted by decreasing score.
+            CoarseMatches in the reference's order (see the module docstring).
         """
-        valid = node_masks[None, :].expand_as(scores)  # (T, M)
+        device = scores.device
+        tokens = torch.arange(scores.shape[0], device=device)
         if token_masks is not None:
-            valid = valid & token_masks[:, None]
-        masked = scores.masked_fill(~valid, float("-inf"))  # (T, M)
-        token_idx, node_idx = torch.nonzero(mutual_topk_mask(masked, self.topk, self.topk), as_tuple=True)
-        candidate_scores = scores[token_idx, node_idx]  # (K',)
-        order = torch.argsort(candidate_scores, descending=True, stable=True)
-        token_idx, node_idx, candidate_scores = token_idx[order], node_idx[order], candidate_scores[order]
-        distances = torch.sqrt((2.0 - 2.0 * candidate_scores).clamp_min(0.0))
-        rank = torch.arange(len(order), device=scores.device)
-        keep = (distances <= self.max_distance) | (rank < self.min_matches)  # (K',)
-        token_idx = token_idx[keep]
+            tokens = tokens[token_masks]
+        nodes = torch.nonzero(node_masks, as_tuple=True)[0]
+        # 1. Distances between the usable tokens and nodes; negated so that top-k picks the nearest.
+        distances = patch_distances(scores[tokens][:, nodes].float())  # (T', M')
+        if distances.numel() == 0:
+            return CoarseMatches.empty(device)
+        rows, cols = torch.nonzero(mutual_topk_mask(-distances, self.topk, self.topk), as_tuple=True)
+        candidate = distances[rows, cols]  # (K',) row-major order
+        # 2. Threshold, or the nearest min_matches when too few pass it.
+        wanted = min(self.min_matches, len(candidate))
+        within = candidate <= self.max_distance
+        if int(within.sum()) < wanted:
+            keep = candidate.topk(wanted, largest=False).indices  # nearest first
+        else:
+            keep = torch.nonzero(within, as_tuple=True)[0]
+        token_idx, node_idx = tokens[rows[keep]], nodes[cols[keep]]
         return CoarseMatches(
             image_indices=token_idx,
-            node_indices=node_idx[keep],
-            scores=candidate_scores[keep],
+            node_indices=node_idx,
+            scores=scores[token_idx, node_idx],
             scales=token_scales[token_idx],
         )

@@ -1,12 +1,12 @@
 """Fine (pixel-point) matching inside the matched patch pairs, then duplicate removal (psi_f).
 
-Every image patch is represented by the same ``P x P`` pixels (``P = patch_size``): a scale-``s`` patch
-is ``P * 2^s`` pixels wide, so it is sampled on a stride-``2^s`` grid, taking the pixel at offset
-``2^s // 2`` of each stride cell (scale 0: every pixel). This keeps one dense (K, P^2, points) block for
-all matches regardless of scale, and costs large patches nothing in spirit: their fine features are at
-full resolution, only the candidate pixels are thinned. Mutual top-k keeps a pixel-point pair when the
-point is among the pixel's k most similar points and the pixel's similarity is at least the point's
-k-th best (so exact ties, e.g. identical features at the image border, may keep a few more).
+As 2D3D-MATR does it (docs/REFERENCE.md): an image patch is represented by its stride-2 pixels
+(:meth:`b23d.model.image_patches.ImagePatchLayout.token_pixels`, so patches of different scales hold
+different pixel counts and are matched scale by scale), a point patch by its point-to-node members. The
+score of a pixel and a point is ``0.5 (1 + cos)`` of their L2-normalised fine features; a pair is kept
+when each is among the other's ``k`` best (mutual top-k) and its score is strictly above the threshold.
+The same pair found through several coarse matches is kept once, and the result is sorted by
+(pixel index, point index), the reference's order, which also fixes the input order of RANSAC.
 """
 
 from __future__ import annotations
@@ -16,48 +16,42 @@ import torch.nn.functional as F
 from torch import nn
 
 from b23d.config import MatchingConfig
+from b23d.model.coarse_matching import mutual_topk_mask
 from b23d.model.image_patches import ImagePatchLayout
 from b23d.model.outputs import CoarseMatches, FineMatches
 
 
-def sampled_token_pixels(layout: ImagePatchLayout) -> torch.Tensor:
-    """(T, P^2) int64 flat pixel indices (``v * W + u``) that represent each image token."""
-    side = layout.patch_size
-    grid = torch.arange(side)
-    rows = []
-    for s in range(layout.num_scales):
-        stride = 2**s
-        offsets = grid * stride + stride // 2  # (P,) sample offsets inside the patch
-        dv, du = torch.meshgrid(offsets, offsets, indexing="ij")
-        boxes = torch.from_numpy(layout.token_boxes[layout.offsets[s] : layout.offsets[s + 1]])
-        u = boxes[:, 0, None] + du.reshape(1, -1)  # (T_s, P^2)
-        v = boxes[:, 1, None] + dv.reshape(1, -1)
-        rows.append(v * layout.width + u)
-    return torch.cat(rows)
-
-
 def unique_pairs(keys: torch.Tensor, scores: torch.Tensor) -> torch.Tensor:
-    """Indices keeping one entry per distinct ``keys`` value: the highest-scoring one (first on ties)."""
+    """Indices keeping one entry per distinct ``keys`` value (the highest-scoring one, first on ties),
+    ordered by increasing key."""
     if keys.numel() == 0:
         return torch.zeros(0, dtype=torch.long, device=keys.device)
     order = torch.argsort(scores, descending=True, stable=True)
-    unique, inverse = torch.unique(keys[order], return_inverse=True)
+    unique, inverse = torch.unique(keys[order], return_inverse=True)  # unique is sorted
     position = torch.arange(len(order), device=keys.device)
     first = torch.full((len(unique),), len(order), dtype=torch.long, device=keys.device)
     first = first.scatter_reduce(0, inverse, position, reduce="amin")  # best-ranked entry per key
-    return order[first.sort().values]  # by decreasing score
+    return order[first]
 
 
 class FineMatching(nn.Module):
-    """Mutual top-k pixel-point pairs by cosine similarity inside each coarse match, deduplicated."""
+    """Mutual top-k pixel-point pairs inside each coarse match, scale by scale, deduplicated."""
 
     def __init__(self, config: MatchingConfig, layout: ImagePatchLayout, chunk_size: int = 256) -> None:
         super().__init__()
         self.topk = config.fine_topk
-        self.min_similarity = config.fine_min_similarity
+        self.threshold = config.fine_min_similarity  # on 0.5 (1 + cos), strict
         self.width = layout.width
+        self.num_scales = layout.num_scales
         self.chunk_size = chunk_size  # coarse matches per batched block, bounds memory
-        self.register_buffer("token_pixels", sampled_token_pixels(layout), persistent=False)
+        self.token_offsets = layout.offsets
+        for s in range(layout.num_scales):
+            pixels = torch.from_numpy(layout.token_pixels(s))
+            self.register_buffer(f"token_pixels_{s}", pixels, persistent=False)  # (T_s, n_s)
+
+    def token_pixels(self, scale: int) -> torch.Tensor:
+        """(T_s, n_s) flat pixel indices of the tokens of ``scale``."""
+        return getattr(self, f"token_pixels_{scale}")
 
     @torch.no_grad()
     def forward(
@@ -80,44 +74,41 @@ class FineMatching(nn.Module):
             knn_masks: (M, Kp) bool, True for real points.
 
         Returns:
-            FineMatches sorted by decreasing similarity, one per distinct (pixel, point).
+            FineMatches, one per distinct (pixel, point), sorted by (pixel index, point index); ``scores``
+            are the plain cosine similarities.
         """
-        device = point_fine.device
         num_points = point_fine.shape[0]
         if len(coarse) == 0:
-            return FineMatches.empty(device)
+            return FineMatches.empty(point_fine.device)
         image_flat = image_fine[0].flatten(1)  # (C, H*W)
+        point_unit = F.normalize(point_fine, dim=-1)  # (N0, C)
         found = []
-        for start in range(0, len(coarse), self.chunk_size):
-            chunk = slice(start, start + self.chunk_size)
-            nodes = coarse.node_indices[chunk]  # (k,)
-            pixel_idx = self.token_pixels[coarse.image_indices[chunk]]  # (k, P^2)
-            point_idx = knn_indices[nodes]  # (k, Kp)
-            # Normalising only the gathered features is cheaper than the whole image.
-            pixel_feats = F.normalize(image_flat[:, pixel_idx].permute(1, 2, 0), dim=-1)  # (k, P^2, C)
-            point_feats = F.normalize(point_fine[point_idx.clamp_max(num_points - 1)], dim=-1)  # (k, Kp, C)
-            similarity = torch.bmm(pixel_feats, point_feats.transpose(1, 2))  # (k, P^2, Kp)
-            similarity.masked_fill_(~knn_masks[nodes][:, None, :], float("-inf"))
-            # Mutual top-k without full-size masks: each pixel's k best points, kept when the pixel is
-            # also among that point's k best pixels (at least its k-th best similarity).
-            row_scores, row_slots = similarity.topk(min(self.topk, similarity.shape[2]), dim=2)  # (k, P^2, t)
-            col_kth = similarity.topk(min(self.topk, similarity.shape[1]), dim=1).values[:, -1]  # (k, Kp)
-            col_needed = col_kth.gather(1, row_slots.flatten(1)).view_as(row_scores)  # (k, P^2, t)
-            mutual = (row_scores >= col_needed) & (row_scores >= self.min_similarity)
-            match, pixel_slot, rank = torch.nonzero(mutual, as_tuple=True)  # (f,) each
-            point_slot = row_slots[match, pixel_slot, rank]
-            found.append(
-                (
-                    pixel_idx[match, pixel_slot],
-                    point_idx[match, point_slot],
-                    row_scores[match, pixel_slot, rank],
-                    match + start,
-                )
-            )
+        for scale in range(self.num_scales):
+            at_scale = torch.nonzero(coarse.scales == scale, as_tuple=True)[0]  # in coarse-match order
+            table = self.token_pixels(scale)
+            for start in range(0, len(at_scale), self.chunk_size):
+                match = at_scale[start : start + self.chunk_size]  # (k,)
+                nodes = coarse.node_indices[match]
+                pixel_idx = table[coarse.image_indices[match] - self.token_offsets[scale]]  # (k, n_s)
+                point_idx = knn_indices[nodes]  # (k, Kp)
+                masks = knn_masks[nodes]  # (k, Kp)
+                # Normalising only the gathered pixels is cheaper than the whole map; same values.
+                pixel_unit = F.normalize(image_flat[:, pixel_idx].permute(1, 2, 0), dim=-1)  # (k, n_s, C)
+                point_feats = point_unit[point_idx.clamp_max(num_points - 1)]  # (k, Kp, C)
+                cosine = torch.bmm(pixel_unit, point_feats.transpose(1, 2)).float()  # (k, n_s, Kp)
+                # Padding columns are zero features in the reference (score 0.5): below any threshold
+                # >= 0.5, so masking them out selects the same pairs.
+                cosine.masked_fill_(~masks[:, None, :], float("-inf"))
+                score = 0.5 * (1.0 + cosine)
+                keep = mutual_topk_mask(score, self.topk, self.topk) & (score > self.threshold)
+                b, row, col = torch.nonzero(keep, as_tuple=True)
+                found.append((pixel_idx[b, row], point_idx[b, col], cosine[b, row, col], match[b]))
+        if not found:
+            return FineMatches.empty(point_fine.device)
         pixel_flat, point_index, scores, coarse_index = (
             torch.cat(parts) for parts in zip(*found, strict=True)
         )
-        keep = unique_pairs(pixel_flat * (num_points + 1) + point_index, scores)
+        keep = unique_pairs(pixel_flat * num_points + point_index, scores)
         pixel_flat, point_index, coarse_index = pixel_flat[keep], point_index[keep], coarse_index[keep]
         pixels = torch.stack([pixel_flat % self.width, pixel_flat // self.width], dim=1)  # (F, 2) (u, v)
         return FineMatches(
@@ -130,4 +121,4 @@ class FineMatching(nn.Module):
         )
 
 
-__all__ = ["FineMatching", "sampled_token_pixels", "unique_pairs"]
+__all__ = ["FineMatching", "unique_pairs"]

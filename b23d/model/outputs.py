@@ -93,8 +93,10 @@ class CoarseMatches(TensorContainer):
 
     @property
     def distances(self) -> torch.Tensor:
-        """(K,) sqrt(2 - 2 cos), the quantity the distance threshold applies to."""
-        return torch.sqrt((2.0 - 2.0 * self.scores).clamp_min(0.0))
+        """(K,) the matching distance the threshold applies to (:func:`score_maps.patch_distances`)."""
+        from b23d.model.score_maps import patch_distances  # score_maps imports this module
+
+        return patch_distances(self.scores)
 
     @classmethod
     def empty(cls, device: torch.device | str = "cpu") -> CoarseMatches:
@@ -148,6 +150,7 @@ class B23DOutput(TensorContainer):
     point_input_indices: torch.Tensor | None  # (N0,) int64 into sample.points when subsampled, else None
     point_pyramid: PointPyramid
     point_patches: PointPatches  # point-to-node partition of `points` around the M nodes
+    token_masks: torch.Tensor  # (T,) bool image tokens with depth, the ones coarse matching may use
     backbone: BackboneFeatures
     transformer: TransformerFeatures
     amam: AMAMOutput | None

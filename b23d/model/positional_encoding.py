@@ -1,47 +1,49 @@
-"""Fourier positional embeddings of normalised pixel coordinates (2D) and centred 3D points.
+"""Fourier positional embeddings of the coarse image grid (2D) and the centred point nodes (3D).
 
-``gamma(x) = [x, sin(2^k pi x), cos(2^k pi x)]_{k < L}`` per coordinate (NeRF style, L = 10 as in
-2D3D-MATR), followed by a linear projection to the transformer width.
+As 2D3D-MATR: ``gamma(x) = [x, sin(2^0 x), cos(2^0 x), sin(2^1 x), cos(2^1 x), ...]`` with L = 10
+frequencies and no pi, each sin / cos taken of all coordinates at once (42 values for pixels, 63 for
+points), then a linear projection to the transformer width. Image token positions are the coarse grid
+as a ``linspace(0, 1)`` meshgrid in (row, col) order, both ends included; point positions are the nodes
+minus their mean (docs/REFERENCE.md).
 """
 
 from __future__ import annotations
-
-import math
 
 import torch
 from torch import nn
 
 
-def normalize_pixel_coordinates(uv: torch.Tensor, height: int, width: int) -> torch.Tensor:
-    """(N, 2) pixel coordinates (u, v) -> (N, 2) in [-1, 1] (image borders at +-1, as grid_sample's
-    ``align_corners=False``; integer coordinates are pixel centres, see :mod:`b23d.geometry`)."""
-    size = uv.new_tensor([width, height])
-    return (2.0 * uv + 1.0) / size - 1.0
+def grid_coordinates(rows: int, cols: int) -> torch.Tensor:
+    """(rows * cols, 2) row-major (row, col) positions of a token grid, each axis ``linspace(0, 1)``."""
+    r, c = torch.meshgrid(torch.linspace(0, 1, rows), torch.linspace(0, 1, cols), indexing="ij")
+    return torch.stack([r, c], dim=-1).reshape(-1, 2)
 
 
 class FourierEmbedding(nn.Module):
-    """(N, d) coordinates -> (N, d * (2 L + 1)) Fourier features (input, then sin and cos per frequency)."""
+    """(N, d) coordinates -> (N, d * (2 L + 1)): the input, then sin and cos of every frequency in turn."""
 
     def __init__(self, num_frequencies: int = 10) -> None:
         super().__init__()
         self.num_frequencies = num_frequencies
-        freqs = math.pi * 2.0 ** torch.arange(num_frequencies, dtype=torch.float32)
-        self.register_buffer("frequencies", freqs, persistent=False)
+        self.register_buffer(
+            "frequencies", 2.0 ** torch.arange(num_frequencies, dtype=torch.float32), persistent=False
+        )
 
     def output_dim(self, input_dim: int) -> int:
         return input_dim * (2 * self.num_frequencies + 1)
 
     def forward(self, coords: torch.Tensor) -> torch.Tensor:
         """(N, d) -> (N, d * (2 L + 1))."""
-        angles = coords[..., None] * self.frequencies.to(coords.dtype)  # (N, d, L)
-        return torch.cat([coords, angles.sin().flatten(-2), angles.cos().flatten(-2)], dim=-1)
+        angles = coords[:, None, :] * self.frequencies.to(coords.dtype)[None, :, None]  # (N, L, d)
+        waves = torch.stack([angles.sin(), angles.cos()], dim=2)  # (N, L, 2, d)
+        return torch.cat([coords, waves.flatten(1)], dim=-1)
 
 
 class PositionalEncoding(nn.Module):
     """Fourier embedding of ``input_dim``-d coordinates projected to ``output_dim`` channels.
 
-    ``center=True`` subtracts the coordinates' mean first (the 3D points: translation-invariant
-    embedding); pixel coordinates are expected already normalised (:func:`normalize_pixel_coordinates`).
+    ``center=True`` subtracts the coordinates' mean first (the point nodes: a translation-invariant
+    embedding); grid coordinates come from :func:`grid_coordinates`.
     """
 
     def __init__(

@@ -20,6 +20,11 @@ from b23d.model.outputs import TensorContainer
 REDUCTIONS = ("max_similarity", "min_similarity")
 
 
+def patch_distances(similarity: torch.Tensor) -> torch.Tensor:
+    """The reference's matching distance ``sqrt(max(2 - 2 cos, 0) + 1e-8)`` of unit features."""
+    return torch.sqrt((2.0 - 2.0 * similarity).clamp_min(0.0) + 1e-8)
+
+
 @dataclass
 class ScoreMapOutput(TensorContainer):
     image_tokens: torch.Tensor  # (T, D) L2-normalised image pyramid tokens, all scales

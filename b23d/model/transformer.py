@@ -1,10 +1,11 @@
 """Self / cross attention between image patch tokens and point-cloud nodes (as in 2D3D-MATR).
 
-Both modalities are projected to ``hidden_dim`` and get a Fourier positional embedding (normalised pixel
-coordinates, centred 3D points); then blocks ``("self", "cross") x 3``. Each block is post-norm multi-head
-attention followed by a 2x feed-forward. A block's weights are shared by the two modalities (as in
-GeoTransformer / 2D3D-MATR); a cross block updates both modalities from the other's block input
-(symmetric, so the order in which they are computed does not matter).
+Both modalities are projected to ``hidden_dim`` and get a Fourier positional embedding (the coarse grid's
+``linspace(0, 1)`` coordinates, centred 3D nodes); then blocks ``("self", "cross") x 3`` and one output
+projection shared by both modalities. Each block is one post-norm layer (multi-head attention, then a 2x
+feed-forward) whose weights both modalities share, as in 2D3D-MATR. A self block updates the image tokens,
+then the point tokens; a cross block updates the image tokens from the points, then the point tokens from
+the *already updated* image tokens (the reference's order, docs/REFERENCE.md).
 """
 
 from __future__ import annotations
@@ -129,6 +130,7 @@ class CrossModalTransformer(nn.Module):
         self.layers = nn.ModuleList(
             TransformerLayer(hidden_dim, num_heads, ffn_ratio, dropout) for _ in self.blocks
         )
+        self.out_proj = nn.Linear(hidden_dim, hidden_dim)
 
     def forward(
         self,
@@ -141,8 +143,8 @@ class CrossModalTransformer(nn.Module):
 
         Args:
             img_feats: (Ni, Ci) coarse image patch features.
-            img_coords: (Ni, 2) patch centres as normalised pixel coordinates in [-1, 1]
-                (:func:`b23d.model.positional_encoding.normalize_pixel_coordinates`).
+            img_coords: (Ni, 2) token positions on the coarse grid
+                (:func:`b23d.model.positional_encoding.grid_coordinates`).
             pts_feats: (Np, Cp) coarse point (node) features.
             pts_coords: (Np, 3) node positions in metres; centred here before the embedding.
 
@@ -157,5 +159,7 @@ class CrossModalTransformer(nn.Module):
             if kind == "self":
                 img, pts = layer(img, img), layer(pts, pts)
             else:
-                img, pts = layer(img, pts), layer(pts, img)
-        return img, pts  # (Ni, D), (Np, D)
+                img = layer(img, pts)
+                pts = layer(pts, img)  # attends to the image tokens this block just updated
+        # 3. Shared output projection.
+        return self.out_proj(img), self.out_proj(pts)  # (Ni, D), (Np, D)

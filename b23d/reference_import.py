@@ -1,0 +1,326 @@
+"""Import 2D3D-MATR checkpoints: our BL is 2D3D-MATR, tensor for tensor (docs/REFERENCE.md).
+
+The reference saves ``{"metadata": {...}, "model": state_dict}`` with plain containers, so it loads with
+``torch.load(weights_only=True)``: a file that holds anything else is refused, never executed. Every
+reference tensor maps to exactly one B2-3Dnet tensor (:data:`RULES`), every BL tensor must be filled, every
+shape must fit the preset, and the weights stay float32. Ablations other than BL take the BL weights and
+leave the modules B2-3Dnet adds (uncertainty layers, interaction stage, AMAM) at their initialisation, so
+``b23d train --init-from`` can start B2-3Dnet from 2D3D-MATR.
+
+The reference does not store its neighbour limits (it calibrates them on its training set at start-up):
+``--calibrate-on`` runs the same calibration on the user's prepared data, otherwise the preset's documented
+defaults are used. Nor does the file say which data set it was trained on; the matching settings differ
+between 7-Scenes and RGB-D Scenes V2, so a preset that contradicts the file name is refused.
+"""
+
+from __future__ import annotations
+
+import argparse
+import pickle
+import re
+import sys
+import zipfile
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from b23d.checkpoint import CheckpointError, export_compact
+from b23d.config import ModelConfig, get_config, replace_fields
+
+# Reference name -> our name. The backbones and the patch pyramid keep the reference's inner names, so
+# only their prefix changes; the transformer's inner names are ours.
+RULES: tuple[tuple[re.Pattern[str], str], ...] = tuple(
+    (re.compile(pattern), replacement)
+    for pattern, replacement in (
+        (r"^img_backbone\.", "image_backbone."),
+        (r"^pcd_backbone\.", "point_backbone."),
+        (r"^img_pyramid\.", "uhmm.pyramid."),
+        (r"^transformer\.img_emb_proj\.", "transformer.image_pos.proj."),
+        (r"^transformer\.pcd_emb_proj\.", "transformer.point_pos.proj."),
+        (r"^transformer\.img_in_proj\.", "transformer.image_proj."),
+        (r"^transformer\.pcd_in_proj\.", "transformer.point_proj."),
+        (r"^transformer\.out_proj\.", "transformer.out_proj."),
+        (
+            r"^transformer\.transformer\.(\d+)\.attention\.attention\.([qkv])_token_layer\.",
+            r"transformer.layers.\1.attention.attention.\2_proj.",
+        ),
+        (
+            r"^transformer\.transformer\.(\d+)\.attention\.linear\.",
+            r"transformer.layers.\1.attention.attention.out_proj.",
+        ),
+        (r"^transformer\.transformer\.(\d+)\.attention\.norm\.", r"transformer.layers.\1.attention.norm."),
+        (r"^transformer\.transformer\.(\d+)\.output\.expand\.", r"transformer.layers.\1.feed_forward.mlp.0."),
+        (
+            r"^transformer\.transformer\.(\d+)\.output\.squeeze\.",
+            r"transformer.layers.\1.feed_forward.mlp.2.",
+        ),
+        (r"^transformer\.transformer\.(\d+)\.output\.norm\.", r"transformer.layers.\1.feed_forward.norm."),
+    )
+)
+# Tensors every 2D3D-MATR checkpoint holds: how a file is recognised.
+SIGNATURE = ("img_backbone.encoder1.conv.weight", "pcd_backbone.encoder1_1.conv.kernel_points")
+# File-name tokens of the data set a checkpoint was trained on (the authors name them by data set).
+DATASET_TOKENS = {"7scenes": ("7scenes", "7-scenes", "sevenscenes"), "rgbdv2": ("rgbdv2", "rgbd-v2", "rgbd")}
+PRESET_DATASETS = {"paper-7scenes": "7scenes", "paper-rgbdv2": "rgbdv2"}
+
+
+class ReferenceImportError(CheckpointError):
+    """A 2D3D-MATR checkpoint that cannot be imported; the message names the file and the tensor."""
+
+
+@dataclass
+class ImportedModel:
+    """A converted checkpoint: the config to build and the complete B2-3Dnet state dict (float32)."""
+
+    config: ModelConfig
+    model_state: dict[str, torch.Tensor]
+    metadata: dict[str, Any]  # the reference's own metadata (epoch, total_steps)
+    source: Path
+
+
+def our_name(reference_name: str) -> str | None:
+    """The B2-3Dnet state-dict name a reference tensor maps to (None: no rule covers it)."""
+    for pattern, replacement in RULES:
+        if pattern.match(reference_name):
+            return pattern.sub(replacement, reference_name, count=1)
+    return None
+
+
+def is_reference_payload(payload: Any) -> bool:
+    """True for a loaded 2D3D-MATR checkpoint (``{"model": state_dict, ...}`` without a b23d config)."""
+    return (
+        isinstance(payload, dict)
+        and "config" not in payload
+        and isinstance(payload.get("model"), dict)
+        and all(name in payload["model"] for name in SIGNATURE)
+    )
+
+
+def read_reference_state(path: str | Path) -> tuple[dict[str, torch.Tensor], dict[str, Any]]:
+    """The state dict and metadata of a 2D3D-MATR checkpoint, loaded without running code."""
+    path = Path(path)
+    if not path.is_file():
+        raise ReferenceImportError(f"{path}: {'is a directory' if path.is_dir() else 'not found'}")
+    try:
+        payload = torch.load(path, map_location="cpu", weights_only=True)
+    except pickle.UnpicklingError:
+        raise ReferenceImportError(
+            f"{path}: refused: the file holds more than tensors and plain containers"
+        ) from None
+    except (RuntimeError, EOFError, zipfile.BadZipFile, OSError, ValueError) as error:
+        reason = str(error).strip().splitlines()[0] if str(error).strip() else type(error).__name__
+        raise ReferenceImportError(f"{path}: not a readable PyTorch checkpoint ({reason})") from None
+    if not is_reference_payload(payload):
+        keys = list(payload.get("model", payload))[:1] if isinstance(payload, dict) else []
+        hint = f"; its first tensor is {keys[0]!r}" if keys else ""
+        raise ReferenceImportError(
+            f"{path}: not a 2D3D-MATR checkpoint (expected a 'model' state dict holding {SIGNATURE[0]}{hint})"
+        )
+    state = payload["model"]
+    for name, tensor in state.items():
+        if not isinstance(tensor, torch.Tensor):
+            raise ReferenceImportError(f"{path}: entry {name!r} of the state dict is not a tensor")
+    metadata = payload.get("metadata", {})
+    return state, metadata if isinstance(metadata, dict) else {}
+
+
+def dataset_of(path: str | Path) -> str | None:
+    """The data set a checkpoint's file name names ("7scenes" / "rgbdv2"), or None."""
+    name = Path(path).name.lower()
+    for dataset, tokens in DATASET_TOKENS.items():
+        if any(token in name for token in tokens):
+            return dataset
+    return None
+
+
+def check_preset_fits_file(path: str | Path, preset: str) -> None:
+    """Refuse a paper preset that contradicts the data set the file name states."""
+    named, expected = dataset_of(path), PRESET_DATASETS.get(preset)
+    if named is not None and expected is not None and named != expected:
+        other = next(p for p, d in PRESET_DATASETS.items() if d == named)
+        raise ReferenceImportError(
+            f"{path}: the file name says it was trained on {named}, but --preset {preset} carries the "
+            f"{expected} matching settings; use --preset {other}"
+        )
+
+
+def convert_state(
+    reference_state: dict[str, torch.Tensor], config: ModelConfig, source: str | Path, seed: int = 0
+) -> dict[str, torch.Tensor]:
+    """Map a reference state dict onto a model built from ``config``; raise on the first misfit.
+
+    Modules outside BL keep the initialisation of ``torch.manual_seed(seed)``.
+    """
+    from b23d.model.b23dnet import B23DNet
+
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(seed)
+        own = B23DNet(config).state_dict()
+    with torch.device("meta"):  # names only: nothing is allocated
+        baseline = B23DNet(replace_fields(config, _bl_updates())).state_dict().keys()
+    mapped: dict[str, torch.Tensor] = {}
+    sources: dict[str, str] = {}
+    for name, tensor in reference_state.items():
+        target = our_name(name)
+        if target is None or target not in own:
+            raise ReferenceImportError(
+                f"{source}: tensor {name!r} has no place in B2-3Dnet's BL"
+                + (f" (would be {target!r})" if target else "")
+            )
+        if target in sources:
+            raise ReferenceImportError(
+                f"{source}: tensors {sources[target]!r} and {name!r} both map to {target!r}"
+            )
+        if not tensor.is_floating_point():
+            raise ReferenceImportError(f"{source}: tensor {name!r} is {tensor.dtype}, expected float32")
+        if tuple(tensor.shape) != tuple(own[target].shape):
+            raise ReferenceImportError(
+                f"{source}: tensor {name!r} has shape {tuple(tensor.shape)}, but preset {config.name!r} "
+                f"expects {tuple(own[target].shape)} at {target!r}"
+            )
+        mapped[target], sources[target] = tensor.detach().to(torch.float32).contiguous().clone(), name
+    missing = [name for name in baseline if name not in mapped]
+    if missing:
+        raise ReferenceImportError(
+            f"{source}: no tensor for {missing[0]!r} (and {len(missing) - 1} more): the file lacks part of "
+            f"2D3D-MATR's state dict"
+        )
+    return {name: mapped.get(name, tensor) for name, tensor in own.items()}
+
+
+def _bl_updates() -> dict[str, Any]:
+    return {
+        "ablation": "BL",
+        "uhmm.use_interaction": False,
+        "uhmm.use_uncertainty": False,
+        "amam.enabled": False,
+    }
+
+
+def import_reference(
+    path: str | Path,
+    preset: str,
+    *,
+    ablation: str = "BL",
+    neighbor_limits: tuple[int, ...] | None = None,
+    overrides: dict[str, Any] | None = None,
+    seed: int = 0,
+) -> ImportedModel:
+    """Convert a 2D3D-MATR checkpoint into a B2-3Dnet model of ``preset`` / ``ablation``."""
+    check_preset_fits_file(path, preset)
+    state, metadata = read_reference_state(path)
+    fields = dict(overrides or {})
+    if neighbor_limits is not None:
+        fields["point_backbone__neighbor_limits"] = tuple(int(n) for n in neighbor_limits)
+    config = get_config(preset, ablation, **fields)
+    return ImportedModel(config, convert_state(state, config, path, seed), metadata, Path(path))
+
+
+def calibrate_on(root: str | Path, config: ModelConfig, split: str | None = None) -> tuple[int, ...]:
+    """Neighbour limits calibrated on a prepared data root, as the reference does on its training set."""
+    from b23d.data.dataset import PairDataset
+    from b23d.model.point_pyramid import calibrate_neighbor_limits
+
+    root = Path(root)
+    splits = [split] if split else [s for s in ("train", "trainval", "val", "test") if _has_split(root, s)]
+    if not splits:
+        raise ValueError(f"--calibrate-on {root}: no metadata/<split>.pkl found")
+    dataset = PairDataset(root, splits[0], image_size=config.image_size)
+    pb = config.point_backbone
+
+    def clouds() -> Iterator[torch.Tensor]:
+        for index in range(len(dataset)):
+            points = dataset[index].points
+            if len(points) > pb.max_points:  # the reference calibrates on clouds of train.max_points
+                points = points[torch.randperm(len(points))[: pb.max_points]]
+            yield points
+
+    limits = calibrate_neighbor_limits(clouds(), pb.num_stages, pb.voxel_size, pb.init_radius)
+    return tuple(int(n) for n in limits)
+
+
+def _has_split(root: Path, split: str) -> bool:
+    return (root / "metadata" / f"{split}.pkl").is_file() or (
+        root / "metadata" / f"{split}-full.pkl"
+    ).is_file()
+
+
+# ----------------------------------------------------------------------------- CLI: b23d import
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "--from",
+        dest="source_format",
+        choices=["2d3dmatr"],
+        required=True,
+        help="format of the input checkpoint",
+    )
+    parser.add_argument("checkpoint", type=Path, help="the 2D3D-MATR .pth (e.g. 2d3dmatr-7scenes.pth)")
+    parser.add_argument(
+        "--preset",
+        required=True,
+        choices=sorted(PRESET_DATASETS),
+        help="paper preset of the file's data set (its matching settings)",
+    )
+    parser.add_argument("--out", type=Path, required=True, help="output .safetensors")
+    parser.add_argument("--ablation", default="BL", help="BL (2D3D-MATR itself) or a B2-3Dnet ablation")
+    parser.add_argument(
+        "--calibrate-on",
+        type=Path,
+        metavar="PREPARED_ROOT",
+        help="calibrate the neighbour limits on this prepared data (else the preset's)",
+    )
+    parser.add_argument("--seed", type=int, default=0, help="initialisation of the modules BL lacks")
+
+
+def main(args: argparse.Namespace) -> int:
+    if args.out.suffix != ".safetensors":
+        raise ValueError(f"--out {args.out}: expected a .safetensors path")
+    check_preset_fits_file(args.checkpoint, args.preset)
+    limits = None
+    if args.calibrate_on is not None:
+        limits = calibrate_on(args.calibrate_on, get_config(args.preset, args.ablation))
+        print(f"neighbour limits calibrated on {args.calibrate_on}: {limits}", file=sys.stderr)
+    imported = import_reference(
+        args.checkpoint, args.preset, ablation=args.ablation, neighbor_limits=limits, seed=args.seed
+    )
+    if dataset_of(args.checkpoint) is None:
+        print(
+            f"{args.checkpoint}: the file name does not say its data set; using {args.preset}'s matching "
+            "settings as given",
+            file=sys.stderr,
+        )
+    step = int(imported.metadata.get("total_steps", 0) or 0)
+    meta = {"source": f"2d3dmatr:{args.checkpoint.name}", "source_metadata": repr(imported.metadata)}
+    export_compact(
+        args.out,
+        config=imported.config,
+        model_state=imported.model_state,
+        step=step,
+        dtype=torch.float32,
+        metadata=meta,
+    )
+    config = imported.config
+    print(
+        f"wrote {args.out}: {len(imported.model_state)} tensors ({config.name}, ablation {config.ablation}, "
+        f"neighbour limits {config.point_backbone.neighbor_limits})"
+    )
+    return 0
+
+
+__all__ = [
+    "RULES",
+    "ImportedModel",
+    "ReferenceImportError",
+    "check_preset_fits_file",
+    "convert_state",
+    "dataset_of",
+    "import_reference",
+    "is_reference_payload",
+    "our_name",
+    "read_reference_state",
+]
