@@ -102,6 +102,10 @@ def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") 
         raise CheckpointError(
             f"{path}: not a readable checkpoint ({type(error).__name__}: {error})"
         ) from None
+    from b23d.reference_import import checkpoint_from_reference, is_reference_payload
+
+    if is_reference_payload(payload):  # a 2D3D-MATR file: BL, converted in memory
+        return checkpoint_from_reference(path, payload)
     if not isinstance(payload, dict) or "model" not in payload or "config" not in payload:
         raise CheckpointError(f"{path}: not a b23d checkpoint (no model state / config)")
     return Checkpoint(

@@ -27,8 +27,8 @@ from typing import Any
 
 import torch
 
-from b23d.checkpoint import CheckpointError, export_compact
-from b23d.config import ModelConfig, get_config, replace_fields
+from b23d.checkpoint import Checkpoint, CheckpointError, export_compact
+from b23d.config import ModelConfig, get_config, parse_overrides, replace_fields
 
 # Reference name -> our name. The backbones and the patch pyramid keep the reference's inner names, so
 # only their prefix changes; the transformer's inner names are ours.
@@ -219,6 +219,32 @@ def import_reference(
     return ImportedModel(config, convert_state(state, config, path, seed), metadata, Path(path))
 
 
+def checkpoint_from_reference(path: str | Path, payload: dict[str, Any]) -> Checkpoint:
+    """A loaded 2D3D-MATR file as a BL :class:`Checkpoint`, converted in memory (``b23d eval``, the
+    viewers); its preset comes from the data set its file name states, and a line on stderr says so."""
+    path = Path(path)
+    dataset = dataset_of(path)
+    if dataset is None:
+        raise ReferenceImportError(
+            f"{path}: a 2D3D-MATR checkpoint whose file name does not say its data set (7scenes / rgbdv2); "
+            "convert it with b23d import --from 2d3dmatr --preset paper-7scenes|paper-rgbdv2"
+        )
+    if not is_reference_payload(payload):
+        raise ReferenceImportError(f"{path}: not a 2D3D-MATR checkpoint")
+    preset = next(p for p, d in PRESET_DATASETS.items() if d == dataset)
+    config = get_config(preset, "BL")
+    state = convert_state(payload["model"], config, path)
+    print(
+        f"{path}: 2D3D-MATR checkpoint, converted in memory to {preset} BL (neighbour limits "
+        f"{config.point_backbone.neighbor_limits}: the preset's defaults; b23d import --calibrate-on "
+        "calibrates them on your data)",
+        file=sys.stderr,
+    )
+    metadata = payload.get("metadata") if isinstance(payload.get("metadata"), dict) else {}
+    step = int(metadata.get("total_steps", 0) or 0)
+    return Checkpoint(path, config, state, step, {"metadata": {"source": f"2d3dmatr:{path.name}"}})
+
+
 def calibrate_on(root: str | Path, config: ModelConfig, split: str | None = None) -> tuple[int, ...]:
     """Neighbour limits calibrated on a prepared data root, as the reference does on its training set."""
     from b23d.data.dataset import PairDataset
@@ -275,18 +301,31 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="calibrate the neighbour limits on this prepared data (else the preset's)",
     )
     parser.add_argument("--seed", type=int, default=0, help="initialisation of the modules BL lacks")
+    parser.add_argument(
+        "--override",
+        action="append",
+        default=[],
+        metavar="SECTION__FIELD=VALUE",
+        help="change a preset field, e.g. for a checkpoint of other widths (repeatable)",
+    )
 
 
 def main(args: argparse.Namespace) -> int:
     if args.out.suffix != ".safetensors":
         raise ValueError(f"--out {args.out}: expected a .safetensors path")
     check_preset_fits_file(args.checkpoint, args.preset)
+    overrides = parse_overrides(args.override)
     limits = None
     if args.calibrate_on is not None:
-        limits = calibrate_on(args.calibrate_on, get_config(args.preset, args.ablation))
+        limits = calibrate_on(args.calibrate_on, get_config(args.preset, args.ablation, **overrides))
         print(f"neighbour limits calibrated on {args.calibrate_on}: {limits}", file=sys.stderr)
     imported = import_reference(
-        args.checkpoint, args.preset, ablation=args.ablation, neighbor_limits=limits, seed=args.seed
+        args.checkpoint,
+        args.preset,
+        ablation=args.ablation,
+        neighbor_limits=limits,
+        overrides=overrides,
+        seed=args.seed,
     )
     if dataset_of(args.checkpoint) is None:
         print(
@@ -317,6 +356,7 @@ __all__ = [
     "ImportedModel",
     "ReferenceImportError",
     "check_preset_fits_file",
+    "checkpoint_from_reference",
     "convert_state",
     "dataset_of",
     "import_reference",

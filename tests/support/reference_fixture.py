@@ -72,3 +72,64 @@ def compare(key: str, ours: torch.Tensor | np.ndarray, golden: np.ndarray) -> tu
     worst = float(error.max()) if error.size else 0.0
     assert np.all(error <= bound), f"{key}: max abs error {worst:.3g} (relative {worst / scale:.3g})"
     return worst, worst / scale
+
+
+def golden_config(preset: str = "paper-rgbdv2", ablation: str = "BL", **overrides):
+    """Our config of the fixture's reduced reference model: the paper preset whose matching settings the
+    fixture's experiment folder uses (RGB-D V2: the reference's folder names are swapped), at the
+    fixture's widths, image size and point count."""
+    from b23d.config import get_config
+
+    derived = reference_config()["derived"]
+    fields = {
+        "image_size": (240, 320),
+        "uhmm__patch_size": 10,  # the fixed 24x32 coarse grid at 240x320
+        "image_backbone__base_channels": 16,
+        "image_backbone__output_channels": 16,
+        "point_backbone__init_channels": 32,
+        "point_backbone__widths": (64, 128, 256, 512),
+        "point_backbone__output_channels": 16,
+        "point_backbone__max_points": 8000,
+        "point_backbone__neighbor_limits": tuple(derived["neighbor_limits_used"]),
+        "transformer__hidden": 64,
+    }
+    return get_config(preset, ablation, **(fields | overrides))
+
+
+def reference_pyramid():
+    """The fixture's point pyramid (the reference's level order) as our :class:`PointPyramid`."""
+    from b23d.model.point_pyramid import PointPyramid
+
+    pair = load_pair()
+
+    def levels(name: str, count: int) -> list[torch.Tensor]:
+        return [torch.from_numpy(pair[f"pyramid.{name}.{i}"]) for i in range(count)]
+
+    return PointPyramid(
+        points=levels("points", 4),
+        neighbors=levels("neighbors", 4),
+        subsampling=levels("subsampling", 3),
+        upsampling=levels("upsampling", 3),
+        voxel_size=0.05,
+        search_radius=0.0625,
+    )
+
+
+def reference_sample():
+    """The fixture's pair as our :class:`PairSample` (inputs exactly as the reference fed them)."""
+    from b23d.data.sample import PairSample
+
+    pair = load_pair()
+    return PairSample(
+        image=torch.from_numpy(pair["image"][0]),
+        depth=torch.from_numpy(pair["depth_m"][0]),
+        points=torch.from_numpy(pair["points"]),
+        intrinsics=torch.from_numpy(pair["intrinsics"]),
+        cloud_to_image=torch.from_numpy(pair["transform"]),
+        scene_name=str(pair["scene_name"]),
+        image_file=str(pair["image_file"]),
+        depth_file=str(pair["depth_file"]),
+        cloud_file=str(pair["cloud_file"]),
+        overlap=float(pair["overlap"]),
+        index=int(pair["index"]),
+    )
