@@ -34,22 +34,32 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from b23d.model.image_patches import ImagePatchLayout
+from b23d.model.norm import reference_groups
 
 
 @dataclass(frozen=True)
 class ImageBackboneConfig:
-    """ResNet-FPN on the grayscale image (GroupNorm + LeakyReLU), :class:`ImageBackbone`."""
+    """2D3D-MATR's ResNet-FPN on the grayscale image, :class:`b23d.model.image_backbone.ImageBackbone`."""
 
     in_channels: int = 1
-    channels: tuple[int, int, int] = (128, 256, 512)  # stages at 1/2, 1/4, 1/8 (after a stride-2 stem)
+    base_channels: int = 128  # the 1/2 stage; the 1/4 and 1/8 stages are 2x and 4x as wide
     output_channels: int = 128  # full-resolution fine features
-    norm_groups: int = 32
-    num_blocks: tuple[int, int, int] = (1, 2, 2)  # residual blocks per stage
+    num_blocks: tuple[int, int, int] = (2, 2, 2)  # residual blocks per stage (reference: 2, 2, 2)
+
+    def __post_init__(self) -> None:
+        try:
+            reference_groups(self.base_channels)
+        except ValueError as error:
+            raise ValueError(f"image_backbone.base_channels {self.base_channels}: {error}") from None
+        if len(self.num_blocks) != 3 or min(self.num_blocks) < 1:
+            raise ValueError(f"image_backbone.num_blocks: expected three counts >= 1, got {self.num_blocks}")
+        if self.in_channels < 1 or self.output_channels < 1:
+            raise ValueError("image_backbone.in_channels and output_channels must be >= 1")
 
     @property
     def coarse_channels(self) -> int:
-        """Channels of the coarse map (the 1/8 stage, resized to the coarse patch grid)."""
-        return self.channels[-1]
+        """Channels of the coarse map (the 1/8 decoder map, resized to the coarse patch grid)."""
+        return 4 * self.base_channels
 
 
 @dataclass(frozen=True)
@@ -305,7 +315,7 @@ def _synth_small() -> ModelConfig:
     return ModelConfig(
         name="synth-small",
         image_size=(240, 320),  # patch grids 12x16, 6x8, 3x4 with 20 px patches
-        image_backbone=ImageBackboneConfig(channels=(32, 64, 128), output_channels=32, norm_groups=8),
+        image_backbone=ImageBackboneConfig(base_channels=32, output_channels=32),
         point_backbone=PointBackboneConfig(
             max_points=8000,
             # Twice the reference's voxels and radii, as the image is half its size: nodes of 0.4 m hold

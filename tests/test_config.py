@@ -26,7 +26,13 @@ def test_paper_presets_carry_the_reference_numbers():
     for config in (rgbd, seven):
         assert config.image_size == (480, 640)
         assert config.point_backbone.max_points == 30000
-        assert config.image_backbone.channels == (128, 256, 512)
+        ib = config.image_backbone
+        assert (ib.base_channels, ib.coarse_channels, ib.output_channels, ib.num_blocks) == (
+            128,
+            512,
+            128,
+            (2, 2, 2),
+        )
         assert config.transformer.hidden == 256
         assert config.transformer.blocks == ("self", "cross") * 3
         assert config.layout.grid_shapes == ((24, 32), (12, 16), (6, 8))

@@ -20,10 +20,8 @@ from b23d.model.outputs import B23DOutput, CoarseMatches, FineMatches, map_tenso
 # Tiny widths so a forward pass takes well under a second on two cores.
 TINY = dict(
     image_size=(160, 240),  # patch grids 8x12, 4x6, 2x3
-    image_backbone__channels=(8, 16, 32),
+    image_backbone__base_channels=16,  # the narrowest the GroupNorm rule allows (blocks: the reference's)
     image_backbone__output_channels=8,
-    image_backbone__norm_groups=4,
-    image_backbone__num_blocks=(1, 1, 1),
     point_backbone__init_channels=8,
     point_backbone__widths=(8, 16, 32, 64),
     point_backbone__output_channels=8,

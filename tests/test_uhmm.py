@@ -44,7 +44,7 @@ def _uhmm(**kwargs) -> UHMM:
 
 
 def test_pyramid_shapes_follow_the_layout() -> None:
-    maps = ImagePatchPyramid(D, norm_groups=8)(torch.randn(1, D, *GRID))
+    maps = ImagePatchPyramid(D)(torch.randn(1, D, *GRID))
     assert [tuple(m.shape[-2:]) for m in maps] == list(LAYOUT.grid_shapes)
     assert all(m.shape[:2] == (1, D) for m in maps)
 

@@ -14,9 +14,8 @@ import pytest
 import torch
 
 SMALL_WIDTHS = {
-    "image_backbone__channels": (8, 16, 32),
+    "image_backbone__base_channels": 16,  # the narrowest the GroupNorm rule allows
     "image_backbone__output_channels": 8,
-    "image_backbone__norm_groups": 4,
     "image_backbone__num_blocks": (1, 1, 1),
     "point_backbone__init_channels": 8,
     "point_backbone__widths": (8, 16, 32, 64),

@@ -66,9 +66,8 @@ class B23DNet(nn.Module):
         ib, pb, tr, uh = config.image_backbone, config.point_backbone, config.transformer, config.uhmm
         self.image_backbone = ImageBackbone(
             in_channels=ib.in_channels,
-            channels=ib.channels,
+            base_channels=ib.base_channels,
             output_channels=ib.output_channels,
-            norm_groups=ib.norm_groups,
             num_blocks=ib.num_blocks,
         )
         self.point_backbone = KPConvFPN(

@@ -58,7 +58,7 @@ class UHMM(nn.Module):
         reduce: "max_similarity" (paper) or "min_similarity" (released code), see :mod:`score_maps`.
         mean_mode, mean_kernel, variance_kernel, init_variance, variance_eps, entropy_with_e:
             passed to each :class:`b23d.model.uncertainty.UncertaintyEstimation`.
-        norm_groups: GroupNorm groups of the patch pyramid CNN.
+        norm_groups: unused; the patch pyramid follows the reference GroupNorm rule (b23d.model.norm).
     """
 
     def __init__(
@@ -78,7 +78,7 @@ class UHMM(nn.Module):
         norm_groups: int = 32,
     ) -> None:
         super().__init__()
-        self.pyramid = ImagePatchPyramid(dim, norm_groups)
+        self.pyramid = ImagePatchPyramid(dim)
         num_scales = self.pyramid.num_scales
         bad = [s for s in uncertainty_scales if not 0 <= s < num_scales]
         if bad:
