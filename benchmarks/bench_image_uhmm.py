@@ -32,19 +32,18 @@ from b23d.model.uncertainty import uncertainty_loss
 class Size:
     height: int
     width: int
-    channels: tuple[int, int, int]
+    base: int  # image backbone base width (stages base, 2 base, 4 base)
     fine: int
     hidden: int
     point_dim: int
     nodes: int
-    norm_groups: int
 
 
 SIZES = {
     # synth-small preset of b23d.config: 240x320, 12x16 coarse grid, narrow widths.
-    "small": Size(240, 320, (32, 64, 128), 32, 64, 256, 300, 8),
-    "small-h128": Size(240, 320, (32, 64, 128), 32, 128, 256, 300, 8),
-    "paper": Size(480, 640, (128, 256, 512), 128, 256, 1024, 600, 32),
+    "small": Size(240, 320, 32, 32, 64, 256, 300),
+    "small-h128": Size(240, 320, 32, 32, 128, 256, 300),
+    "paper": Size(480, 640, 128, 128, 256, 1024, 600),
 }
 
 
@@ -65,9 +64,9 @@ def bench(name: str, size: Size, repeats: int) -> None:
     torch.manual_seed(0)
     layout = ImagePatchLayout(size.height, size.width, 20)
     grid = layout.grid_shapes[0]
-    backbone = ImageBackbone(1, size.channels, size.fine, size.norm_groups)
-    transformer = CrossModalTransformer(size.channels[2], size.point_dim, size.hidden, 4)
-    uhmm = UHMM(size.hidden, 4, norm_groups=size.norm_groups)
+    backbone = ImageBackbone(1, size.base, size.fine)
+    transformer = CrossModalTransformer(backbone.coarse_channels, size.point_dim, size.hidden, 4)
+    uhmm = UHMM(size.hidden, 4)
     amam = AMAM(size.hidden)
     image = torch.randn(1, 1, size.height, size.width)
     uv = torch.from_numpy(layout.token_centers[: grid[0] * grid[1]]).float()
