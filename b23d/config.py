@@ -54,21 +54,26 @@ class ImageBackboneConfig:
 
 @dataclass(frozen=True)
 class PointBackboneConfig:
-    """KPConv-FPN and its point pyramid (radii and voxels double per stage)."""
+    """KPConv-FPN and its point pyramid (radii and voxels double per stage), as 2D3D-MATR's.
+
+    GroupNorm groups follow the reference rule (:mod:`b23d.model.norm`), so every width and the residual
+    blocks' middle width (a quarter of each stage width) must be a multiple of 2 and at least 16.
+    """
 
     in_channels: int = 1  # a constant-1 feature: geometry only
     num_stages: int = 4
     voxel_size: float = 0.05  # first subsampling; level 0 is the raw points, the last level the nodes
-    init_radius: float = 0.0625  # neighbour search / kernel radius at level 0
-    init_sigma: float = 0.05  # kernel point influence at level 0
+    init_radius: float = 0.0625  # neighbour search / kernel radius at level 0 (2.5 base voxels of 0.025 m)
+    init_sigma: float = 0.05  # kernel point influence at level 0 (2 base voxels)
     kernel_size: int = 15
     max_points: int = 30000  # a larger input cloud is subsampled to this many points
-    # Per-level neighbour caps; calibrate on the data (calibrate_neighbor_limits) and override.
-    neighbor_limits: tuple[int, ...] = (40, 36, 36, 36)
+    # Per-level neighbour caps. The reference calibrates them on its training set at start-up and stores
+    # them nowhere; these are calibrate_neighbor_limits on the 2D3D-MATR demo pair at 30k points.
+    # Recalibrate on your data (b23d import --calibrate-on) for the reference's behaviour there.
+    neighbor_limits: tuple[int, ...] = (19, 48, 50, 39)
     init_channels: int = 64  # width of the first KPConv block
-    widths: tuple[int, ...] = (128, 256, 512, 1024)  # encoder channels per stage
+    widths: tuple[int, ...] = (128, 256, 512, 1024)  # encoder channels per stage (reference: init * 2^(l+1))
     output_channels: int = 128  # fine features on the level-0 points
-    norm_groups: int = 32
 
     @property
     def coarse_channels(self) -> int:
@@ -315,10 +320,9 @@ def _synth_small() -> ModelConfig:
             init_radius=0.125,
             init_sigma=0.1,
             neighbor_limits=(38, 38, 37, 34),  # calibrate_neighbor_limits on the benchmark train split
-            init_channels=16,
-            widths=(32, 64, 128, 256),
+            init_channels=32,  # the narrowest the reference GroupNorm rule allows (middle width 16)
+            widths=(64, 128, 256, 512),
             output_channels=32,
-            norm_groups=8,
         ),
         transformer=TransformerConfig(hidden=64, heads=4),
         # The generated benchmark uses the 7-Scenes layout: its matching thresholds. Not its gamma:

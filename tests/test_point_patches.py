@@ -1,4 +1,4 @@
-"""Point-to-node partition."""
+"""Point-to-node partition, with the reference's semantics (b23d.model.point_patches)."""
 
 from __future__ import annotations
 
@@ -20,18 +20,21 @@ def _check_partition(points, nodes, patches: PointPatches, max_points: int, min_
     torch.testing.assert_close(patches.point_to_node, nearest)
     torch.testing.assert_close(patches.node_sizes, torch.bincount(nearest, minlength=num_nodes))
     torch.testing.assert_close(patches.node_masks, patches.node_sizes > min_points)
-    assert patches.knn_indices.shape == (num_nodes, max_points)
+    width = min(max_points, int(patches.node_sizes.max()))  # the reference trims to the largest node
+    assert patches.knn_indices.shape == (num_nodes, width)
     torch.testing.assert_close(patches.knn_masks, patches.knn_indices < num_points)
 
     for node in range(num_nodes):
         row = patches.knn_indices[node]
         members = row[patches.knn_masks[node]]
         assigned = torch.nonzero(nearest == node).flatten()
-        assert len(members) == min(len(assigned), max_points)
+        assert len(members) == min(len(assigned), width)
         assert bool((row[len(members) :] == num_points).all())  # valid entries first, then padding
         assert bool((nearest[members] == node).all())  # only points that chose this node
         member_dist = distances[members, node]
-        assert bool((member_dist[1:] >= member_dist[:-1]).all())  # nearest first
+        # Nearest first; the reference ranks by the float32 expansion |x|^2 - 2 x.y + |y|^2, whose rounding
+        # may swap members whose distances agree to ~1e-7.
+        assert bool((member_dist[1:] >= member_dist[:-1] - 1e-6).all())
         if len(assigned) > max_points:  # the kept ones are the nearest of all assigned
             dropped = assigned[~torch.isin(assigned, members)]
             assert float(distances[dropped, node].min()) >= float(member_dist.max())
@@ -56,9 +59,9 @@ def test_fewer_points_than_max_points_and_an_empty_node():
     points = torch.tensor([[0.0, 0.0, 0.0], [0.1, 0.0, 0.0], [0.05, 0.01, 0.0], [1.0, 1.0, 1.0]])
     nodes = torch.tensor([[0.0, 0.0, 0.0], [1.0, 1.0, 1.1], [50.0, 50.0, 50.0]])  # the last is empty
     patches = point_to_node_partition(points, nodes, max_points=8, min_points=1)
-    assert patches.knn_indices.shape == (3, 8)
-    assert patches.knn_indices[0, :3].tolist() == [0, 2, 1] and bool((patches.knn_indices[0, 3:] == 4).all())
-    assert patches.knn_indices[1].tolist() == [3] + [4] * 7
+    assert patches.knn_indices.shape == (3, 3)  # as wide as the largest node, not max_points
+    assert patches.knn_indices[0].tolist() == [0, 2, 1]
+    assert patches.knn_indices[1].tolist() == [3, 4, 4]
     assert bool((patches.knn_indices[2] == 4).all()) and not patches.knn_masks[2].any()
     assert patches.node_sizes.tolist() == [3, 1, 0]
     assert patches.node_masks.tolist() == [True, False, False]  # valid: more than min_points
@@ -69,6 +72,18 @@ def test_min_points_threshold_is_strict():
     nodes = torch.zeros(1, 3)
     assert point_to_node_partition(points, nodes, min_points=5).node_masks.tolist() == [True]
     assert point_to_node_partition(points, nodes, min_points=6).node_masks.tolist() == [False]
+
+
+def test_nearest_node_uses_the_clamped_expansion_and_the_lower_index_on_ties():
+    points = torch.tensor([[0.5, 0.0, 0.0], [2.0, 0.0, 0.0]])
+    nodes = torch.tensor([[1.0, 0.0, 0.0], [0.0, 0.0, 0.0], [2.0, 0.0, 0.0]])  # point 0 is equidistant
+    patches = point_to_node_partition(points, nodes)
+    assert patches.point_to_node.tolist() == [0, 2]
+    # Far from the origin the float32 expansion rounds both distances to the same value: a tie, lower node.
+    far = torch.tensor([[1000.0, 0.0, 0.0]])
+    assert point_to_node_partition(
+        far, torch.tensor([[1000.0, 0.0, 0.001], [1000.0, 0.0, 0.0]])
+    ).point_to_node.tolist() == [0]
 
 
 def test_partition_is_deterministic_on_ties():

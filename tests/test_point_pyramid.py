@@ -59,6 +59,14 @@ def test_grid_subsample_barycentre_of_one_voxel_and_dtype():
     torch.testing.assert_close(result, points.mean(dim=0, keepdim=True))
 
 
+def test_grid_subsample_is_the_float32_sequential_barycentre():
+    points = torch.tensor([[0.1, 0.2, 0.3], [0.7, 0.1, 0.2], [0.3, 0.3, 0.1]], dtype=torch.float32) * 0.09
+    result = grid_subsample(points, 0.1)
+    data = points.numpy()
+    total = (data[0] + data[1]) + data[2]  # float32, input order
+    np.testing.assert_array_equal(result.numpy()[0], total * (np.float32(1.0) / np.float32(3.0)))
+
+
 def test_grid_subsample_negative_coordinates_split_at_zero():
     points = torch.tensor([[-0.01, 0.0, 0.0], [0.01, 0.0, 0.0]])
     assert len(grid_subsample(points, 0.1)) == 2  # floor puts -0.01 and 0.01 in different voxels
@@ -75,13 +83,48 @@ def test_radius_neighbors_matches_brute_force(limit):
     expected = _brute_force_neighbors(queries, support, radius, limit)
 
     assert result.dtype == torch.long and result.shape[0] == len(queries)
-    assert result.shape[1] == min(limit, max(len(r) for r in expected))  # all-shadow columns trimmed
+    assert result.shape[1] == min(limit, max(len(r) for r in expected))  # all-padding columns trimmed
     for row, want in zip(result.tolist(), expected, strict=True):
         assert row[: len(want)] == want  # nearest first, within radius, at most `limit`
-        assert all(i == len(support) for i in row[len(want) :])  # shadow padding
+        assert all(i == len(support) for i in row[len(want) :])  # padding
 
 
-def test_radius_neighbors_query_without_neighbours_is_all_shadow():
+def _float32_reference(queries: torch.Tensor, support: torch.Tensor, radius: float, limit: int) -> np.ndarray:
+    """The reference's search written out: float32 (dx^2 + dy^2) + dz^2 < r * r, nearest first, ties by
+    index, min(limit, largest count) columns, padded with len(support)."""
+    q, s = queries.numpy().astype(np.float32), support.numpy().astype(np.float32)
+    d = q[:, None, :] - s[None]
+    sq = (d[..., 0] * d[..., 0] + d[..., 1] * d[..., 1]) + d[..., 2] * d[..., 2]
+    r2 = np.float32(radius) * np.float32(radius)
+    rows = [
+        sorted(np.flatnonzero(row < r2).tolist(), key=lambda j, row=row: (row[j], j))[:limit] for row in sq
+    ]
+    width = max(1, max(len(r) for r in rows))
+    return np.array([r + [len(s)] * (width - len(r)) for r in rows])
+
+
+def test_radius_neighbors_equal_the_float32_reference_with_ties():
+    lattice = _lattice(0.025, 12)  # many exactly equal distances
+    jittered = _cloud(300, seed=3, extent=0.3)
+    for queries, support, radius, limit in (
+        (lattice, lattice, 0.0625, 40),
+        (lattice[::3], lattice, 0.0625, 9),  # the cut falls inside a ring of equal distances
+        (jittered, jittered, 0.05, 10),
+    ):
+        expected = _float32_reference(queries, support, radius, limit)
+        np.testing.assert_array_equal(radius_neighbors(queries, support, radius, limit).numpy(), expected)
+
+
+def test_radius_neighbors_decide_at_the_float32_boundary():
+    # A neighbour at exactly r: the float64 tree (searching slightly past r) proposes it, and the float32
+    # test d^2 < r * r rejects it; one float32 step closer it is inside.
+    support = torch.tensor([[0.0, 0.0, 0.0], [np.float32(0.3), 0.0, 0.0]])
+    assert radius_neighbors(support[:1], support, float(np.float32(0.3)), 4).tolist() == [[0]]
+    inside = torch.tensor([[0.0, 0.0, 0.0], [float(np.nextafter(np.float32(0.3), np.float32(0))), 0.0, 0.0]])
+    assert radius_neighbors(inside[:1], inside, float(np.float32(0.3)), 4).tolist() == [[0, 1]]
+
+
+def test_radius_neighbors_query_without_neighbours_is_all_padding():
     support = _cloud(50)
     result = radius_neighbors(torch.tensor([[10.0, 10.0, 10.0]]), support, 0.1, 8)
     assert result.tolist() == [[50]]
@@ -121,12 +164,33 @@ def test_build_point_pyramid_shapes_and_semantics():
         expected = _brute_force_neighbors(pyramid.points[level + 1][:20], pyramid.points[level], radius, 20)
         for row, want in zip(sub[:20].tolist(), expected, strict=True):
             assert row[: len(want)] == want
-        up = pyramid.upsampling[level]
-        assert up.shape == (lengths[level], 1)
-        nearest = torch.cdist(pyramid.points[level].double(), pyramid.points[level + 1].double()).argmin(
-            dim=1
+        up = pyramid.upsampling[level]  # level l in level l + 1, radius 2 r, limit of level l + 1
+        assert up.shape[0] == lengths[level] and up.shape[1] <= limits[level + 1]
+        expected = _brute_force_neighbors(
+            pyramid.points[level][:20], pyramid.points[level + 1], 2 * radius, 20
         )
-        torch.testing.assert_close(up[:, 0], nearest)  # every fine point has a coarse one within 2r
+        for row, want in zip(up[:20].tolist(), expected, strict=True):
+            assert len(want) > 0 and row[: len(want)] == want
+
+
+def test_build_point_pyramid_takes_given_level_points():
+    points = _cloud(2000)
+    ours = build_point_pyramid(points, 3, 0.1, 0.125, [20, 20, 20])
+    generator = torch.Generator().manual_seed(0)
+    shuffled = [points] + [p[torch.randperm(len(p), generator=generator)] for p in ours.points[1:]]
+    given = build_point_pyramid(points, 3, 0.1, 0.125, [20, 20, 20], level_points=shuffled)
+    assert all(torch.equal(a, b) for a, b in zip(given.points, shuffled, strict=True))
+    # Same graphs up to the renaming of the points: compare neighbour coordinates.
+    for level in range(3):
+        pad = lambda p: torch.cat([p, torch.full((1, 3), -1.0)])  # noqa: E731
+        a = pad(ours.points[level])[ours.neighbors[level]].sum(1)
+        order = torch.cdist(ours.points[level], given.points[level]).argmin(0)  # given row -> our row
+        b = pad(given.points[level])[given.neighbors[level]].sum(1)
+        torch.testing.assert_close(b, a[order])
+    with pytest.raises(ValueError, match="level_points"):
+        build_point_pyramid(points, 3, 0.1, 0.125, [20, 20, 20], level_points=shuffled[:2])
+    with pytest.raises(ValueError, match="input points"):
+        build_point_pyramid(points, 3, 0.1, 0.125, [20, 20, 20], level_points=[points + 1.0, *shuffled[1:]])
 
 
 def test_pyramid_to_device_copies_every_level():

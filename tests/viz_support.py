@@ -18,10 +18,9 @@ SMALL_WIDTHS = {
     "image_backbone__output_channels": 8,
     "image_backbone__norm_groups": 4,
     "image_backbone__num_blocks": (1, 1, 1),
-    "point_backbone__init_channels": 8,
-    "point_backbone__widths": (8, 16, 32, 64),
+    "point_backbone__init_channels": 16,
+    "point_backbone__widths": (64, 64, 64, 64),  # the narrowest the GroupNorm rule allows
     "point_backbone__output_channels": 8,
-    "point_backbone__norm_groups": 4,
     "transformer__hidden": 16,
     "transformer__heads": 2,
     "uhmm__heads": 2,

@@ -78,7 +78,6 @@ class B23DNet(nn.Module):
             kernel_size=pb.kernel_size,
             init_radius=pb.init_radius,
             init_sigma=pb.init_sigma,
-            group_norm=pb.norm_groups,
             num_stages=pb.num_stages,
             stage_dims=pb.widths,
         )

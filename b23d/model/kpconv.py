@@ -1,17 +1,21 @@
-"""Rigid KPConv (Thomas et al., ICCV 2019) and the KPConv-FPN blocks built from it, in plain PyTorch.
+"""Rigid KPConv (Thomas et al., ICCV 2019) and the KPConv-FPN blocks, computed as 2D3D-MATR computes them.
 
-Blocks follow GeoTransformer's / 2D3D-MATR's KPConv-FPN: unary (linear + GroupNorm + LeakyReLU(0.1)),
-the simple KPConv block, the residual bottleneck block (strided: its shortcut max-pools the subsampling
-neighbourhood), and nearest upsampling. Neighbour index tensors come from
-:mod:`b23d.model.point_pyramid` and are padded with the shadow index ``len(support)``.
+The blocks and their submodule names are the reference's, so a 2D3D-MATR state dict loads unchanged:
+``KPConvBlock`` (KPConv -> GroupNorm -> LeakyReLU), ``KPResidualBlock`` (unary -> KPConv block -> unary,
+plus a shortcut that max-pools the neighbourhood when strided), ``UnaryBlock`` (Linear -> GroupNorm ->
+LeakyReLU) and inverse-squared-distance interpolation for the decoder. GroupNorm groups and the LeakyReLU
+slope follow :mod:`b23d.model.norm`. Neighbour index tensors come from :mod:`b23d.model.point_pyramid` and
+are padded with the index ``len(support)``.
 
-Departures from the reference, on purpose:
-- kernel points are one deterministic disposition (no random rotation and jitter per layer);
-- the mean over neighbours divides by the number of *valid indices*; the reference counts neighbours
-  whose features sum to more than zero, which depends on the features' signs;
-- the kernel-point influences are geometry only and carry no gradient to the coordinates, so
-  :class:`~b23d.model.point_backbone.KPConvFPN` computes them once per neighbourhood graph and shares
-  them between the blocks on that graph (:meth:`KPConv.kernel_weights`).
+Reference semantics that are easy to miss (docs/REFERENCE.md):
+
+- every KPConv layer has its own kernel points (a random rotation about z and a small jitter of one
+  optimised disposition), stored as a buffer so that imported weights keep them;
+- padding neighbours sit at 1e6 (no kernel point reaches them) with zero features;
+- the sum over neighbours is divided by the number of neighbours whose *input feature row sums to more
+  than zero* (at least 1), and the bias is added after that division;
+- the strided shortcut is a max over the subsampling neighbourhood in which padding entries count as zero
+  rows.
 """
 
 from __future__ import annotations
@@ -21,10 +25,14 @@ from functools import lru_cache
 
 import numpy as np
 import torch
-import torch.nn.functional as F
 from torch import Tensor, nn
 
+from b23d.model.norm import group_norm, leaky_relu
+
 KERNEL_RATIO = 0.66  # KPConv: mean distance of the outer kernel points, as a fraction of the radius
+KERNEL_JITTER = 0.01  # std of the Gaussian jitter of each kernel point, as a fraction of the radius
+PADDING_DISTANCE = 1e6  # where padding neighbours sit: beyond every kernel point's influence
+INTERPOLATION_EPS = 1e-8  # of the decoder's inverse-squared-distance weights and their normalisation
 
 
 @lru_cache(maxsize=8)
@@ -61,52 +69,63 @@ def _unit_kernel_disposition(num_points: int, candidates: int = 8, steps: int = 
     return best
 
 
-def kernel_points(radius: float, num_points: int = 15) -> Tensor:
-    """(num_points, 3) float32 rigid-KPConv kernel disposition for ``radius``; row 0 is the centre."""
+def kernel_points(radius: float, num_points: int = 15, generator: torch.Generator | None = None) -> Tensor:
+    """One KPConv layer's kernel: the fixed-centre disposition, jittered and rotated about z at random.
+
+    As KPConv's ``load_kernels`` (fixed centre): add Gaussian noise of std ``KERNEL_JITTER``, scale by
+    ``radius``, rotate by a uniform angle about z. The randomness comes from torch's generator (the
+    global one unless ``generator`` is given), so a model built after ``torch.manual_seed`` is
+    reproducible. An imported model loads its kernel points instead.
+
+    Returns:
+        (num_points, 3) float32 on the CPU; row 0 is the (jittered) centre.
+    """
     if num_points < 2:
         raise ValueError(f"kernel_size must be >= 2 (a centre and one outer point), got {num_points}")
-    return torch.from_numpy(_unit_kernel_disposition(num_points) * radius).float()
+    # On the CPU explicitly, so that a model built under a meta / CUDA default device draws the same.
+    cpu = torch.device("cpu")
+    unit = torch.from_numpy(_unit_kernel_disposition(num_points).copy())  # (K, 3) float64
+    theta = float(torch.rand((), generator=generator, dtype=torch.float64, device=cpu)) * 2.0 * math.pi
+    c, s = math.cos(theta), math.sin(theta)
+    rotation = torch.tensor([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]], dtype=torch.float64, device=cpu)
+    noise = torch.randn(num_points, 3, generator=generator, dtype=torch.float64, device=cpu) * KERNEL_JITTER
+    return (((unit + noise) * radius) @ rotation).float()
 
 
-def _pad_shadow(x: Tensor, value: float = 0.0) -> Tensor:
-    """(N, C) -> (N + 1, C): append the shadow row indexed by N."""
+def _pad(x: Tensor, value: float = 0.0) -> Tensor:
+    """(N, C) -> (N + 1, C): append the padding row indexed by N."""
     return torch.cat([x, x.new_full((1, x.shape[1]), value)], dim=0)
 
 
 def _gather(feats: Tensor, indices: Tensor, fill: float = 0.0) -> Tensor:
-    """Rows of ``feats`` padded with a shadow row of ``fill``: (N, C), (M, H) -> (M, H, C).
+    """Rows of ``feats`` with a padding row of ``fill``: (N, C), (M, H) -> (M, H, C).
 
     ``index_select`` rather than advanced indexing: on the CPU its backward (index_add) is several
     times faster than index_put with accumulation."""
-    padded = _pad_shadow(feats, fill)  # (N + 1, C)
+    padded = _pad(feats, fill)  # (N + 1, C)
     return padded.index_select(0, indices.reshape(-1)).view(*indices.shape, feats.shape[1])
 
 
 class KPConv(nn.Module):
     """Rigid kernel point convolution with linear correlation ``max(0, 1 - d / sigma)``.
 
+    State: ``weights`` (K, C_in, C_out), ``bias`` (C_out,) and the buffer ``kernel_points`` (K, 3).
+
     Args:
         in_channels, out_channels: feature widths.
         kernel_size: number of kernel points K (15).
-        radius: conv radius; kernel points sit at mean distance 0.66 * radius from the centre.
+        radius: conv radius; the outer kernel points sit at mean distance 0.66 * radius from the centre.
         sigma: influence distance of a kernel point.
-        bias: add a learned bias (the blocks normalise right after, so they leave it off).
     """
 
     def __init__(
-        self,
-        in_channels: int,
-        out_channels: int,
-        kernel_size: int,
-        radius: float,
-        sigma: float,
-        bias: bool = False,
+        self, in_channels: int, out_channels: int, kernel_size: int, radius: float, sigma: float
     ) -> None:
         super().__init__()
         self.in_channels, self.out_channels = in_channels, out_channels
         self.radius, self.sigma = radius, sigma
         self.weights = nn.Parameter(torch.empty(kernel_size, in_channels, out_channels))  # (K, C_in, C_out)
-        self.bias = nn.Parameter(torch.zeros(out_channels)) if bias else None
+        self.bias = nn.Parameter(torch.zeros(out_channels))
         self.register_buffer("kernel_points", kernel_points(radius, kernel_size))  # (K, 3)
         nn.init.kaiming_uniform_(self.weights, a=math.sqrt(5))
 
@@ -116,9 +135,11 @@ class KPConv(nn.Module):
 
     @torch.no_grad()
     def kernel_weights(self, q_points: Tensor, s_points: Tensor, neighbor_indices: Tensor) -> Tensor:
-        """Linear correlation ``max(0, 1 - |x - k| / sigma)`` of every neighbour offset ``x`` with every
-        kernel point ``k``. Geometry only, so blocks on the same neighbourhoods share it; no gradient
-        flows to the coordinates.
+        """Influence ``max(0, 1 - |x - k| / sigma)`` of each kernel point ``k`` on each neighbour offset.
+
+        Differences are taken explicitly (no |x|^2 - 2 x.k + |k|^2 expansion): the expansion cancels
+        badly near a kernel point and would move the result off the reference's. Geometry only: no
+        gradient flows to the coordinates.
 
         Args:
             q_points: (M, 3) query points.
@@ -126,30 +147,21 @@ class KPConv(nn.Module):
             neighbor_indices: (M, H) int64 into the support, padded with N.
 
         Returns:
-            (M, K, H) weights (a transposed view of an (M, H, K) tensor); zero for shadow neighbours.
+            (M, K, H) influences; zero for padding neighbours.
         """
-        # The shadow point sits far away, so every kernel point's influence on it is 0.
-        offsets = _gather(s_points, neighbor_indices, fill=1e6) - q_points.unsqueeze(1)  # (M, H, 3)
+        offsets = _gather(s_points, neighbor_indices, fill=PADDING_DISTANCE) - q_points.unsqueeze(
+            1
+        )  # (M, H, 3)
         kernel = self.kernel_points.to(offsets.dtype)  # (K, 3)
-        # |x - k|^2 = |x|^2 - 2 x.k + |k|^2 in one GEMM: [x, |x|^2, 1] . [-2k, 1, |k|^2]
-        lifted = torch.cat(
-            [offsets, offsets.square().sum(-1, keepdim=True), torch.ones_like(offsets[..., :1])], -1
-        )
-        lifted_kernel = torch.cat(
-            [-2.0 * kernel, torch.ones_like(kernel[:, :1]), kernel.square().sum(-1, keepdim=True)], -1
-        )
-        with torch.autocast(offsets.device.type, enabled=False):  # the expansion cancels: keep fp32
-            sq_distances = lifted.flatten(0, 1) @ lifted_kernel.t()  # (M * H, K)
-        weights = sq_distances.clamp_(min=0.0).sqrt_().mul_(-1.0 / self.sigma).add_(1.0).clamp_(min=0.0)
-        return weights.view(*neighbor_indices.shape, -1).transpose(1, 2)  # (M, K, H) view
+        with torch.autocast(offsets.device.type, enabled=False):
+            # Per axis, (dx^2 + dy^2) + dz^2: a contiguous sum, 3x faster than reducing a (M, H, K, 3) tensor.
+            axes = [offsets[..., i, None] - kernel[:, i] for i in range(3)]  # 3 x (M, H, K)
+            sq_distances = (axes[0].square() + axes[1].square()).add_(axes[2].square())  # (M, H, K)
+        weights = torch.clamp(1.0 - sq_distances.sqrt() / self.sigma, min=0.0)  # (M, H, K)
+        return weights.transpose(1, 2)  # (M, K, H)
 
     def forward(
-        self,
-        s_feats: Tensor,
-        q_points: Tensor,
-        s_points: Tensor,
-        neighbor_indices: Tensor,
-        kernel_weights: Tensor | None = None,
+        self, s_feats: Tensor, q_points: Tensor, s_points: Tensor, neighbor_indices: Tensor
     ) -> Tensor:
         """
         Args:
@@ -157,30 +169,26 @@ class KPConv(nn.Module):
             q_points: (M, 3) query points.
             s_points: (N, 3) support points.
             neighbor_indices: (M, H) int64 into the support, padded with N.
-            kernel_weights: (M, K, H) from :meth:`kernel_weights` of a KPConv with the same kernel and
-                sigma on the same neighbourhoods, to skip recomputing it.
 
         Returns:
             (M, C_out) output features.
         """
-        if kernel_weights is None:
-            kernel_weights = self.kernel_weights(q_points, s_points, neighbor_indices)  # (M, K, H)
+        kernel_weights = self.kernel_weights(q_points, s_points, neighbor_indices).to(
+            s_feats.dtype
+        )  # (M, K, H)
 
-        # 1. Gather the neighbours' features; the shadow row is zeros.
+        # 1. Gather the neighbours' features; the padding row is zeros.
         neighbor_feats = _gather(s_feats, neighbor_indices)  # (M, H, C_in)
 
         # 2. Influence-weighted sum of the neighbours' features, per kernel point.
         weighted = kernel_weights @ neighbor_feats  # (M, K, C_in)
 
-        # 3. Apply every kernel point's weights: one matmul over (kernel point, input channel) pairs.
+        # 3. Every kernel point's weights at once: one matmul over (kernel point, input channel) pairs.
         out = weighted.flatten(1) @ self.weights.reshape(-1, self.out_channels)  # (M, C_out)
 
-        # 4. Mean over the valid neighbours.
-        num_valid = (neighbor_indices < len(s_feats)).sum(dim=1, keepdim=True).clamp(min=1)  # (M, 1)
-        out = out / num_valid.to(out.dtype)
-        if self.bias is not None:
-            out = out + self.bias
-        return out
+        # 4. The reference's normalisation: neighbours whose feature row sums to > 0, at least one.
+        num_active = (neighbor_feats.detach().sum(-1) > 0).sum(-1, keepdim=True).clamp(min=1)  # (M, 1)
+        return out / num_active.to(out.dtype) + self.bias
 
     def extra_repr(self) -> str:
         return (
@@ -189,76 +197,53 @@ class KPConv(nn.Module):
         )
 
 
-class PointGroupNorm(nn.GroupNorm):
-    """GroupNorm over the points of one cloud: (N, C) in and out.
+class PointGroupNorm(nn.Module):
+    """GroupNorm over the points of one cloud, treated as a single sample: (N, C) in and out.
 
-    The group count is ``gcd(num_groups, num_channels)`` so narrow presets stay valid (32 groups on
-    16 channels becomes 16 groups).
+    Each group's statistics run over all N points and the group's channels. The inner ``norm`` is an
+    :class:`~torch.nn.GroupNorm` with the reference's group count (state-dict names ``norm.weight`` /
+    ``norm.bias``, as in the reference).
     """
 
-    def __init__(self, num_groups: int, num_channels: int) -> None:
-        super().__init__(math.gcd(num_groups, num_channels), num_channels)
+    def __init__(self, num_channels: int) -> None:
+        super().__init__()
+        self.norm = group_norm(num_channels)
 
     def forward(self, x: Tensor) -> Tensor:
         """(N, C) -> (N, C)."""
-        out = F.group_norm(x.t().unsqueeze(0), self.num_groups, self.weight, self.bias, self.eps)  # (1, C, N)
-        return out.squeeze(0).t()
+        return self.norm(x.t().unsqueeze(0)).squeeze(0).t()  # via (1, C, N)
 
 
 class UnaryBlock(nn.Module):
-    """Linear -> GroupNorm -> LeakyReLU(0.1) (the activation optional): (N, C_in) -> (N, C_out)."""
+    """Linear -> GroupNorm -> LeakyReLU (the activation optional): (N, C_in) -> (N, C_out)."""
 
-    def __init__(self, in_channels: int, out_channels: int, group_norm: int, has_relu: bool = True) -> None:
+    def __init__(self, in_channels: int, out_channels: int, has_relu: bool = True) -> None:
         super().__init__()
         self.mlp = nn.Linear(in_channels, out_channels)
-        self.norm = PointGroupNorm(group_norm, out_channels)
-        self.leaky_relu = nn.LeakyReLU(0.1) if has_relu else nn.Identity()
+        self.norm = PointGroupNorm(out_channels)
+        self.leaky_relu = leaky_relu() if has_relu else nn.Identity()
 
     def forward(self, x: Tensor) -> Tensor:
         """(N, C_in) -> (N, C_out)."""
         return self.leaky_relu(self.norm(self.mlp(x)))
 
 
-class LastUnaryBlock(nn.Module):
-    """The output projection: a plain linear layer, (N, C_in) -> (N, C_out)."""
-
-    def __init__(self, in_channels: int, out_channels: int) -> None:
-        super().__init__()
-        self.mlp = nn.Linear(in_channels, out_channels)
-
-    def forward(self, x: Tensor) -> Tensor:
-        """(N, C_in) -> (N, C_out)."""
-        return self.mlp(x)
-
-
-class ConvBlock(nn.Module):
-    """The simple KPConv block: KPConv -> GroupNorm -> LeakyReLU(0.1)."""
+class KPConvBlock(nn.Module):
+    """KPConv -> GroupNorm -> LeakyReLU: (N, C_in) support features -> (M, C_out) query features."""
 
     def __init__(
-        self,
-        in_channels: int,
-        out_channels: int,
-        kernel_size: int,
-        radius: float,
-        sigma: float,
-        group_norm: int,
+        self, in_channels: int, out_channels: int, kernel_size: int, radius: float, sigma: float
     ) -> None:
         super().__init__()
-        self.kpconv = KPConv(in_channels, out_channels, kernel_size, radius, sigma)
-        self.norm = PointGroupNorm(group_norm, out_channels)
-        self.leaky_relu = nn.LeakyReLU(0.1)
+        self.conv = KPConv(in_channels, out_channels, kernel_size, radius, sigma)
+        self.norm = PointGroupNorm(out_channels)
+        self.leaky_relu = leaky_relu()
 
     def forward(
-        self,
-        s_feats: Tensor,
-        q_points: Tensor,
-        s_points: Tensor,
-        neighbor_indices: Tensor,
-        kernel_weights: Tensor | None = None,
+        self, s_feats: Tensor, q_points: Tensor, s_points: Tensor, neighbor_indices: Tensor
     ) -> Tensor:
-        """(N, C_in) support features -> (M, C_out) query features; arguments as :meth:`KPConv.forward`."""
-        x = self.kpconv(s_feats, q_points, s_points, neighbor_indices, kernel_weights)  # (M, C_out)
-        return self.leaky_relu(self.norm(x))
+        """(N, C_in) -> (M, C_out); arguments as :meth:`KPConv.forward`."""
+        return self.leaky_relu(self.norm(self.conv(s_feats, q_points, s_points, neighbor_indices)))
 
 
 class _MaxPool(torch.autograd.Function):
@@ -280,27 +265,66 @@ class _MaxPool(torch.autograd.Function):
 
 
 def maxpool(feats: Tensor, neighbor_indices: Tensor) -> Tensor:
-    """Max over each neighbourhood, the shadow row counting as zeros: (N, C), (M, H) -> (M, C)."""
+    """Max over each neighbourhood, padding entries counting as zero rows: (N, C), (M, H) -> (M, C)."""
     return _MaxPool.apply(feats, neighbor_indices)
 
 
-def nearest_upsample(feats: Tensor, upsample_indices: Tensor) -> Tensor:
-    """Copy each fine point the features of its nearest coarse point; zeros where it has none.
+class _WeightedRows(torch.autograd.Function):
+    """``out[m] = sum_j w_mj x[j]`` over a sparse (M, N) weight list, as a sparse matmul both ways.
+
+    Gathering the (M, H, C) neighbour features first, as the reference does, costs ~10x more on the CPU
+    at the decoder's widths (a (2939, 35, 512) gather at the golden size)."""
+
+    @staticmethod
+    def forward(ctx, x: Tensor, rows: Tensor, cols: Tensor, values: Tensor, num_rows: int) -> Tensor:
+        ctx.save_for_backward(rows, cols, values)
+        ctx.num_cols = len(x)
+        matrix = torch.sparse_coo_tensor(
+            torch.stack([rows, cols]), values, (num_rows, len(x)), check_invariants=False
+        )
+        return torch.sparse.mm(matrix, x)  # (M, C)
+
+    @staticmethod
+    def backward(ctx, grad: Tensor) -> tuple[Tensor, None, None, None, None]:
+        rows, cols, values = ctx.saved_tensors
+        transposed = torch.sparse_coo_tensor(
+            torch.stack([cols, rows]), values, (ctx.num_cols, len(grad)), check_invariants=False
+        )
+        return torch.sparse.mm(transposed, grad.contiguous()), None, None, None, None
+
+
+def knn_interpolate(q_points: Tensor, s_points: Tensor, s_feats: Tensor, neighbor_indices: Tensor) -> Tensor:
+    """Inverse-squared-distance interpolation over every (non-padding) neighbour, as the reference decoder.
+
+    Weight of neighbour j: ``1 / (d_j^2 + 1e-8)``, normalised by ``sum_j w_j + 1e-8``. A query without
+    neighbours gets zeros.
 
     Args:
-        feats: (N_coarse, C).
-        upsample_indices: (N_fine, H) int64 into the coarse level, nearest first, padded with N_coarse.
+        q_points: (M, 3) fine (query) points.
+        s_points: (N, 3) coarse (support) points.
+        s_feats: (N, C) coarse features.
+        neighbor_indices: (M, H) int64 into the support, padded with N (the pyramid's ``upsampling``).
 
     Returns:
-        (N_fine, C).
+        (M, C) interpolated features.
     """
-    return _gather(feats, upsample_indices[:, :1]).squeeze(1)
+    with torch.no_grad():
+        valid = neighbor_indices < len(s_points)  # (M, H)
+        sq_distances = (
+            (_gather(s_points, neighbor_indices) - q_points.unsqueeze(1)).square().sum(-1)
+        )  # (M, H)
+        weights = valid.to(sq_distances.dtype) / (sq_distances + INTERPOLATION_EPS)  # (M, H)
+        weights = weights / (weights.sum(dim=1, keepdim=True) + INTERPOLATION_EPS)
+        rows = torch.arange(len(q_points), device=q_points.device).unsqueeze(1).expand_as(neighbor_indices)
+    values = weights[valid].to(s_feats.dtype)  # (nnz,)
+    return _WeightedRows.apply(s_feats, rows[valid], neighbor_indices[valid], values, len(q_points))
 
 
-class ResidualBlock(nn.Module):
-    """KPConv bottleneck: unary (C_in -> C_out / 4) -> KPConv -> GroupNorm -> LeakyReLU -> unary
-    (-> C_out, no activation), plus the shortcut (max-pooled over the neighbourhood when ``strided``,
-    projected when the widths differ), then LeakyReLU."""
+class KPResidualBlock(nn.Module):
+    """KPConv bottleneck: unary (C_in -> C_out / 4) -> KPConv block -> unary (-> C_out, no activation),
+    plus the shortcut (max-pooled over the neighbourhood when ``strided``, projected by a unary without
+    activation when the widths differ), then LeakyReLU. Identity stands in for a unary whose widths
+    already agree, as in the reference."""
 
     def __init__(
         self,
@@ -309,42 +333,44 @@ class ResidualBlock(nn.Module):
         kernel_size: int,
         radius: float,
         sigma: float,
-        group_norm: int,
         strided: bool = False,
     ) -> None:
         super().__init__()
         mid_channels = out_channels // 4
         if mid_channels < 1:
-            raise ValueError(f"ResidualBlock: out_channels must be >= 4, got {out_channels}")
+            raise ValueError(f"KPResidualBlock: out_channels must be >= 4, got {out_channels}")
         self.strided = strided
-        self.unary1 = (
-            UnaryBlock(in_channels, mid_channels, group_norm)
-            if in_channels != mid_channels
-            else nn.Identity()
-        )
-        self.kpconv = KPConv(mid_channels, mid_channels, kernel_size, radius, sigma)
-        self.norm_conv = PointGroupNorm(group_norm, mid_channels)
-        self.unary2 = UnaryBlock(mid_channels, out_channels, group_norm, has_relu=False)
+        self.unary1 = UnaryBlock(in_channels, mid_channels) if in_channels != mid_channels else nn.Identity()
+        self.conv = KPConvBlock(mid_channels, mid_channels, kernel_size, radius, sigma)
+        self.unary2 = UnaryBlock(mid_channels, out_channels, has_relu=False)
         self.unary_shortcut = (
-            UnaryBlock(in_channels, out_channels, group_norm, has_relu=False)
+            UnaryBlock(in_channels, out_channels, has_relu=False)
             if in_channels != out_channels
             else nn.Identity()
         )
-        self.leaky_relu = nn.LeakyReLU(0.1)
+        self.leaky_relu = leaky_relu()
 
     def forward(
-        self,
-        s_feats: Tensor,
-        q_points: Tensor,
-        s_points: Tensor,
-        neighbor_indices: Tensor,
-        kernel_weights: Tensor | None = None,
+        self, s_feats: Tensor, q_points: Tensor, s_points: Tensor, neighbor_indices: Tensor
     ) -> Tensor:
         """(N, C_in) support features -> (M, C_out) query features; arguments as :meth:`KPConv.forward`
-        (for a strided block the queries are the next, coarser level and the neighbours its subsampling
+        (a strided block's queries are the next, coarser level and its neighbours the subsampling
         neighbourhoods)."""
         x = self.unary1(s_feats)  # (N, C_mid)
-        x = self.kpconv(x, q_points, s_points, neighbor_indices, kernel_weights)  # (M, C_mid)
-        x = self.unary2(self.leaky_relu(self.norm_conv(x)))  # (M, C_out)
+        x = self.conv(x, q_points, s_points, neighbor_indices)  # (M, C_mid)
+        x = self.unary2(x)  # (M, C_out)
         shortcut = maxpool(s_feats, neighbor_indices) if self.strided else s_feats  # (M, C_in)
         return self.leaky_relu(x + self.unary_shortcut(shortcut))  # (M, C_out)
+
+
+__all__ = [
+    "KERNEL_RATIO",
+    "KPConv",
+    "KPConvBlock",
+    "KPResidualBlock",
+    "PointGroupNorm",
+    "UnaryBlock",
+    "kernel_points",
+    "knn_interpolate",
+    "maxpool",
+]

@@ -1,31 +1,42 @@
-"""KPConv-FPN (KPFCNN), the point-cloud backbone of 2D3D-MATR and B2-3Dnet.
+"""KPConv-FPN (KPFCNN), the point-cloud backbone of 2D3D-MATR and B2-3Dnet, block for block the reference's.
 
-Encoder: stage 0 runs a KPConv block and a residual block on the input points; every later stage ``l``
-starts with a strided residual block (level ``l - 1`` -> level ``l``, at the radius of level ``l - 1``),
-then two residual blocks at radius ``init_radius * 2**l``. Stage widths default to
-``init_dim * 2**(l + 1)`` (128/256/512/1024 for ``init_dim = 64``). Decoder: from the coarsest level
-down to level 0, nearest upsampling, concatenation with the encoder features of that level and a unary
-block (a plain linear layer at level 0, giving ``output_dim``).
+Encoder (``L`` stages, widths ``stage_dims``, default ``init_dim * 2**(s + 1)``: 128/256/512/1024 for
+``init_dim = 64``):
+
+- ``encoder1_1`` KPConv block and ``encoder1_2`` residual block on the level-0 points;
+- for every later stage ``s`` (1-based): ``encoder{s}_1`` strided residual block (level ``s - 2`` ->
+  level ``s - 1`` through the ``subsampling`` neighbourhoods, at the finer level's radius), then
+  ``encoder{s}_2`` and ``encoder{s}_3`` at radius ``init_radius * 2**(s - 1)``.
+
+Decoder, from the coarsest level down: ``decoder{s}`` interpolates the coarser features onto level
+``s - 1`` (inverse squared distance over the ``upsampling`` neighbours), concatenates [upsampled, skip]
+and runs a unary block to that level's width; ``out_proj`` (Linear) maps level 0 to ``output_dim``.
+The names are the reference's, so ``state_dict()`` equals 2D3D-MATR's ``pcd_backbone.*`` with the prefix
+stripped.
 """
 
 from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from typing import NamedTuple
+from dataclasses import dataclass
 
 import torch
 from torch import Tensor, nn
 
-from b23d.model.kpconv import ConvBlock, LastUnaryBlock, ResidualBlock, UnaryBlock, nearest_upsample
+from b23d.model.kpconv import KPConvBlock, KPResidualBlock, UnaryBlock, knn_interpolate
 from b23d.model.point_pyramid import PointPyramid
 
 
-class PointFeatures(NamedTuple):
-    """KPConvFPN output (unpacks as ``coarse, fine``)."""
+@dataclass
+class PointFeatures:
+    """KPConvFPN output."""
 
     coarse: Tensor  # (N_{L-1}, stage_dims[-1]) encoder features at the coarsest level (the nodes)
-    fine: Tensor  # (N_0, output_dim) decoder features at level 0
+    fine: Tensor  # (N_0, output_dim) out_proj features at level 0
+    # L tensors, finest first (the reference's pcd_feats_list): fine, the decoder outputs at levels
+    # 1..L-2 (N_l, stage_dims[l]), coarse.
+    levels: list[Tensor]
 
 
 class KPConvFPN(nn.Module):
@@ -39,9 +50,10 @@ class KPConvFPN(nn.Module):
         init_radius: conv radius of level 0 (0.0625 m); doubles per level. Must match the pyramid's
             ``search_radius``.
         init_sigma: kernel point influence distance at level 0 (0.05 m); doubles per level.
-        group_norm: GroupNorm group count (reduced to gcd(group_norm, channels) for narrow layers).
         num_stages: number of pyramid levels used (>= 2).
-        stage_dims: output width of each encoder stage; default ``init_dim * 2**(l + 1)``.
+        stage_dims: output width of each encoder stage; default ``init_dim * 2**(s + 1)``. Every width
+            and its quarter (the residual blocks' middle width) must suit the reference GroupNorm rule
+            (:func:`b23d.model.norm.reference_groups`): ``init_dim >= 32`` with the default widths.
     """
 
     def __init__(
@@ -52,7 +64,6 @@ class KPConvFPN(nn.Module):
         kernel_size: int = 15,
         init_radius: float = 0.0625,
         init_sigma: float = 0.05,
-        group_norm: int = 32,
         num_stages: int = 4,
         stage_dims: Sequence[int] | None = None,
     ) -> None:
@@ -62,7 +73,7 @@ class KPConvFPN(nn.Module):
         dims = (
             list(stage_dims)
             if stage_dims is not None
-            else [init_dim * 2 ** (l + 1) for l in range(num_stages)]
+            else [init_dim * 2 ** (s + 1) for s in range(num_stages)]
         )
         if len(dims) != num_stages:
             raise ValueError(f"KPConvFPN: stage_dims needs {num_stages} widths, got {len(dims)}")
@@ -70,31 +81,38 @@ class KPConvFPN(nn.Module):
         self.init_radius = init_radius
         self.stage_dims = tuple(dims)
 
-        def block(c_in: int, c_out: int, level: int, strided: bool = False) -> ResidualBlock:
+        def residual(c_in: int, c_out: int, level: int, strided: bool = False) -> KPResidualBlock:
             radius, sigma = init_radius * 2**level, init_sigma * 2**level
-            return ResidualBlock(c_in, c_out, kernel_size, radius, sigma, group_norm, strided=strided)
+            return KPResidualBlock(c_in, c_out, kernel_size, radius, sigma, strided=strided)
 
-        self.stem = ConvBlock(input_dim, init_dim, kernel_size, init_radius, init_sigma, group_norm)
-        self.encoder = nn.ModuleList([nn.ModuleList([block(init_dim, dims[0], 0)])])
+        # Registration order = the reference's state-dict order.
+        self.encoder1_1 = KPConvBlock(input_dim, init_dim, kernel_size, init_radius, init_sigma)
+        self.encoder1_2 = residual(init_dim, dims[0], 0)
         for level in range(1, num_stages):
-            self.encoder.append(
-                nn.ModuleList(
-                    [
-                        block(dims[level - 1], dims[level - 1], level - 1, strided=True),
-                        block(dims[level - 1], dims[level], level),
-                        block(dims[level], dims[level], level),
-                    ]
-                )
+            stage = level + 1
+            self.add_module(
+                f"encoder{stage}_1", residual(dims[level - 1], dims[level - 1], level - 1, strided=True)
             )
-        # decoder[l] maps [upsampled level l + 1, encoder level l] to level l's width.
-        self.decoder = nn.ModuleList(
-            [LastUnaryBlock(dims[1] + dims[0], output_dim)]
-            + [UnaryBlock(dims[l + 1] + dims[l], dims[l], group_norm) for l in range(1, num_stages - 1)]
-        )
+            self.add_module(f"encoder{stage}_2", residual(dims[level - 1], dims[level], level))
+            self.add_module(f"encoder{stage}_3", residual(dims[level], dims[level], level))
+        for level in range(
+            num_stages - 2, -1, -1
+        ):  # decoder{level + 1}: [level + 1 upsampled, level] -> level
+            self.add_module(f"decoder{level + 1}", UnaryBlock(dims[level + 1] + dims[level], dims[level]))
+        self.out_proj = nn.Linear(dims[0], output_dim)
 
     @property
     def coarse_dim(self) -> int:
         return self.stage_dims[-1]
+
+    def encoder_blocks(self, level: int) -> list[nn.Module]:
+        """The encoder blocks whose output lives on ``level`` (0-based), in order."""
+        names = ["encoder1_1", "encoder1_2"] if level == 0 else [f"encoder{level + 1}_{b}" for b in (1, 2, 3)]
+        return [getattr(self, name) for name in names]
+
+    def decoder(self, level: int) -> UnaryBlock:
+        """The decoder unary whose output lives on ``level`` (0-based, < num_stages - 1)."""
+        return getattr(self, f"decoder{level + 1}")
 
     def forward(self, features: Tensor, pyramid: PointPyramid) -> PointFeatures:
         """
@@ -104,7 +122,8 @@ class KPConvFPN(nn.Module):
                 ``search_radius == init_radius``.
 
         Returns:
-            :class:`PointFeatures`: ``coarse`` (N_{L-1}, stage_dims[-1]), ``fine`` (N_0, output_dim).
+            :class:`PointFeatures`: ``coarse`` (N_{L-1}, stage_dims[-1]), ``fine`` (N_0, output_dim) and
+            every level's output, finest first.
         """
         if pyramid.num_stages != self.num_stages:
             raise ValueError(
@@ -120,32 +139,26 @@ class KPConvFPN(nn.Module):
             raise ValueError(f"KPConvFPN: features must be {expected}, got {tuple(features.shape)}")
         points, neighbors, subsampling = pyramid.points, pyramid.neighbors, pyramid.subsampling
 
-        # 1. Kernel weights, once per neighbourhood graph: the blocks on one graph share radius and sigma.
-        conv_weights = [
-            self.encoder[l][-1].kpconv.kernel_weights(points[l], points[l], neighbors[l])
-            for l in range(self.num_stages)
-        ]  # L x (N_l, K, H_l)
-        sub_weights = [
-            self.encoder[l][0].kpconv.kernel_weights(points[l], points[l - 1], subsampling[l - 1])
-            for l in range(1, self.num_stages)
-        ]  # (L - 1) x (N_l, K, H_{l-1})
-
-        # 2. Encoder: level 0 at full resolution, then strided down one level per stage.
-        x = self.stem(features, points[0], points[0], neighbors[0], conv_weights[0])  # (N_0, init_dim)
+        # 1. Encoder: level 0 at full resolution, then one strided block down per stage.
+        x = features  # (N_0, input_dim)
         skips = []
-        for level, blocks in enumerate(self.encoder):
-            for block in blocks:
-                if block.strided:  # (N_l, C_{l-1})
-                    x = block(
-                        x, points[level], points[level - 1], subsampling[level - 1], sub_weights[level - 1]
-                    )
-                else:  # (N_l, C_l)
-                    x = block(x, points[level], points[level], neighbors[level], conv_weights[level])
+        for level in range(self.num_stages):
+            for block in self.encoder_blocks(level):
+                if getattr(block, "strided", False):  # level - 1 -> level
+                    x = block(x, points[level], points[level - 1], subsampling[level - 1])  # (N_l, C_{l-1})
+                else:
+                    x = block(x, points[level], points[level], neighbors[level])  # (N_l, C_l)
             skips.append(x)
         coarse = x  # (N_{L-1}, C_{L-1})
 
-        # 3. Decoder: upsample, concatenate the skip connection, unary block, down to level 0.
+        # 2. Decoder: interpolate, concatenate [upsampled, skip], unary, down to level 0.
+        levels = [coarse]
         for level in range(self.num_stages - 2, -1, -1):
-            up = nearest_upsample(x, pyramid.upsampling[level])  # (N_l, C_{l+1})
-            x = self.decoder[level](torch.cat([up, skips[level]], dim=1))  # (N_l, C_l); level 0: output_dim
-        return PointFeatures(coarse=coarse, fine=x)
+            up = knn_interpolate(
+                points[level], points[level + 1], x, pyramid.upsampling[level]
+            )  # (N_l, C_{l+1})
+            x = self.decoder(level)(torch.cat([up, skips[level]], dim=1))  # (N_l, C_l)
+            levels.append(x)
+        fine = self.out_proj(x)  # (N_0, output_dim)
+        levels[-1] = fine
+        return PointFeatures(coarse=coarse, fine=fine, levels=levels[::-1])

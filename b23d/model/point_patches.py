@@ -1,7 +1,10 @@
 """Point-to-node partition (Li, Chen and Lee 2018; GeoTransformer): the point patches of the coarse nodes.
 
-Every point joins its nearest node; a node's patch is the (at most ``max_points``) assigned points
-nearest to it. A node is valid when more than ``min_points`` points chose it (2D3D-MATR: 5).
+As the reference's ``point_to_node_partition``: every point joins its nearest node, by the squared
+distance ``|x|^2 - 2 x.y + |y|^2`` clamped at 0 (the lower node index on exact ties); a node's patch lists
+its points by increasing distance (that same value), at most ``max_points`` of them; the table is
+``min(max_points, largest node)`` wide and padded with the point count ``N``. A node is valid when more
+than ``min_points`` points chose it (2D3D-MATR: 5).
 """
 
 from __future__ import annotations
@@ -14,7 +17,7 @@ from torch import Tensor
 
 @dataclass
 class PointPatches:
-    """The partition of ``N`` points among ``M`` nodes; ``K = max_points``."""
+    """The partition of ``N`` points among ``M`` nodes; ``K = min(max_points, largest node)``."""
 
     point_to_node: Tensor  # (N,) int64 nearest node of every point
     node_sizes: Tensor  # (M,) int64 points assigned to each node (before truncation to K)
@@ -33,23 +36,24 @@ def point_to_node_partition(
     nodes: Tensor,
     max_points: int = 128,
     min_points: int = 5,
-    chunk_size: int = 8192,
+    chunk_size: int = 16384,
 ) -> PointPatches:
-    """Assign every point to its nearest node and gather each node's nearest assigned points.
+    """Assign every point to its nearest node and list each node's points, nearest first.
 
-    Vectorised: point-node distances by matmul in chunks of ``chunk_size`` points (memory
-    O(chunk_size * M)), then one sort groups the points by node, nearest first (exact distances). Ties
-    are broken by point index.
+    Distances are computed per chunk of ``chunk_size`` points (memory O(chunk_size * M)) with the
+    reference's expansion, uncentred, so that near-equal distances compare as the reference compares
+    them; one sort then groups the points by node and distance (exactly equal distances by point index;
+    the reference's ``topk`` leaves their order unspecified).
 
     Args:
         points: (N, 3) float, e.g. pyramid level 0.
         nodes: (M, 3) float, e.g. the coarsest pyramid level.
-        max_points: patch size K (128).
+        max_points: largest patch size (128).
         min_points: a node is valid with more than this many points (5).
         chunk_size: points per distance chunk.
 
     Returns:
-        :class:`PointPatches` on ``points.device``.
+        :class:`PointPatches` on ``points.device``, ``K = min(max_points, largest node)``.
     """
     for name, value in (("points", points), ("nodes", nodes)):
         if value.ndim != 2 or value.shape[1] != 3 or len(value) == 0:
@@ -61,19 +65,16 @@ def point_to_node_partition(
     num_points, num_nodes, device = len(points), len(nodes), points.device
     nodes = nodes.to(points)
 
-    # 1. Nearest node of every point: |p|^2 - 2 p.n + |n|^2 as one matmul per chunk, centred on the nodes
-    # to keep float32 cancellation small; then the exact distance to the chosen node.
-    centre = nodes.mean(dim=0)
-    points_c, nodes_c = points - centre, nodes - centre  # (N, 3), (M, 3)
-    node_sq = nodes_c.square().sum(dim=1)  # (M,); |p|^2 is the same for every node of a row: left out
+    # 1. Nearest node and its squared distance: (|x|^2 - 2 x.y) + |y|^2, clamped at 0, as the reference.
+    node_sq = nodes.square().sum(dim=1)  # (M,)
+    point_to_node, distances = [], []
     with torch.autocast(device.type, enabled=False):  # fp16 would reorder near-equal distances
-        point_to_node = torch.cat(
-            [
-                torch.addmm(node_sq, chunk, nodes_c.t(), alpha=-2.0).argmin(dim=1)
-                for chunk in points_c.split(chunk_size)
-            ]
-        )  # (N,)
-    distances = (points_c - nodes_c[point_to_node]).square().sum(dim=1)  # (N,)
+        for chunk in points.split(chunk_size):
+            sq = chunk.square().sum(dim=1, keepdim=True) - 2.0 * (chunk @ nodes.t()) + node_sq  # (n, M)
+            best, index = sq.clamp_(min=0.0).min(dim=1)  # first minimum: lower node index on ties
+            distances.append(best)
+            point_to_node.append(index)
+    point_to_node, distances = torch.cat(point_to_node), torch.cat(distances)  # (N,), (N,)
 
     # 2. Group points by node, nearest first: sort by distance, then stably by node.
     order = torch.sort(distances, stable=True).indices  # (N,)
@@ -84,8 +85,9 @@ def point_to_node_partition(
     rank = torch.arange(num_points, device=device) - starts[sorted_nodes]  # (N,) position inside its patch
 
     # 3. Scatter the first K of each group into the padded (M, K) table.
-    keep = rank < max_points
-    knn_indices = torch.full((num_nodes, max_points), num_points, dtype=torch.long, device=device)
+    width = min(max_points, int(node_sizes.max()))
+    keep = rank < width
+    knn_indices = torch.full((num_nodes, width), num_points, dtype=torch.long, device=device)
     knn_indices[sorted_nodes[keep], rank[keep]] = order[keep]
     return PointPatches(
         point_to_node=point_to_node,

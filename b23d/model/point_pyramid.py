@@ -1,23 +1,28 @@
-"""Voxel pyramid of a point cloud and the radius-neighbour graphs KPConv-FPN runs on.
+"""Voxel pyramid of a point cloud and the radius-neighbour graphs KPConv-FPN runs on, as 2D3D-MATR has them.
 
-Mirrors GeoTransformer's / 2D3D-MATR's pre-computation. Level 0 is the input cloud (the data code has
-already subsampled it randomly); level ``l >= 1`` holds the barycentres of the occupied voxels of size
-``voxel_size * 2**(l - 1)`` of level ``l - 1`` (0.05, 0.1, 0.2 m for the reference's 4 levels; the
-reference spells this as ``init_voxel_size = 0.025`` doubled before the first subsampling). The conv
-radius of level ``l`` is ``search_radius * 2**l`` (0.0625 m at level 0). Per level:
+Level 0 is the input cloud (the data code has already subsampled it randomly); level ``l >= 1`` holds the
+barycentres of the occupied voxels of size ``voxel_size * 2**(l - 1)`` of level ``l - 1`` (0.05, 0.1,
+0.2 m for the reference's 4 levels; the reference spells this as a base voxel of 0.025 m doubled before
+every subsampling). The conv radius of level ``l`` is ``r_l = search_radius * 2**l`` (0.0625 m at level
+0). Per level, with ``limit_l = neighbor_limits[l]``:
 
-- ``neighbors[l]``: level ``l`` -> level ``l``, radius ``r_l``, at most ``neighbor_limits[l]``;
-- ``subsampling[l]``: level ``l + 1`` queries in level ``l``, radius ``r_l``, at most ``neighbor_limits[l]``;
-- ``upsampling[l]``: level ``l`` queries in level ``l + 1``, radius ``2 r_l``, the nearest point only (all
-  that nearest upsampling reads; the reference stores ``neighbor_limits[l + 1]`` and uses column 0).
+- ``neighbors[l]``: level ``l`` queries in level ``l``, radius ``r_l``, at most ``limit_l``;
+- ``subsampling[l]``: level ``l + 1`` queries in level ``l``, radius ``r_l``, at most ``limit_l``;
+- ``upsampling[l]``: level ``l`` queries in level ``l + 1``, radius ``2 r_l``, at most ``limit_{l+1}``.
 
-Neighbour lists follow KPConv: nearest first, padded with the *shadow* index ``len(support)``; columns
-that are shadow in every row are dropped, so ``H <= limit``. The radius search runs on the CPU (SciPy's
-cKDTree) whatever the input's device; the results are moved back to it.
+Neighbour semantics are the reference's: a support point is a neighbour iff, in float32,
+``(dx^2 + dy^2) + dz^2 < r^2`` (strict); each row runs from the nearest neighbour outwards; a table is
+``min(limit, largest count)`` wide and keeps the closest ``limit``; padding is the index ``len(support)``.
+Rows with exactly equal distances order them by support index (the reference's order there is its
+kd-tree's; only the float summation order depends on it). Grid subsampling reproduces the reference's
+float32 barycentres, ordered by voxel key; the reference's order (that of a hash map) is not reproduced,
+so :func:`build_point_pyramid` also accepts the level points ready-made. Everything runs on the CPU
+(NumPy and SciPy's cKDTree) whatever the input's device; the results are moved back to it.
 """
 
 from __future__ import annotations
 
+import math
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, replace
 
@@ -27,19 +32,21 @@ from scipy.spatial import cKDTree
 from torch import Tensor
 
 _LEVEL_FIELDS = ("points", "neighbors", "subsampling", "upsampling")
+_RADIUS_SLACK = 1e-6  # relative: the float64 tree search reaches past r; the float32 test then decides
+_RANK_SLACK = 4  # extra nearest candidates, so that float64 vs float32 rounding cannot move the limit cut
 
 
 @dataclass
 class PointPyramid:
     """Points and neighbour indices of every level; ``L`` = number of levels, ``N_l`` = points at level l.
 
-    All index tensors are int64 and use the shadow index (the support's length) as padding.
+    All index tensors are int64 and use the support's length as padding.
     """
 
     points: list[Tensor]  # L x (N_l, 3) float
     neighbors: list[Tensor]  # L x (N_l, H_l), indices into level l
     subsampling: list[Tensor]  # (L - 1) x (N_{l+1}, H_l), indices into level l
-    upsampling: list[Tensor]  # (L - 1) x (N_l, 1), indices into level l + 1
+    upsampling: list[Tensor]  # (L - 1) x (N_l, H_{l+1}'), indices into level l + 1
     voxel_size: float  # voxel size of level 1; doubles per level
     search_radius: float  # conv radius of level 0; doubles per level
 
@@ -68,43 +75,55 @@ def _check_points(points: Tensor, name: str) -> None:
         raise ValueError(f"{name}: contains NaN or infinite coordinates")
 
 
+def _float32(points: Tensor) -> np.ndarray:
+    return np.ascontiguousarray(points.detach().cpu().numpy(), dtype=np.float32)
+
+
 def grid_subsample(points: Tensor, voxel_size: float) -> Tensor:
-    """Barycentre of the points of every occupied voxel (voxel ``floor(p / voxel_size)``).
+    """Barycentre of the points of every occupied voxel, computed as the reference does, in float32.
+
+    Voxels are counted from ``origin = floor(min / v) * v`` (per axis); a point's voxel is
+    ``floor((p - origin) / v)``; a barycentre is the float32 sum of its points in input order times
+    ``float32(1 / count)``.
 
     Args:
         points: (N, 3) float.
         voxel_size: voxel edge length, > 0.
 
     Returns:
-        (M, 3) barycentres, one per occupied voxel, ordered by voxel (x, then y, then z); same device
+        (M, 3) barycentres, one per occupied voxel, ordered by voxel (x slowest, z fastest); same device
         and dtype as ``points``.
     """
     _check_points(points, "grid_subsample points")
     if not voxel_size > 0:
         raise ValueError(f"grid_subsample: voxel_size must be > 0, got {voxel_size}")
-    coords = torch.floor(points / voxel_size).long()  # (N, 3)
-    coords = coords - coords.min(dim=0).values
-    extent = coords.max(dim=0).values + 1  # (3,)
+    data, v = _float32(points), np.float32(voxel_size)
+    origin = np.floor(data.min(axis=0) / v) * v  # (3,)
+    coords = np.floor((data - origin) / v).astype(np.int64)  # (N, 3)
+    extent = coords.max(axis=0) + 1  # (3,)
     keys = (coords[:, 0] * extent[1] + coords[:, 1]) * extent[2] + coords[:, 2]  # (N,) one int per voxel
-    _, inverse, counts = torch.unique(keys, return_inverse=True, return_counts=True)
-    sums = points.new_zeros(len(counts), 3).index_add_(0, inverse, points)  # (M, 3)
-    return sums / counts.unsqueeze(1).to(points.dtype)
+    _, inverse, counts = np.unique(keys, return_inverse=True, return_counts=True)
+    sums = np.zeros((len(counts), 3), dtype=np.float32)
+    np.add.at(sums, inverse.reshape(-1), data)  # sequential, in input order
+    centres = sums * (np.float32(1.0) / counts.astype(np.float32))[:, None]
+    return torch.from_numpy(centres).to(device=points.device, dtype=points.dtype)
 
 
 def radius_neighbors(queries: Tensor, support: Tensor, radius: float, limit: int) -> Tensor:
-    """KPConv radius neighbours: per query, the ``limit`` nearest support points closer than ``radius``.
+    """Radius neighbours with the reference's semantics (module docstring): nearest first, float32 strict.
 
-    Runs on the CPU (cKDTree on float64 copies); the result is on ``queries.device``.
+    A float64 kd-tree proposes the ``limit + 4`` nearest candidates within a slightly larger radius; the
+    reference's float32 distance then decides membership and order (ties by support index).
 
     Args:
         queries: (M, 3) float.
         support: (N, 3) float.
-        radius: search radius (strict: distance < radius).
+        radius: search radius (strict: squared distance < radius^2, in float32).
         limit: maximum neighbours per query, >= 1.
 
     Returns:
-        (M, H) int64, H = min(limit, largest neighbour count) (at least 1); each row nearest first, padded
-        with the shadow index N.
+        (M, H) int64 on ``queries.device``, H = min(limit, largest neighbour count) (at least 1); each
+        row nearest first, padded with N.
     """
     _check_points(queries, "radius_neighbors queries")
     _check_points(support, "radius_neighbors support")
@@ -112,12 +131,33 @@ def radius_neighbors(queries: Tensor, support: Tensor, radius: float, limit: int
         raise ValueError(f"radius_neighbors: radius must be > 0, got {radius}")
     if int(limit) < 1:
         raise ValueError(f"radius_neighbors: limit must be >= 1, got {limit}")
-    tree = cKDTree(support.detach().cpu().double().numpy())
+    limit = int(limit)
+    q, s = _float32(queries), _float32(support)
+    num_support = len(s)
+    k = min(limit + _RANK_SLACK, num_support)
+    tree = cKDTree(s.astype(np.float64))
     _, indices = tree.query(
-        queries.detach().cpu().double().numpy(), k=int(limit), distance_upper_bound=radius
+        q.astype(np.float64), k=k, distance_upper_bound=float(radius) * (1.0 + _RADIUS_SLACK)
     )
-    indices = indices.reshape(len(queries), int(limit))  # k = 1 returns a flat array
-    width = max(int((indices < len(support)).sum(axis=1).max()), 1)  # valid entries form a prefix
+    indices = indices.reshape(len(q), k)  # k = 1 returns a flat array; missing entries are num_support
+
+    # The reference's float32 test and order: (dx^2 + dy^2) + dz^2 < r * r.
+    padded = np.concatenate([s, np.zeros((1, 3), dtype=np.float32)])
+    delta = q[:, None, :] - padded[indices]  # (M, k, 3)
+    sq = delta * delta
+    sq_distances = (sq[..., 0] + sq[..., 1]) + sq[..., 2]  # (M, k) float32
+    r32 = np.float32(radius)
+    inside = (indices < num_support) & (sq_distances < r32 * r32)
+    sq_distances = np.where(inside, sq_distances, np.inf)
+    indices = np.where(inside, indices, num_support)
+    by_index = np.argsort(indices, axis=1, kind="stable")  # ties: lower support index first
+    indices, sq_distances = (
+        np.take_along_axis(indices, by_index, 1),
+        np.take_along_axis(sq_distances, by_index, 1),
+    )
+    order = np.argsort(sq_distances, axis=1, kind="stable")
+    indices = np.take_along_axis(indices, order, 1)
+    width = max(min(limit, int(inside.sum(axis=1).max())), 1)
     return torch.from_numpy(np.ascontiguousarray(indices[:, :width])).long().to(queries.device)
 
 
@@ -138,6 +178,7 @@ def build_point_pyramid(
     voxel_size: float,
     search_radius: float,
     neighbor_limits: Sequence[int],
+    level_points: Sequence[Tensor] | None = None,
 ) -> PointPyramid:
     """Voxel pyramid and neighbour graphs of one cloud (see the module docstring for the layout).
 
@@ -147,6 +188,8 @@ def build_point_pyramid(
         voxel_size: voxel size of level 1 (0.05 m); doubles per level.
         search_radius: conv radius of level 0 (0.0625 m); doubles per level.
         neighbor_limits: L maximum neighbour counts, e.g. from :func:`calibrate_neighbor_limits`.
+        level_points: the L levels ready-made (level 0 = ``points``), e.g. another implementation's grid
+            subsampling, whose point order differs from ours; only the neighbour graphs are computed.
 
     Returns:
         The :class:`PointPyramid`, on ``points.device``.
@@ -157,14 +200,25 @@ def build_point_pyramid(
         )
     if not search_radius > 0:
         raise ValueError(f"search_radius must be > 0, got {search_radius}")
-    levels = grid_pyramid_points(points, num_stages, voxel_size)
+    if level_points is None:
+        levels = grid_pyramid_points(points, num_stages, voxel_size)
+    else:
+        if len(level_points) != num_stages:
+            raise ValueError(f"level_points: expected {num_stages} levels, got {len(level_points)}")
+        for level, level_cloud in enumerate(level_points):
+            _check_points(level_cloud, f"level_points[{level}]")
+        if level_points[0].shape != points.shape or not torch.equal(level_points[0].to(points), points):
+            raise ValueError("level_points[0] must be the input points")
+        levels = [p.to(points) for p in level_points]
     neighbors, subsampling, upsampling = [], [], []
     for level in range(num_stages):
         radius, limit = search_radius * 2**level, neighbor_limits[level]
         neighbors.append(radius_neighbors(levels[level], levels[level], radius, limit))
         if level + 1 < num_stages:
             subsampling.append(radius_neighbors(levels[level + 1], levels[level], radius, limit))
-            upsampling.append(radius_neighbors(levels[level], levels[level + 1], 2 * radius, 1))
+            upsampling.append(
+                radius_neighbors(levels[level], levels[level + 1], 2 * radius, neighbor_limits[level + 1])
+            )
     return PointPyramid(levels, neighbors, subsampling, upsampling, voxel_size, search_radius)
 
 
@@ -176,14 +230,18 @@ def calibrate_neighbor_limits(
     keep_ratio: float = 0.8,
     sample_threshold: int = 2000,
 ) -> list[int]:
-    """KPConv's neighbour-limit calibration: the count that covers ``keep_ratio`` of the neighbourhoods.
+    """Neighbour limits as the reference calibrates them (vision3d's ``calibrate_neighbors_pack_mode``).
 
-    Histograms the conv neighbourhood sizes of every level over the clouds, stopping once every level
-    has seen more than ``sample_threshold`` neighbourhoods (or the clouds run out). Level ``l``'s limit
-    is the smallest ``c`` such that at least ``keep_ratio`` of its neighbourhoods hold ``<= c`` points.
+    The sizes of the ``neighbors`` neighbourhoods of every level are histogrammed over the clouds in
+    order, up to a cap ``ceil(4/3 pi (search_radius / base_voxel + 1)^3)`` with ``base_voxel =
+    voxel_size / 2`` (180 bins for the reference; a neighbourhood reaching the cap is not counted).
+    Sampling stops once every level has seen more than ``sample_threshold`` neighbourhoods. Level
+    ``l``'s limit is the number of sizes whose cumulative share stays below ``keep_ratio``: the smallest
+    size that covers ``keep_ratio`` of its neighbourhoods.
 
     Args:
-        point_clouds: (N, 3) clouds as the model receives them (already subsampled like level 0).
+        point_clouds: (N, 3) clouds as the model receives them (the reference: its training samples,
+            randomly subsampled to ``max_points`` and augmented).
         num_stages, voxel_size, search_radius: as for :func:`build_point_pyramid`.
         keep_ratio: in (0, 1].
         sample_threshold: neighbourhoods per level after which sampling stops.
@@ -193,29 +251,21 @@ def calibrate_neighbor_limits(
     """
     if not 0 < keep_ratio <= 1:
         raise ValueError(f"keep_ratio must be in (0, 1], got {keep_ratio}")
-    hists = [np.zeros(1, dtype=np.int64) for _ in range(num_stages)]
+    num_bins = math.ceil(4.0 / 3.0 * math.pi * (search_radius / (voxel_size / 2.0) + 1.0) ** 3)
+    hists = np.zeros((num_stages, num_bins), dtype=np.int64)
     seen = 0
     for cloud in point_clouds:
         points = cloud if isinstance(cloud, Tensor) else torch.from_numpy(np.asarray(cloud))
-        levels = grid_pyramid_points(points.detach().cpu().double(), num_stages, voxel_size)
+        levels = grid_pyramid_points(points.detach().cpu().float(), num_stages, voxel_size)
         for level, level_points in enumerate(levels):
-            data = level_points.numpy()
-            radius = np.nextafter(search_radius * 2**level, 0.0)  # strict "<", as radius_neighbors
-            counts = cKDTree(data).query_ball_point(data, radius, return_length=True)
-            hist = np.bincount(counts)
-            if len(hist) > len(hists[level]):
-                hist[: len(hists[level])] += hists[level]
-                hists[level] = hist
-            else:
-                hists[level][: len(hist)] += hist
+            neighbors = radius_neighbors(level_points, level_points, search_radius * 2**level, num_bins)
+            counts = (neighbors < len(level_points)).sum(dim=1).numpy()
+            hists[level] += np.bincount(counts, minlength=num_bins)[:num_bins]
         seen += 1
-        if min(int(h.sum()) for h in hists) > sample_threshold:
+        if hists.sum(axis=1).min() > sample_threshold:
             break
     if seen == 0:
         raise ValueError("calibrate_neighbor_limits: point_clouds is empty")
-    limits = []
-    for hist in hists:
-        cumulative = np.cumsum(hist)
-        covered = cumulative >= keep_ratio * cumulative[-1]
-        limits.append(max(int(np.argmax(covered)), 1))
-    return limits
+    cumulative = np.cumsum(hists, axis=1)  # (L, bins)
+    limits = (cumulative < keep_ratio * cumulative[:, -1:]).sum(axis=1)
+    return [max(int(limit), 1) for limit in limits]
