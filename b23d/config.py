@@ -305,8 +305,12 @@ def _validate(config: ModelConfig) -> None:
 # ----------------------------------------------------------------------------- presets
 
 
+# The reference's PnP: one OpenCV P3P RANSAC, its pose not refined afterwards.
+_REFERENCE_POSE = PoseConfig(refine=False)
+
+
 def _paper_rgbdv2() -> ModelConfig:
-    return ModelConfig(name="paper-rgbdv2")
+    return ModelConfig(name="paper-rgbdv2", pose=_REFERENCE_POSE)
 
 
 def _paper_7scenes() -> ModelConfig:
@@ -315,6 +319,7 @@ def _paper_7scenes() -> ModelConfig:
         uhmm=UHMMConfig(gamma=15.0),
         amam=AMAMConfig(grl_lambda=0.01),
         matching=MatchingConfig(coarse_topk=3, coarse_max_distance=0.75, fine_topk=1),
+        pose=_REFERENCE_POSE,
     )
 
 
