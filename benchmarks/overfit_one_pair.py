@@ -70,9 +70,9 @@ def main(argv: list[str] | None = None) -> int:
     generator = torch.Generator().manual_seed(args.seed)
 
     def match_quality() -> str:
-        model.fine_matching.min_similarity = args.fine_threshold
+        model.fine_matching.threshold = args.fine_threshold
         out = model.predict(pair)
-        model.fine_matching.min_similarity = config.matching.fine_min_similarity
+        model.fine_matching.threshold = config.matching.fine_min_similarity
         fine_ir = inlier_ratio(
             out.fine.pixels, out.fine.points, pair.depth, pair.intrinsics, pair.cloud_to_image
         )
