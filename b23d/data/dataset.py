@@ -45,6 +45,42 @@ def metadata_path(root: Path, split: str) -> Path:
     raise FileNotFoundError(f"{candidates[0]}: no metadata for split {split!r} (nor {candidates[1].name})")
 
 
+def model_image(rgb: np.ndarray) -> np.ndarray:
+    """(H, W) float32 model input of an (H, W, 3) RGB image: grayscale in [0, 1], minus its mean.
+
+    The grayscale is skimage's ``rgb2gray`` (what 2D3D-MATR reads images with). ``rgb`` is uint8 or
+    uint16 (scaled by the type's maximum) or floating point already in [0, 1].
+    """
+    full_scale = np.iinfo(rgb.dtype).max if np.issubdtype(rgb.dtype, np.integer) else 1.0
+    image = (rgb.astype(np.float32) * (GRAY_WEIGHTS / full_scale).astype(np.float32)).sum(axis=-1)  # (H, W)
+    image -= image.mean()
+    return image
+
+
+def resize_view(
+    rgb: np.ndarray, depth: np.ndarray | None, intrinsics: np.ndarray, size: tuple[int, int]
+) -> tuple[np.ndarray, np.ndarray | None, np.ndarray]:
+    """Resize an (H, W, 3) image and its (H, W) depth (or None) to ``size`` = (H', W'), intrinsics scaled
+    to match under the project's pixel convention (:func:`b23d.geometry.scale_intrinsics`)."""
+    height, width = size
+    if (height, width) == rgb.shape[:2]:
+        return rgb, depth, intrinsics
+    scale_x, scale_y = width / rgb.shape[1], height / rgb.shape[0]
+    shrink = scale_x < 1 and scale_y < 1
+    rgb = cv2.resize(rgb, (width, height), interpolation=cv2.INTER_AREA if shrink else cv2.INTER_LINEAR)
+    if depth is not None:
+        # NEAREST_EXACT samples the source pixel under the target's centre (plain NEAREST is offset).
+        depth = cv2.resize(depth, (width, height), interpolation=cv2.INTER_NEAREST_EXACT)
+    return rgb, depth, scale_intrinsics(intrinsics, scale_x, scale_y)
+
+
+def subsample_points(points: np.ndarray, max_points: int | None, rng: np.random.Generator) -> np.ndarray:
+    """A random subset of at most ``max_points`` of the (N, 3) ``points``, in their original order."""
+    if max_points is None or len(points) <= max_points:
+        return points
+    return points[np.sort(rng.choice(len(points), max_points, replace=False))]
+
+
 def augmentation_transform(points: np.ndarray, rng: np.random.Generator) -> np.ndarray:
     """(4, 4) random small rigid motion about the centroid of (N, 3) ``points`` (2D3D-MATR's)."""
     from scipy.spatial.transform import Rotation
@@ -132,29 +168,18 @@ class PairDataset(Dataset):
         rng = np.random.default_rng((self.seed, self.epoch, index))
 
         rgb = _read_rgb(self.data_dir / entry["image_file"])  # (H, W, 3) uint8
-        depth = _read_depth(self.data_dir / entry["depth_file"])  # (H, W) metres
+        depth = read_depth(self.data_dir / entry["depth_file"])  # (H, W) metres
         if rgb.shape[:2] != depth.shape:
             raise ValueError(
                 f"{self.data_dir / entry['image_file']} and {entry['depth_file']} differ in size "
                 f"({rgb.shape[1]}x{rgb.shape[0]} vs {depth.shape[1]}x{depth.shape[0]})"
             )
         intrinsics = self.intrinsics(entry["scene_name"])
-        if self.image_size is not None and self.image_size != depth.shape:
-            height, width = self.image_size
-            scale_x, scale_y = width / depth.shape[1], height / depth.shape[0]
-            shrink = scale_x < 1 and scale_y < 1
-            rgb = cv2.resize(
-                rgb, (width, height), interpolation=cv2.INTER_AREA if shrink else cv2.INTER_LINEAR
-            )
-            # NEAREST_EXACT samples the source pixel under the target's centre (plain NEAREST is offset).
-            depth = cv2.resize(depth, (width, height), interpolation=cv2.INTER_NEAREST_EXACT)
-            intrinsics = scale_intrinsics(intrinsics, scale_x, scale_y)
-        image = (rgb.astype(np.float32) * (GRAY_WEIGHTS / 255.0).astype(np.float32)).sum(axis=-1)  # (H, W)
-        image -= image.mean()
+        if self.image_size is not None:
+            rgb, depth, intrinsics = resize_view(rgb, depth, intrinsics, self.image_size)
+        image = model_image(rgb)  # (H, W)
 
-        points = _read_points(self.data_dir / entry["cloud_file"])  # (N, 3)
-        if self.max_points is not None and len(points) > self.max_points:
-            points = points[np.sort(rng.choice(len(points), self.max_points, replace=False))]
+        points = subsample_points(_read_points(self.data_dir / entry["cloud_file"]), self.max_points, rng)
         cloud_to_image = np.asarray(entry["cloud_to_image"], dtype=np.float64)  # (4, 4)
         if self.augment:
             motion = augmentation_transform(points, rng)
@@ -203,7 +228,8 @@ def _read_rgb(path: Path) -> np.ndarray:
     return cv2.cvtColor(image, cv2.COLOR_BGR2RGB)
 
 
-def _read_depth(path: Path) -> np.ndarray:
+def read_depth(path: Path) -> np.ndarray:
+    """(H, W) float32 metres of a depth PNG in millimetres (the prepared layout), 0 beyond 6 m."""
     raw = cv2.imread(str(path), cv2.IMREAD_UNCHANGED) if path.is_file() else None
     if raw is None:
         raise FileNotFoundError(f"{path}: depth image not found or unreadable")
