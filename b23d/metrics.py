@@ -103,6 +103,15 @@ def patch_inlier_ratio(
     return float(np.isin(image_indices * targets.num_nodes + node_indices, truth).mean())
 
 
+def pose_errors(
+    points: ArrayLike, gt_transform: ArrayLike, est_transform: ArrayLike
+) -> tuple[float, float, float]:
+    """(RMSE over the (N, 3) ``points`` in metres, RRE in degrees, RTE in metres) of an estimate."""
+    gt, est = _numpy(gt_transform), _numpy(est_transform)
+    rmse = registration_rmse(points, gt, est)
+    return rmse, rotation_error_deg(gt[:3, :3], est[:3, :3]), float(np.linalg.norm(gt[:3, 3] - est[:3, 3]))
+
+
 @dataclass(frozen=True)
 class PairMetrics:
     """Metrics of one pair. rmse / rre / rte are inf / nan without a pose estimate."""
@@ -146,10 +155,7 @@ def evaluate_pair(
     success = estimated_transform is not None and count >= thresholds.min_correspondences
     rmse, rre, rte = math.inf, math.nan, math.nan
     if success:
-        gt, est = _numpy(cloud_to_image), _numpy(estimated_transform)
-        rmse = registration_rmse(cloud_points, gt, est)
-        rre = rotation_error_deg(gt[:3, :3], est[:3, :3])
-        rte = float(np.linalg.norm(gt[:3, 3] - est[:3, 3]))
+        rmse, rre, rte = pose_errors(cloud_points, cloud_to_image, estimated_transform)
     pir = None
     if patch_matches is not None:
         if patch_targets is None:
@@ -175,6 +181,7 @@ def evaluate_output(
     thresholds: MetricThresholds = MetricThresholds(),
 ) -> PairMetrics:
     """:func:`evaluate_pair` of a model output (eval mode) against its sample; RMSE over ``sample.points``."""
+    sample.require_ground_truth("evaluate_output")
     return evaluate_pair(
         corr_pixels=output.fine.pixels,
         corr_points=output.fine.points,
@@ -325,5 +332,6 @@ __all__ = [
     "format_table",
     "inlier_ratio",
     "patch_inlier_ratio",
+    "pose_errors",
     "registration_rmse",
 ]

@@ -185,6 +185,7 @@ def build_patch_targets(
     Returns:
         :class:`PatchTargets` with every pair of overlap > 0, sorted by (token, node).
     """
+    sample.require_ground_truth("build_patch_targets")
     depth = _numpy(sample.depth, np.float64)
     height, width = depth.shape
     if (height, width) != (layout.height, layout.width):
@@ -323,6 +324,7 @@ def build_patch_targets(
 def build_fine_targets(sample: PairSample, points: torch.Tensor, *, radius_3d: float = 0.0375) -> FineTargets:
     """Full-resolution ground-truth correspondences of the (N, 3) cloud-frame ``points`` (one per visible
     point, see :class:`FineTargets`)."""
+    sample.require_ground_truth("build_fine_targets")
     depth = _numpy(sample.depth, np.float64)
     height, width = depth.shape
     intrinsics = _numpy(sample.intrinsics, np.float64)
@@ -360,6 +362,7 @@ def build_patch_candidates(
         patches: the point-to-node partition of ``points``.
         fine: the pair's ground-truth correspondences (:func:`build_fine_targets`).
     """
+    sample.require_ground_truth("build_patch_candidates")
     num_points = int(points.shape[0])
     point_node, _ = _point_to_node(patches, num_points)
     knn_indices = _numpy(patches.knn_indices, np.int64)
