@@ -100,7 +100,7 @@ def read_user_pair(
     image, cloud, intrinsics = Path(image), Path(cloud), Path(intrinsics)
     notes: list[str] = []
 
-    rgb, conversion = read_image(image, max_image_pixels)  # (H, W, 3) float32 in [0, 1]
+    rgb, conversion = read_image(image, max_image_pixels)  # (H, W, 3)
     if conversion:
         notes.append(f"{image}: {conversion}")
     size = rgb.shape[:2]
@@ -151,7 +151,7 @@ def read_user_pair(
         image_file=str(image),
         depth_file="" if depth is None else str(depth),
         cloud_file=str(cloud),
-        rgb=torch.from_numpy(np.round(rgb_in * 255.0).astype(np.uint8)),
+        rgb=torch.from_numpy(np.ascontiguousarray(display_rgb(rgb_in))),
     )
     return UserPair(sample, (int(size[0]), int(size[1])), camera, len(points), dropped, tuple(notes))
 
@@ -160,10 +160,12 @@ def read_user_pair(
 
 
 def read_image(path: Path, max_pixels: int = MAX_IMAGE_PIXELS) -> tuple[np.ndarray, str]:
-    """(H, W, 3) float32 RGB in [0, 1] of an image file, and a note on the conversion ("" for 8-bit RGB).
+    """(H, W, 3) RGB of an image file, and a note on the conversion ("" for 8-bit RGB).
 
-    Grayscale is replicated to RGB (the grayscale weights sum to one, so it stays the same grey), 16-bit
-    is scaled by 65535, alpha is composited over white (skimage's ``rgba2rgb``).
+    The pixels keep the file's type (uint8, uint16, or float32 in [0, 1]) so that an 8-bit RGB file
+    gives exactly what :class:`b23d.data.PairDataset` feeds the model; :func:`model_image` scales by the
+    type. Grayscale is replicated to RGB (the grayscale weights sum to one: it stays the same grey);
+    alpha is composited over white in float32, as skimage's ``rgba2rgb`` does.
     """
     _check_file(path, "image")
     header = _header_size(path, max_pixels)
@@ -178,32 +180,38 @@ def read_image(path: Path, max_pixels: int = MAX_IMAGE_PIXELS) -> tuple[np.ndarr
         raw = raw[:, :, 0]
     if raw.ndim not in (2, 3) or (raw.ndim == 3 and raw.shape[2] not in (3, 4)):
         raise ValueError(f"{path}: expected a grayscale, RGB or RGBA image, got shape {raw.shape}")
-    if raw.dtype == np.uint8 or raw.dtype == np.uint16:
-        bits = 8 * raw.dtype.itemsize
-        scaled = raw.astype(np.float32) / np.float32(np.iinfo(raw.dtype).max)
-    elif np.issubdtype(raw.dtype, np.floating):
-        bits = 8 * raw.dtype.itemsize
-        scaled = raw.astype(np.float32)
-        if not (np.all(np.isfinite(scaled)) and scaled.min() >= 0.0 and scaled.max() <= 1.0):
+    if raw.dtype in (np.uint8, np.uint16):
+        full_scale = float(np.iinfo(raw.dtype).max)
+    elif raw.dtype in (np.float32, np.float64):
+        raw, full_scale = raw.astype(np.float32), 1.0
+        if not (np.all(np.isfinite(raw)) and raw.min() >= 0.0 and raw.max() <= 1.0):
             raise ValueError(f"{path}: a floating-point image must hold values in [0, 1]")
     else:
         raise ValueError(f"{path}: unsupported pixel type {raw.dtype} (8- or 16-bit, or float in [0, 1])")
+    bits = 8 * raw.dtype.itemsize
 
-    if scaled.ndim == 2:
-        kind = "grayscale"
-        rgb = np.repeat(scaled[:, :, None], 3, axis=2)
-    elif scaled.shape[2] == 3:
-        kind = "RGB"
-        rgb = cv2.cvtColor(scaled, cv2.COLOR_BGR2RGB)
+    if raw.ndim == 2:
+        kind, rgb = "grayscale", np.repeat(raw[:, :, None], 3, axis=2)
+    elif raw.shape[2] == 3:
+        kind, rgb = "RGB", cv2.cvtColor(raw, cv2.COLOR_BGR2RGB)
     else:
         kind = "RGBA"
-        rgba = cv2.cvtColor(scaled, cv2.COLOR_BGRA2RGBA)
+        rgba = cv2.cvtColor(raw, cv2.COLOR_BGRA2RGBA).astype(np.float32) / np.float32(full_scale)
         alpha = rgba[:, :, 3:]
-        rgb = rgba[:, :, :3] * alpha + (1.0 - alpha)  # over a white background, as skimage's rgba2rgb
+        rgb = rgba[:, :, :3] * alpha + (1.0 - alpha)  # over a white background
     if kind == "RGB" and bits == 8:
         return rgb, ""
     how = ", alpha composited over white" if kind == "RGBA" else ""
     return rgb, f"{bits}-bit {kind} image converted to the model's grayscale in [0, 1]{how}"
+
+
+def display_rgb(rgb: np.ndarray) -> np.ndarray:
+    """(H, W, 3) uint8 of an RGB array of any type :func:`read_image` returns, for the viewers."""
+    if rgb.dtype == np.uint8:
+        return rgb
+    if rgb.dtype == np.uint16:
+        return np.round(rgb / 257.0).astype(np.uint8)
+    return np.round(np.clip(rgb, 0.0, 1.0) * 255.0).astype(np.uint8)
 
 
 def _header_size(path: Path, max_pixels: int) -> tuple[int, int] | None:
@@ -218,9 +226,10 @@ def _header_size(path: Path, max_pixels: int) -> tuple[int, int] | None:
                 return int(handle.size[1]), int(handle.size[0])
         except Image.DecompressionBombError:
             # Pillow refuses headers above twice its own limit; ours is lower, so the image is too large.
-            limit = 2 * (Image.MAX_IMAGE_PIXELS or 0)
+            limit = 2 * (Image.MAX_IMAGE_PIXELS or 0) / 1e6
             raise ValueError(
-                f"{path}: image of more than {limit} pixels, the limit is {max_pixels}"
+                f"{path}: image of more than {limit:.0f} megapixels, the limit is {max_pixels / 1e6:.0f}; "
+                "downscale it (and its intrinsics) first"
             ) from None
         except (UnidentifiedImageError, OSError, ValueError):
             return None
