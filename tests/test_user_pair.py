@@ -7,14 +7,12 @@ as a user would have it: PNG + PLY + an intrinsics file (+ depth PNG and ground-
 from __future__ import annotations
 
 import json
-import shutil
 import struct
 import zlib
 from pathlib import Path
 
 import cv2
 import numpy as np
-import open3d as o3d
 import pytest
 import skimage.io
 import torch
@@ -27,39 +25,16 @@ from b23d.data.user_pair import read_cloud, read_image, read_intrinsics, read_us
 from b23d.geometry import apply_transform, project
 from b23d.metrics import inlier_ratio, pose_errors
 from b23d.model.pose import PnPRansac
+from tests.support.user_files import write_ply, write_user_files
 
 CONFIG = get_config("synth-small")  # 240x320 input: the 160x120 pair is upscaled, intrinsics with it
-
-
-def write_ply(path: Path, points: np.ndarray) -> Path:
-    cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(points, dtype=np.float64)))
-    assert o3d.io.write_point_cloud(str(path), cloud)
-    return path
 
 
 @pytest.fixture(scope="module")
 def generated(tiny_prepared, tmp_path_factory) -> dict:
     """Test pair 0 of the generated dataset as user files, with its prepared-layout truth."""
-    dataset = PairDataset(tiny_prepared, "test")
-    entry = dataset.entries[0]
-    folder = tmp_path_factory.mktemp("user_pair")
-    data = tiny_prepared / "data"
-    files = {
-        "image": shutil.copy(data / entry["image_file"], folder / "photo.png"),
-        "depth": shutil.copy(data / entry["depth_file"], folder / "depth.png"),
-        "cloud": write_ply(folder / "scan.ply", np.load(data / entry["cloud_file"])),
-        "intrinsics": folder / "K.txt",
-        "gt": folder / "gt.txt",
-    }
-    intrinsics = dataset.intrinsics(entry["scene_name"])
-    np.savetxt(files["intrinsics"], intrinsics)
-    np.savetxt(files["gt"], np.asarray(entry["cloud_to_image"]))
-    return {
-        **{k: Path(v) for k, v in files.items()},
-        "K": intrinsics,
-        "root": tiny_prepared,
-        "folder": folder,
-    }
+    files = write_user_files(tiny_prepared, "test", 0, tmp_path_factory.mktemp("user_pair"))
+    return {**files, "K": np.loadtxt(files["intrinsics"]), "root": tiny_prepared}
 
 
 def test_generated_pair_reads_as_the_prepared_dataset_reads_it(generated):
