@@ -7,8 +7,8 @@ the model's named stage submodules; what runs between them, the point pyramid an
 ``outside_stages``). With ``--gt`` the pose errors (RMSE, RR, RRE, RTE) are added, with ``--depth`` too
 the correspondence metrics (IR, FMR, PIR), as ``b23d eval`` computes them.
 
-``--rrd`` (a Rerun recording) is not offered here: ``b23d`` does not import the viewers; the recorder
-reads the same pair through :func:`read_user_pair`.
+There is no ``--rrd``: ``b23d`` never imports the viewers. Recording such a pair belongs to ``viz``, which
+reads it with the same :func:`read_user_pair`.
 """
 
 from __future__ import annotations
@@ -31,6 +31,7 @@ from b23d.fileio import atomic_write_text
 from b23d.metrics import MetricThresholds, evaluate_output, pose_errors
 
 if TYPE_CHECKING:
+    from b23d.config import ModelConfig
     from b23d.data.sample import PairSample
     from b23d.data.user_pair import UserPair
     from b23d.model.b23dnet import B23DNet
@@ -232,7 +233,7 @@ def register(
     )
 
 
-def _full_metrics(sample: PairSample, output: B23DOutput, config) -> dict[str, Any]:
+def _full_metrics(sample: PairSample, output: B23DOutput, config: ModelConfig) -> dict[str, Any]:
     from b23d.losses.targets import build_patch_targets
 
     patch_targets = build_patch_targets(
@@ -246,7 +247,9 @@ def _full_metrics(sample: PairSample, output: B23DOutput, config) -> dict[str, A
     return asdict(evaluate_output(sample, output, patch_targets=patch_targets))
 
 
-def _inputs(checkpoint, pair: UserPair, depth, gt, device: str) -> dict[str, Any]:
+def _inputs(
+    checkpoint: str | Path, pair: UserPair, depth: str | Path | None, gt: str | Path | None, device: str
+) -> dict[str, Any]:
     sample = pair.sample
     return {
         "checkpoint": str(checkpoint),

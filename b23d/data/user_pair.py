@@ -45,7 +45,9 @@ from b23d.data.dataset import model_image, read_depth, resize_view, subsample_po
 from b23d.data.sample import PairSample
 from b23d.geometry import NotRigidError, check_rigid, intrinsics_matrix
 
-MAX_IMAGE_PIXELS = 100_000_000  # 100 megapixels, 1.2 GB as float RGB; the model sees a few hundred pixels
+# Larger images are refused before decoding: 100 megapixels hold 0.3 GB as 8-bit RGB, 1.6 GB as float RGBA,
+# while the model sees a few hundred thousand pixels.
+MAX_IMAGE_PIXELS = 100_000_000
 OPEN3D_SUFFIXES = (".ply", ".pcd", ".xyz", ".pts")
 CLOUD_SUFFIXES = (*OPEN3D_SUFFIXES, ".npy")
 _CAMERA_MODEL = re.compile(r"[A-Z][A-Z_]+")  # COLMAP's model names: PINHOLE, SIMPLE_RADIAL, OPENCV, ...
