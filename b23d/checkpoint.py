@@ -1,17 +1,32 @@
-"""Checkpoints that are written atomically and loaded without executing code.
+"""Checkpoints that are written atomically and loaded without executing code or trusting their config.
 
 Training checkpoints (``torch.save`` of plain containers and tensors) hold the model, optimiser,
 scheduler and RNG states, the config and the step. They are read back with ``torch.load(...,
 weights_only=True)``, whose unpickler refuses anything but tensors and plain containers, so a
 checkpoint from someone else cannot run code. Compact exports for sharing (the demo assets) are
 safetensors files in float16 with the config as JSON metadata.
+
+A checkpoint's config decides how much memory the model and its inputs take, so it is checked before
+anything is built from it (:func:`check_config_limits`, :func:`check_weights_fit`):
+
+- every number is finite, every list at most :data:`MAX_LIST_LENGTH` long, every integer in
+  ``[0, MAX_INT]``, and the fields that size allocations within :data:`CONFIG_LIMITS` (image sides,
+  channel widths, point counts, block and head counts);
+- the model the config describes is built with fake tensors (shapes only, no storage), and every
+  tensor's shape is compared with the file's. This needs no table of the architecture's shapes, so it
+  follows the model code wherever it goes.
+
+Every failure is one :class:`CheckpointError` line naming the file and the field or tensor.
 """
 
 from __future__ import annotations
 
+import io
 import json
+import math
 import pickle
-import zipfile
+import re
+from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -25,6 +40,36 @@ from b23d.config import to_dict as config_to_dict
 from b23d.fileio import atomic_write
 
 FORMAT_VERSION = 1
+
+# Upper bounds on a checkpoint's config, by field name (the last component of the dotted path, so a
+# field keeps its limit wherever the config moves it). Generous: several times what the paper's presets
+# use (480 x 640 images, widths up to 1024, 30000 points, 6 transformer blocks, 4 heads).
+CONFIG_LIMITS: dict[str, tuple[int, str]] = {
+    "image_size": (2048, "pixels a side"),
+    "max_points": (200_000, "points"),
+    "channels": (4096, "channels"),
+    "widths": (4096, "channels"),
+    "hidden": (4096, "channels"),
+    "init_channels": (4096, "channels"),
+    "output_channels": (4096, "channels"),
+    "in_channels": (64, "channels"),
+    "num_blocks": (64, "blocks"),
+    "num_stages": (16, "stages"),
+    "heads": (64, "heads"),
+    "norm_groups": (4096, "groups"),
+    "kernel_size": (256, "kernel points"),
+    "neighbor_limits": (1024, "neighbours"),
+    "pe_frequencies": (64, "frequencies"),
+    "ffn_ratio": (64, "x hidden"),
+    "patch_size": (512, "pixels"),
+    "num_scales": (8, "scales"),
+    "variance_kernel": (63, "pixels"),
+    "mean_kernel": (63, "pixels"),
+    "node_max_points": (4096, "points"),
+    "fine_num_correspondences": (100_000, "correspondences"),
+}
+MAX_INT = 1_000_000  # any other integer field (RANSAC iterations, top-k, ...)
+MAX_LIST_LENGTH = 64  # any list field (stage widths, transformer blocks, ...)
 
 
 class CheckpointError(ValueError):
@@ -41,6 +86,11 @@ class Checkpoint:
     step: int
     extra: dict[str, Any]  # optimiser / scheduler / RNG states and anything the trainer stores
 
+    @property
+    def is_compact(self) -> bool:
+        """A weights-only export (no optimiser, scheduler or RNG state to resume from)."""
+        return "optimizer" not in self.extra
+
 
 def save_checkpoint(
     path: str | Path,
@@ -50,7 +100,7 @@ def save_checkpoint(
     step: int,
     **extra: Any,
 ) -> Path:
-    """Write a training checkpoint atomically."""
+    """Write a training checkpoint atomically; a failed write (full disk) leaves the old files alone."""
     payload = {
         "format": FORMAT_VERSION,
         "config": config_to_dict(config),
@@ -58,7 +108,19 @@ def save_checkpoint(
         "step": int(step),
         "extra": extra,
     }
-    atomic_write(path, lambda tmp: torch.save(payload, tmp), fsync=True)
+
+    def write(tmp: Path) -> None:
+        with open(tmp, "wb") as handle:
+            sink = _ErrorKeepingFile(handle)
+            try:
+                torch.save(payload, sink)
+            except RuntimeError:
+                # torch's zip writer reports a failed write as "unexpected pos"; say the OS's reason.
+                if sink.error is not None:
+                    raise sink.error from None
+                raise
+
+    _write_or_explain(path, write)
     return Path(path)
 
 
@@ -80,65 +142,187 @@ def export_compact(
     }
     meta = {"format": str(FORMAT_VERSION), "config": json.dumps(config_to_dict(config)), "step": str(step)}
     meta.update(metadata or {})
-    atomic_write(path, lambda tmp: save_file(tensors, str(tmp), metadata=meta), fsync=True)
+    _write_or_explain(path, lambda tmp: save_file(tensors, str(tmp), metadata=meta))
     return Path(path)
 
 
+class _ErrorKeepingFile(io.RawIOBase):
+    """A writable file that remembers the first OSError of its writes (ENOSPC, EIO, ...)."""
+
+    def __init__(self, handle: io.BufferedWriter) -> None:
+        super().__init__()
+        self._handle = handle
+        self.error: OSError | None = None
+
+    def writable(self) -> bool:
+        return True
+
+    def write(self, data) -> int:
+        try:
+            return self._handle.write(data)
+        except OSError as error:
+            self.error = self.error or error
+            raise
+
+    def flush(self) -> None:
+        self._handle.flush()
+
+
+def _write_or_explain(path: str | Path, write) -> None:
+    """``atomic_write`` with fsync; a failure is one OSError line (the temp file is already gone)."""
+    try:
+        atomic_write(path, write, fsync=True)
+    except OSError as error:
+        failure = OSError(
+            f"{path}: checkpoint not written ({error.strerror or error}); earlier files are intact"
+        )
+        failure.errno = error.errno
+        raise failure from None
+    except RuntimeError as error:  # torch's writer, when the OS error did not come through
+        first = _first_line(error)
+        raise OSError(f"{path}: checkpoint not written ({first}); earlier files are intact") from None
+
+
+# ------------------------------------------------------------------------------------------ loading
 def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") -> Checkpoint:
-    """Read a training checkpoint (``.pt``) or a compact export (``.safetensors``) without running code."""
+    """Read a training checkpoint (``.pt``) or a compact export (``.safetensors``) without running code.
+
+    The config is parsed and checked against :data:`CONFIG_LIMITS`; :func:`check_weights_fit` also
+    compares it with the tensors. Any problem is one :class:`CheckpointError` line.
+    """
     path = Path(path)
+    if path.is_dir():
+        raise CheckpointError(f"{path}: is a folder, not a checkpoint file")
     if not path.is_file():
         raise CheckpointError(f"{path}: checkpoint not found")
     if path.suffix == ".safetensors":
         return _load_safetensors(path, map_location)
-    try:
-        payload = torch.load(path, map_location=map_location, weights_only=True)
-    except pickle.UnpicklingError as error:
-        first = str(error).strip().splitlines()[0] if str(error).strip() else type(error).__name__
-        raise CheckpointError(
-            f"{path}: refused to load (it holds more than tensors and plain data: {first})"
-        ) from None
-    except (RuntimeError, EOFError, zipfile.BadZipFile, OSError) as error:
-        raise CheckpointError(
-            f"{path}: not a readable checkpoint ({type(error).__name__}: {error})"
-        ) from None
+    payload = _torch_load(path, map_location)
     if not isinstance(payload, dict) or "model" not in payload or "config" not in payload:
         raise CheckpointError(f"{path}: not a b23d checkpoint (no model state / config)")
+    state = payload["model"]
+    if not isinstance(state, Mapping) or not all(
+        isinstance(k, str) and isinstance(v, torch.Tensor) for k, v in state.items()
+    ):
+        raise CheckpointError(f"{path}: the model state is not a mapping of names to tensors")
+    extra = payload.get("extra", {})
+    if not isinstance(extra, dict):
+        raise CheckpointError(f"{path}: 'extra' is a {type(extra).__name__}, not a dict")
     return Checkpoint(
         path=path,
         config=_parse_config(path, payload["config"]),
-        model_state=payload["model"],
-        step=int(payload.get("step", 0)),
-        extra=payload.get("extra", {}),
+        model_state=dict(state),
+        step=_parse_step(path, payload.get("step", 0)),
+        extra=extra,
     )
 
 
+def _torch_load(path: Path, map_location) -> Any:
+    with open(path, "rb") as handle:
+        head = handle.read(4)
+    # torch.save writes a zip archive; torch < 1.6 a bare pickle (protocol >= 2 starts with 0x80).
+    if head != b"PK\x03\x04" and not head.startswith(b"\x80"):
+        raise CheckpointError(f"{path}: not a PyTorch checkpoint (neither a zip archive nor a pickle)")
+    try:
+        return torch.load(path, map_location=map_location, weights_only=True)
+    except pickle.UnpicklingError as error:
+        # Never pass on torch's advice to retry with weights_only=False: that is what runs code.
+        found = re.search(r"GLOBAL ([\w.]+)", str(error))
+        if found:
+            raise CheckpointError(
+                f"{path}: refused: it holds more than tensors and plain data (it asks for {found[1]})"
+            ) from None
+        raise CheckpointError(f"{path}: not a readable checkpoint (corrupt pickle data)") from None
+    except Exception as error:  # noqa: BLE001 - untrusted bytes: every parser failure is one line
+        raise CheckpointError(f"{path}: not a readable checkpoint ({_first_line(error)})") from None
+
+
+def _first_line(error: BaseException) -> str:
+    lines = [line.strip() for line in str(error).splitlines() if line.strip()]
+    line = next((x for x in lines if "weights_only" not in x), type(error).__name__)
+    return line if len(line) <= 200 else line[:197] + "..."
+
+
 def _load_safetensors(path: Path, map_location) -> Checkpoint:
-    from safetensors import SafetensorError
     from safetensors.torch import load_file, safe_open
 
     try:
         with safe_open(str(path), framework="pt") as handle:
             meta = handle.metadata() or {}
         state = load_file(str(path), device=str(map_location))
-    except (SafetensorError, OSError, ValueError) as error:
-        raise CheckpointError(f"{path}: not a readable safetensors checkpoint ({error})") from None
+    except Exception as error:  # noqa: BLE001 - untrusted bytes: every parser failure is one line
+        reason = _first_line(error)
+        raise CheckpointError(f"{path}: not a readable safetensors checkpoint ({reason})") from None
     if "config" not in meta:
         raise CheckpointError(f"{path}: safetensors file has no b23d config in its metadata")
     try:
         config_dict = json.loads(meta["config"])
-    except json.JSONDecodeError as error:
-        raise CheckpointError(f"{path}: config metadata is not JSON ({error})") from None
-    return Checkpoint(
-        path, _parse_config(path, config_dict), state, int(meta.get("step", 0)), {"metadata": meta}
-    )
+    except (json.JSONDecodeError, RecursionError) as error:
+        raise CheckpointError(f"{path}: config metadata is not JSON ({_first_line(error)})") from None
+    config = _parse_config(path, config_dict)
+    return Checkpoint(path, config, state, _parse_step(path, meta.get("step", 0)), {"metadata": meta})
+
+
+def _parse_step(path: Path, value: Any) -> int:
+    try:
+        step = int(value)
+    except (TypeError, ValueError, OverflowError):
+        raise CheckpointError(f"{path}: step {value!r} is not an integer") from None
+    if isinstance(value, float | bool) or not 0 <= step <= 10**12:
+        raise CheckpointError(f"{path}: step {value!r} is not a count of steps")
+    return step
 
 
 def _parse_config(path: Path, config_dict: Any) -> ModelConfig:
+    if not isinstance(config_dict, Mapping):
+        raise CheckpointError(f"{path}: config is a {type(config_dict).__name__}, not a mapping")
+    check_config_limits(config_dict, str(path))
     try:
         return config_from_dict(config_dict)
-    except (TypeError, ValueError, KeyError) as error:
-        raise CheckpointError(f"{path}: config in the checkpoint is not valid ({error})") from None
+    except (TypeError, ValueError, KeyError, AttributeError, IndexError, ZeroDivisionError) as error:
+        reason = _first_line(error)
+        raise CheckpointError(f"{path}: config in the checkpoint is not valid ({reason})") from None
+
+
+def check_config_limits(config: Mapping[str, Any], source: str = "config") -> None:
+    """Raise :class:`CheckpointError` naming the first field outside the documented limits.
+
+    ``config`` is the nested dict a checkpoint stores; see :data:`CONFIG_LIMITS`, :data:`MAX_INT` and
+    :data:`MAX_LIST_LENGTH`. Checked before the dict becomes a :class:`ModelConfig`, whose validation
+    already computes from the sizes.
+    """
+
+    def visit(value: Any, dotted: str, depth: int) -> None:
+        if depth > 8:
+            raise CheckpointError(f"{source}: config field {dotted}: nested too deeply")
+        if isinstance(value, Mapping):
+            for key, item in value.items():
+                if not isinstance(key, str):
+                    raise CheckpointError(f"{source}: config field {dotted}: key {key!r} is not a string")
+                visit(item, f"{dotted}.{key}" if dotted else key, depth + 1)
+            return
+        if isinstance(value, list | tuple):
+            if len(value) > MAX_LIST_LENGTH:
+                raise CheckpointError(
+                    f"{source}: config field {dotted} has {len(value)} entries (limit {MAX_LIST_LENGTH})"
+                )
+            for item in value:
+                check_number(item, dotted)
+            return
+        check_number(value, dotted)
+
+    def check_number(value: Any, dotted: str) -> None:
+        if isinstance(value, bool) or not isinstance(value, int | float):
+            return  # strings, None, booleans: the config's own validation judges them
+        if isinstance(value, float) and not math.isfinite(value):
+            raise CheckpointError(f"{source}: config field {dotted} is {value}")
+        if isinstance(value, int):
+            limit, unit = CONFIG_LIMITS.get(dotted.rsplit(".", 1)[-1], (MAX_INT, ""))
+            if not 0 <= value <= limit:
+                bound = f"{limit} {unit}".strip()
+                raise CheckpointError(f"{source}: config field {dotted} = {value} is outside [0, {bound}]")
+
+    visit(config, "", 0)
 
 
 def check_compatible(checkpoint: Checkpoint, config: ModelConfig) -> None:
@@ -150,21 +334,68 @@ def check_compatible(checkpoint: Checkpoint, config: ModelConfig) -> None:
         )
 
 
+def expected_state_shapes(config: ModelConfig) -> dict[str, tuple[int, ...]]:
+    """Name -> shape of every tensor in the state dict of the model ``config`` describes.
+
+    The model is built under fake tensors (shapes and dtypes, no storage), so a config asking for a
+    40000-wide transformer costs nothing here. Should the model code ever do something fake tensors
+    cannot (read a value back to Python), it is built for real: the limits bound what that costs.
+    """
+    from b23d.model.b23dnet import B23DNet
+
+    try:
+        from torch._subclasses.fake_tensor import FakeTensorMode
+
+        with FakeTensorMode(allow_non_fake_inputs=True):
+            return {name: tuple(t.shape) for name, t in B23DNet(config).state_dict().items()}
+    except (ImportError, RuntimeError, NotImplementedError, TypeError):
+        return {name: tuple(t.shape) for name, t in B23DNet(config).state_dict().items()}
+
+
+def check_weights_fit(checkpoint: Checkpoint) -> None:
+    """Raise :class:`CheckpointError` unless the tensors are exactly what the config's model holds."""
+    try:
+        expected = expected_state_shapes(checkpoint.config)
+    except (ValueError, TypeError, RuntimeError, IndexError, KeyError, ZeroDivisionError) as error:
+        raise CheckpointError(
+            f"{checkpoint.path}: its config does not build a model ({_first_line(error)})"
+        ) from None
+    _raise_on_mismatch(checkpoint.path, expected, checkpoint.model_state, "its config")
+
+
+def _raise_on_mismatch(
+    path: Path, expected: Mapping[str, tuple[int, ...]], state: Mapping[str, torch.Tensor], what: str
+) -> None:
+    missing = [name for name in expected if name not in state]
+    unexpected = [name for name in state if name not in expected]
+    wrong = [name for name in expected if name in state and tuple(state[name].shape) != expected[name]]
+    if not (missing or unexpected or wrong):
+        return
+    parts = []
+    if wrong:
+        name = wrong[0]
+        parts.append(
+            f"{len(wrong)} of {len(expected)} tensors differ in shape (e.g. {name}: file "
+            f"{tuple(state[name].shape)}, {what} {expected[name]})"
+        )
+    if missing:
+        parts.append(f"missing {len(missing)} tensors (e.g. {missing[0]})")
+    if unexpected:
+        parts.append(f"unexpected {len(unexpected)} tensors (e.g. {unexpected[0]})")
+    raise CheckpointError(f"{path}: weights do not fit {what}: " + "; ".join(parts))
+
+
 def load_model_state(model: torch.nn.Module, checkpoint: Checkpoint) -> None:
     """Load weights (casting compact float16 exports back to the model's dtypes), strictly."""
     own = model.state_dict()
+    _raise_on_mismatch(
+        checkpoint.path, {k: tuple(v.shape) for k, v in own.items()}, checkpoint.model_state, "the model"
+    )
     state = {
-        name: tensor.to(own[name].dtype) if name in own and tensor.is_floating_point() else tensor
+        name: tensor.to(own[name].dtype) if tensor.is_floating_point() else tensor
         for name, tensor in checkpoint.model_state.items()
     }
-    missing, unexpected = model.load_state_dict(state, strict=False)
-    if missing or unexpected:
-        parts = []
-        if missing:
-            parts.append(f"missing {len(missing)} tensors (e.g. {missing[0]})")
-        if unexpected:
-            parts.append(f"unexpected {len(unexpected)} tensors (e.g. {unexpected[0]})")
-        raise CheckpointError(f"{checkpoint.path}: weights do not fit the model: " + ", ".join(parts))
+    model.load_state_dict(state)
 
 
 def model_from_checkpoint(
@@ -172,6 +403,8 @@ def model_from_checkpoint(
 ):
     """Build the model a checkpoint was made for and load its weights; returns ``(model, checkpoint)``.
 
+    The config is checked against the limits and the tensors first (:func:`check_weights_fit`), so a
+    file whose config asks for a huge model fails in one line before anything is allocated.
     ``overrides`` (``section__field=value``) change inference settings such as matching thresholds;
     the returned checkpoint's config is the one the model runs with.
     """
@@ -183,7 +416,9 @@ def model_from_checkpoint(
     checkpoint = load_checkpoint(path, map_location="cpu")
     if overrides:
         updates = {key.replace("__", "."): value for key, value in overrides.items()}
+        check_config_limits({key: value for key, value in updates.items()}, "--override")
         checkpoint = replace(checkpoint, config=replace_fields(checkpoint.config, updates))
+    check_weights_fit(checkpoint)
     model = B23DNet(checkpoint.config)
     load_model_state(model, checkpoint)
     return model.to(device).eval(), checkpoint

@@ -39,8 +39,10 @@ def atomic_write(
     os.close(fd)
     tmp = Path(name)
     try:
-        os.chmod(tmp, 0o666 & ~_umask())  # mkstemp makes 0600; give the file the mode open() would
         write(tmp)
+        # mkstemp makes 0600, and some writers (safetensors) replace the file with their own 0600 one:
+        # give the result the mode open() would, after the writer is done.
+        os.chmod(tmp, 0o666 & ~_umask())
         if fsync:
             with open(tmp, "rb") as handle:
                 os.fsync(handle.fileno())
@@ -48,6 +50,10 @@ def atomic_write(
     except BaseException:
         tmp.unlink(missing_ok=True)
         raise
+    # rename() between two links of one inode does nothing and leaves the source name (a rerun that
+    # hard-links the same file again): the target already is the content, so drop the temp name.
+    if os.path.lexists(tmp):
+        tmp.unlink()
     return path
 
 

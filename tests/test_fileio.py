@@ -38,3 +38,34 @@ def test_files_get_the_umask_mode_and_parents_are_created(tmp_path):
         os.umask(umask)
     assert path.read_text() == "x"
     assert path.stat().st_mode & 0o777 == 0o644
+
+
+def test_relinking_the_same_file_leaves_no_temp_name(tmp_path):
+    """rename() between two links of one inode does nothing; the temp name must not stay behind."""
+    source = tmp_path / "source.png"
+    source.write_bytes(b"image")
+    target = tmp_path / "out" / "color.png"
+
+    def link(tmp: Path) -> None:
+        tmp.unlink()
+        os.link(source, tmp)
+
+    atomic_write(target, link)
+    atomic_write(target, link)  # a rerun: the target already is a link to the source
+    assert sorted(p.name for p in target.parent.iterdir()) == ["color.png"]
+    assert target.read_bytes() == b"image"
+
+
+def test_a_writer_that_replaces_the_file_still_gets_the_umask_mode(tmp_path):
+    def replace_with_private_file(tmp: Path) -> None:
+        tmp.unlink()
+        fd = os.open(tmp, os.O_WRONLY | os.O_CREAT, 0o600)  # what safetensors' writer does
+        os.write(fd, b"x")
+        os.close(fd)
+
+    umask = os.umask(0o022)
+    try:
+        path = atomic_write(tmp_path / "f.bin", replace_with_private_file)
+    finally:
+        os.umask(umask)
+    assert path.stat().st_mode & 0o777 == 0o644
