@@ -2,17 +2,25 @@
 
 from __future__ import annotations
 
+import fcntl
+import json
 import os
+import shutil
+import signal
+import subprocess
+import sys
+from pathlib import Path
 
 import cv2
 import numpy as np
 import pytest
 
+import b23d.data.prepare as prepare_module
 from b23d import cli
 from b23d.data.fragments import fragment_overlap, fuse_fragment, visible_mask, voxel_downsample
 from b23d.data.prepare import PrepareConfig, prepare_dataset
 from b23d.data.raw import sevenscenes
-from b23d.data.safe_pickle import safe_load_pickle
+from b23d.data.safe_pickle import safe_dump_pickle, safe_load_pickle
 from b23d.geometry import apply_transform, backproject, depth_to_points, invert_transform
 from tests.test_raw_readers import (
     ROOM_MAX,
@@ -25,6 +33,7 @@ from tests.test_raw_readers import (
 )
 
 FPF = 5  # frames per fragment in these small tests
+REPO = Path(__file__).resolve().parents[1]
 
 
 def distance_to_walls(world: np.ndarray) -> np.ndarray:
@@ -164,6 +173,7 @@ def test_7scenes_layout_and_metadata_types(seven):
     tmp_path, summary = seven
     out = tmp_path / "out"
     assert sorted(p.name for p in (out / "metadata").iterdir()) == [
+        "manifest.json",
         "test-full.pkl",
         "train.pkl",
         "trainval.pkl",
@@ -272,7 +282,7 @@ def test_rgbdv2_official_split_and_auto_depth_scale(tmp_path):
     assert summary.pairs["train"] == {"scene_02": 4} and set(summary.pairs["val"]) == {"scene_09"}
     assert set(summary.pairs["test"]) == {"scene_12"}
     meta = tmp_path / "out" / "metadata"
-    assert sorted(p.name for p in meta.iterdir()) == ["test.pkl", "train.pkl", "val.pkl"]
+    assert sorted(p.name for p in meta.iterdir()) == ["manifest.json", "test.pkl", "train.pkl", "val.pkl"]
     entry = safe_load_pickle(meta / "test.pkl")[0]
     assert entry["image_file"] == "scene_12/color_000.png"
     # The prepared depth is re-encoded in millimetres (what the reference reads).
@@ -325,15 +335,190 @@ def test_small_fragments_are_skipped(tmp_path):
     assert safe_load_pickle(tmp_path / "out" / "metadata" / "train.pkl") == []
 
 
-def test_failure_mid_run_leaves_no_metadata_and_no_temp_files(tmp_path):
+# ---------------------------------------------------------------- prepare: reruns are all or nothing
+
+
+def _snapshot(out) -> dict[str, bytes]:
+    """Every file of a prepared root with its bytes (data/ and metadata/ only)."""
+    return {
+        str(path.relative_to(out)): path.read_bytes()
+        for folder in ("data", "metadata")
+        for path in sorted((out / folder).rglob("*"))
+        if path.is_file()
+    }
+
+
+def _all_items_load(out) -> int:
+    from b23d.data import PairDataset
+
+    count = 0
+    for split in ("train", "val", "test"):
+        for sample in PairDataset(out, split):
+            assert sample.points.shape[0] > 0
+            count += 1
+    return count
+
+
+@pytest.fixture
+def prepared_once(tmp_path):
+    write_7scenes(tmp_path / "raw", sequences={1: 10, 2: 10, 3: 10})
+    prepared(tmp_path)
+    return tmp_path, _snapshot(tmp_path / "out")
+
+
+def test_a_rerun_replaces_the_data_set_and_leaves_no_debris(prepared_once):
+    tmp_path, _ = prepared_once
+    prepared(tmp_path)  # the same settings: every colour / depth file is a link to the same inode
+    out = tmp_path / "out"
+    assert sorted(p.name for p in out.iterdir()) == ["data", "metadata"]
+    assert not list(out.rglob("*.tmp"))
+    prepared(tmp_path, frames_per_fragment=4)
+    assert sorted(p.name for p in out.iterdir()) == ["data", "metadata"]
+    assert not list(out.rglob("*.tmp"))
+    # Nothing of the old generation is left: 10 frames make groups 0-1 at 5 / fragment, 0-1 at 4.
+    entries = safe_load_pickle(out / "metadata" / "train.pkl")
+    assert {e["cloud_file"] for e in entries} <= {
+        str(p.relative_to(out / "data")) for p in out.rglob("*.npy")
+    }
+    manifest = json.loads((out / "metadata" / "manifest.json").read_text())
+    assert manifest["settings"]["frames_per_fragment"] == 4
+    assert _all_items_load(out) > 0
+
+
+def test_a_rerun_with_other_settings_that_fails_midway_leaves_the_old_data_set(prepared_once, monkeypatch):
+    tmp_path, before = prepared_once
+    real = prepare_module._prepare_sequence
+    calls = {"n": 0}
+
+    def fails_on_the_second_sequence(*args, **kwargs):
+        calls["n"] += 1
+        if calls["n"] == 2:
+            raise OSError("disk gone")
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(prepare_module, "_prepare_sequence", fails_on_the_second_sequence)
+    with pytest.raises(OSError, match="disk gone"):
+        prepared(tmp_path, frames_per_fragment=4, voxel_size=0.05)
+    out = tmp_path / "out"
+    assert _snapshot(out) == before
+    assert sorted(p.name for p in out.iterdir()) == ["data", "metadata"]  # staging removed
+    assert _all_items_load(out) > 0
+
+
+def _run_killed(tmp_path, kill_when: str, **settings) -> subprocess.CompletedProcess:
+    """Run prepare in a child that SIGKILLs itself at ``kill_when`` ("sequence": in the second sequence,
+    "commit": after the first rename of the commit)."""
+    script = f"""
+import os, signal
+from pathlib import Path
+import b23d.data.prepare as prepare
+import b23d.data.prepare as prepare_module
+from b23d.data.prepare import PrepareConfig, prepare_dataset
+
+calls = {{"n": 0}}
+if {kill_when!r} == "sequence":
+    real = prepare._prepare_sequence
+    def hook(*args, **kwargs):
+        calls["n"] += 1
+        if calls["n"] == 2:
+            os.kill(os.getpid(), signal.SIGKILL)
+        return real(*args, **kwargs)
+    prepare._prepare_sequence = hook
+else:
+    real_replace = os.replace
+    def replace(a, b):
+        real_replace(a, b)
+        if Path(b).parent.name == "old":
+            os.kill(os.getpid(), signal.SIGKILL)
+    prepare.os.replace = replace
+prepare_dataset(PrepareConfig("7scenes", Path({str(tmp_path / "raw")!r}), Path({str(tmp_path / "out")!r}),
+                              progress=False, **{settings!r}))
+"""
+    env = {**os.environ, "PYTHONPATH": str(REPO), "OMP_NUM_THREADS": "1"}
+    return subprocess.run(
+        [sys.executable, "-c", script], env=env, capture_output=True, text=True, timeout=300
+    )
+
+
+def test_a_rerun_killed_midway_leaves_the_old_data_set_and_the_next_run_cleans_up(prepared_once):
+    tmp_path, before = prepared_once
+    out = tmp_path / "out"
+    killed = _run_killed(tmp_path, "sequence", frames_per_fragment=4, min_points=50)
+    assert killed.returncode == -signal.SIGKILL, killed.stderr[-2000:]
+    assert _snapshot(out) == before
+    assert _all_items_load(out) > 0  # the killed run's staging folder is not read
+    assert [p.name for p in out.iterdir() if p.name.startswith(".prepare-")]
+    prepared(tmp_path, frames_per_fragment=4)
+    assert sorted(p.name for p in out.iterdir()) == ["data", "metadata"]
+    assert _all_items_load(out) > 0
+
+
+def test_a_run_killed_while_committing_is_refused_then_completed_by_the_next_run(prepared_once, capfd):
+    from b23d.data import PairDataset
+    from b23d.data.manifest import MetadataError
+
+    tmp_path, before = prepared_once
+    out = tmp_path / "out"
+    killed = _run_killed(tmp_path, "commit", frames_per_fragment=4, min_points=50)
+    assert killed.returncode == -signal.SIGKILL, killed.stderr[-2000:]
+    with pytest.raises(MetadataError, match="stopped while putting its result in place"):
+        PairDataset(out, "train")
+    prepared(tmp_path, frames_per_fragment=4)
+    assert "completed the interrupted run" in capfd.readouterr().err
+    assert sorted(p.name for p in out.iterdir()) == ["data", "metadata"]
+    assert (
+        json.loads((out / "metadata" / "manifest.json").read_text())["settings"]["frames_per_fragment"] == 4
+    )
+    assert _all_items_load(out) > 0
+
+
+def test_metadata_of_another_run_or_edited_is_refused(prepared_once):
+    from b23d.data import PairDataset
+    from b23d.data.manifest import MetadataError
+
+    tmp_path, _ = prepared_once
+    out = tmp_path / "out"
+    other = tmp_path / "other"
+    prepare_dataset(
+        PrepareConfig(
+            "7scenes", tmp_path / "raw", other, frames_per_fragment=4, min_points=50, progress=False
+        )
+    )
+    shutil.rmtree(out / "metadata")
+    shutil.copytree(other / "metadata", out / "metadata")  # metadata of one run over data of another
+    with pytest.raises(MetadataError, match="come from different b23d prepare runs"):
+        PairDataset(out, "train")
+    entries = safe_load_pickle(other / "metadata" / "train.pkl")
+    safe_dump_pickle(entries[:1], other / "metadata" / "train.pkl")
+    with pytest.raises(MetadataError, match=r"train\.pkl: changed since b23d prepare wrote it"):
+        PairDataset(other, "train")
+    (other / "metadata" / "manifest.json").unlink()  # the documented way to use an edited list
+    assert len(PairDataset(other, "train")) == 1
+
+
+def test_a_folder_that_is_not_a_prepared_data_set_is_not_replaced(tmp_path):
     write_7scenes(tmp_path / "raw", sequences={1: 5, 2: 5, 3: 5})
-    (tmp_path / "out" / "data" / "room").mkdir(parents=True)
-    (tmp_path / "out" / "data" / "room" / "seq-02").write_text("in the way")  # seq-01 works, seq-02 fails
-    with pytest.raises(OSError):
+    mine = tmp_path / "out" / "data" / "thesis.tex"
+    mine.parent.mkdir(parents=True)
+    mine.write_text("years of work")
+    with pytest.raises(ValueError, match=r"data exists and is not a prepared data set"):
         prepared(tmp_path)
-    assert (tmp_path / "out" / "data" / "room" / "seq-01" / "cloud_000.npy").is_file()
-    assert not (tmp_path / "out" / "metadata").exists()
-    assert not list((tmp_path / "out").rglob("*.tmp"))
+    assert mine.read_text() == "years of work"
+    assert sorted(p.name for p in (tmp_path / "out").iterdir()) == ["data"]
+
+
+def test_two_runs_into_one_root_at_once_are_refused(tmp_path):
+    write_7scenes(tmp_path / "raw", sequences={1: 5, 2: 5, 3: 5})
+    out = tmp_path / "out"
+    out.mkdir()
+    fd = os.open(out, os.O_RDONLY)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX)  # what a running prepare holds
+        with pytest.raises(OSError, match="another b23d prepare is writing to"):
+            prepared(tmp_path)
+    finally:
+        os.close(fd)
+    assert prepared(tmp_path).fragments == 3
 
 
 @pytest.mark.parametrize(

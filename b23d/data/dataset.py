@@ -8,6 +8,15 @@ ground-truth ``cloud_to_image``, as 2D3D-MATR feeds its model.
 Randomness (point subsampling, augmentation) is drawn from ``numpy.random.default_rng((seed, epoch,
 index))``: an item is reproducible, and :meth:`PairDataset.set_epoch` gives training fresh draws per
 epoch. Call it before iterating (DataLoader workers copy the dataset at the start of an epoch).
+
+Metadata is untrusted input: pickles are read by the restricted unpickler, the manifest of a root
+written by ``b23d prepare`` must match its data (:mod:`b23d.data.manifest`), and every entry is checked
+when the dataset is made (:func:`check_entries`): file fields are relative paths inside ``data/``,
+``cloud_to_image`` a finite rigid 4x4 transform, ``overlap`` a number in [0, 1]. Intrinsics need finite,
+positive focal lengths. Images are measured from their header before they are decoded, and refused
+beyond :data:`MAX_IMAGE_PIXELS` (or :data:`MAX_IMAGE_SIDE` a side); clouds beyond
+:data:`MAX_CLOUD_POINTS` points. Each refusal is one :class:`MetadataError` line naming the file and
+the field.
 """
 
 from __future__ import annotations
@@ -20,6 +29,7 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
+from b23d.data.manifest import MetadataError, check_manifest, refuse_interrupted_commit
 from b23d.data.safe_pickle import safe_load_pickle
 from b23d.data.sample import PairSample
 from b23d.geometry import apply_transform, invert_transform, scale_intrinsics
@@ -33,6 +43,13 @@ AUG_MAX_ANGLE = 0.1 * np.pi / np.sqrt(3.0)
 AUG_TRANSLATION_STD = 0.1 / np.sqrt(3.0)
 AUG_JITTER = 0.0025
 REQUIRED_KEYS = ("scene_name", "image_file", "depth_file", "cloud_file", "overlap", "cloud_to_image")
+PATH_KEYS = ("scene_name", "image_file", "depth_file", "cloud_file")  # relative to data/
+# Input limits, far above the datasets' 640 x 480 images and ~30k-point fragments: a larger file is
+# refused before it is decoded rather than allowed to take the memory it claims.
+MAX_IMAGE_PIXELS = 4096 * 4096
+MAX_IMAGE_SIDE = 8192
+MAX_CLOUD_POINTS = 5_000_000
+RIGID_TOLERANCE = 1e-3  # |R^T R - I| and |bottom row - (0, 0, 0, 1)|
 
 
 def metadata_path(root: Path, split: str) -> Path:
@@ -93,8 +110,10 @@ class PairDataset(Dataset):
         self.max_points = max_points
         self.seed = seed
         self.epoch = 0
+        refuse_interrupted_commit(self.root)
         self.metadata_file = metadata_path(self.root, split)
-        self.entries: list[dict] = _check_entries(safe_load_pickle(self.metadata_file), self.metadata_file)
+        check_manifest(self.root, self.metadata_file)
+        self.entries: list[dict] = check_entries(safe_load_pickle(self.metadata_file), self.metadata_file)
         self._intrinsics: dict[str, np.ndarray] = {}
 
     def __len__(self) -> int:
@@ -115,13 +134,7 @@ class PairDataset(Dataset):
             path = self.data_dir / scene / "camera-intrinsics.txt"
             if not path.is_file():
                 raise FileNotFoundError(f"{path}: camera intrinsics not found")
-            try:
-                matrix = np.loadtxt(path, dtype=np.float64)
-            except ValueError as error:
-                raise ValueError(f"{path}: not a 3x3 text matrix ({error})") from None
-            if matrix.shape != (3, 3) or not np.all(np.isfinite(matrix)):
-                raise ValueError(f"{path}: expected a finite 3x3 matrix, got shape {matrix.shape}")
-            self._intrinsics[scene] = matrix
+            self._intrinsics[scene] = read_intrinsics(path)
         return self._intrinsics[scene]
 
     def __getitem__(self, index: int) -> PairSample:
@@ -134,7 +147,7 @@ class PairDataset(Dataset):
         rgb = _read_rgb(self.data_dir / entry["image_file"])  # (H, W, 3) uint8
         depth = _read_depth(self.data_dir / entry["depth_file"])  # (H, W) metres
         if rgb.shape[:2] != depth.shape:
-            raise ValueError(
+            raise MetadataError(
                 f"{self.data_dir / entry['image_file']} and {entry['depth_file']} differ in size "
                 f"({rgb.shape[1]}x{rgb.shape[0]} vs {depth.shape[1]}x{depth.shape[0]})"
             )
@@ -178,37 +191,137 @@ class PairDataset(Dataset):
         )
 
 
-def _check_entries(entries: object, path: Path) -> list[dict]:
+def check_entries(entries: object, path: Path) -> list[dict]:
+    """The metadata list, each entry checked (see the module docstring); raises :class:`MetadataError`
+    naming ``path``, the entry and the field."""
     if not isinstance(entries, list):
-        raise ValueError(f"{path}: expected a list of pair dicts, got {type(entries).__name__}")
+        raise MetadataError(f"{path}: expected a list of pair dicts, got {type(entries).__name__}")
     if not entries:
-        raise ValueError(f"{path}: the split has no pairs")
+        raise MetadataError(f"{path}: the split has no pairs")
     for i, entry in enumerate(entries):
         if not isinstance(entry, dict):
-            raise ValueError(f"{path}: entry {i} is a {type(entry).__name__}, not a dict")
+            raise MetadataError(f"{path}: entry {i} is a {type(entry).__name__}, not a dict")
         missing = [key for key in REQUIRED_KEYS if key not in entry]
         if missing:
-            raise ValueError(f"{path}: entry {i} lacks {', '.join(missing)}")
-        if np.shape(entry["cloud_to_image"]) != (4, 4):
-            raise ValueError(
-                f"{path}: entry {i} cloud_to_image has shape {np.shape(entry['cloud_to_image'])}"
+            raise MetadataError(f"{path}: entry {i} lacks {', '.join(missing)}")
+        for key in PATH_KEYS:
+            problem = _path_problem(entry[key])
+            if problem:
+                raise MetadataError(f"{path}: entry {i} {key}: {problem}")
+        overlap = entry["overlap"]
+        if (
+            isinstance(overlap, bool)
+            or not isinstance(overlap, int | float | np.integer | np.floating)
+            or not 0.0 <= float(overlap) <= 1.0
+        ):
+            raise MetadataError(
+                f"{path}: entry {i} overlap: expected a number in [0, 1], got {overlap!r:.60}"
             )
+        problem = _transform_problem(entry["cloud_to_image"])
+        if problem:
+            raise MetadataError(f"{path}: entry {i} cloud_to_image: {problem}")
     return entries
 
 
+def _path_problem(value: object) -> str | None:
+    """Why ``value`` is not a relative path that stays inside the data folder (None when it is)."""
+    if not isinstance(value, str):
+        return f"expected a relative path string, got {type(value).__name__}"
+    if not value or "\x00" in value:
+        return "empty or holds a NUL character"
+    if os.path.isabs(value) or value.startswith("~"):
+        return f"{value!r:.80} is absolute; paths are relative to data/"
+    if ".." in Path(value).parts:
+        return f"{value!r:.80} leaves the data folder through '..'"
+    return None
+
+
+def _transform_problem(value: object) -> str | None:
+    """Why ``value`` is not a finite rigid (4, 4) transform (None when it is)."""
+    if isinstance(value, np.ndarray) and value.dtype.kind not in "biuf":
+        return f"expected numbers, got dtype {value.dtype}"
+    try:
+        matrix = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError, OverflowError):
+        return f"expected a 4x4 matrix of numbers, got {type(value).__name__}"
+    if matrix.shape != (4, 4):
+        return f"expected shape (4, 4), got {matrix.shape}"
+    if not np.all(np.isfinite(matrix)):
+        return "holds NaN or infinite values"
+    rotation = matrix[:3, :3]
+    if (
+        np.abs(matrix[3] - (0.0, 0.0, 0.0, 1.0)).max() > RIGID_TOLERANCE
+        or np.abs(rotation.T @ rotation - np.eye(3)).max() > RIGID_TOLERANCE
+        or np.linalg.det(rotation) < 0
+    ):
+        return "not a rigid transform (rotation and translation, bottom row 0 0 0 1)"
+    return None
+
+
+def read_intrinsics(path: Path) -> np.ndarray:
+    """(3, 3) float64 camera matrix from a text file, with finite positive focal lengths."""
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: camera intrinsics not found")
+    try:
+        matrix = np.loadtxt(path, dtype=np.float64)
+    except (ValueError, UnicodeDecodeError) as error:
+        raise MetadataError(f"{path}: not a 3x3 text matrix ({_first_line(error)})") from None
+    if matrix.shape != (3, 3) or not np.all(np.isfinite(matrix)):
+        raise MetadataError(f"{path}: expected a finite 3x3 matrix, got shape {matrix.shape}")
+    for name, value in (("fx", matrix[0, 0]), ("fy", matrix[1, 1])):
+        if not value > 0:
+            raise MetadataError(f"{path}: focal length {name} = {value:g} is not positive")
+    if np.abs(matrix[2] - (0.0, 0.0, 1.0)).max() > 1e-9 or matrix[1, 0] != 0:
+        raise MetadataError(f"{path}: not a camera matrix (expected rows [fx s cx], [0 fy cy], [0 0 1])")
+    return matrix
+
+
+def _first_line(error: BaseException) -> str:
+    text = str(error).strip()
+    return (text.splitlines()[0] if text else type(error).__name__)[:200]
+
+
+def _check_image_size(path: Path, what: str) -> None:
+    """Refuse an image beyond the limits from its header, before it is decoded."""
+    import warnings
+
+    from PIL import Image, UnidentifiedImageError
+
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", Image.DecompressionBombWarning)  # refused below, in one line
+            with Image.open(path) as image:
+                width, height = image.size
+    except (UnidentifiedImageError, OSError, ValueError, SyntaxError):
+        raise FileNotFoundError(f"{path}: {what} not found or unreadable") from None
+    except Image.DecompressionBombError:  # PIL's own limit, above ours
+        width = height = MAX_IMAGE_SIDE + 1
+    if max(width, height) > MAX_IMAGE_SIDE or width * height > MAX_IMAGE_PIXELS:
+        raise MetadataError(
+            f"{path}: {what} is {width}x{height}, beyond the limit of {MAX_IMAGE_PIXELS} pixels "
+            f"({MAX_IMAGE_SIDE} a side)"
+        )
+
+
 def _read_rgb(path: Path) -> np.ndarray:
-    image = cv2.imread(str(path), cv2.IMREAD_COLOR) if path.is_file() else None
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: image not found or unreadable")
+    _check_image_size(path, "image")
+    image = cv2.imread(str(path), cv2.IMREAD_COLOR)
     if image is None:
         raise FileNotFoundError(f"{path}: image not found or unreadable")
     return cv2.cvtColor(image, cv2.COLOR_BGR2RGB)
 
 
 def _read_depth(path: Path) -> np.ndarray:
-    raw = cv2.imread(str(path), cv2.IMREAD_UNCHANGED) if path.is_file() else None
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: depth image not found or unreadable")
+    _check_image_size(path, "depth image")
+    raw = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
     if raw is None:
         raise FileNotFoundError(f"{path}: depth image not found or unreadable")
     if raw.ndim != 2:
-        raise ValueError(f"{path}: expected a single-channel depth image, got shape {raw.shape}")
+        raise MetadataError(f"{path}: expected a single-channel depth image, got shape {raw.shape}")
     depth = raw.astype(np.float32) / np.float32(DEPTH_SCALE)
     depth[depth > MAX_DEPTH] = 0.0  # also clears 7-Scenes' 65535 "no measurement"
     return depth
@@ -218,13 +331,19 @@ def _read_points(path: Path) -> np.ndarray:
     if not path.is_file():
         raise FileNotFoundError(f"{path}: point cloud not found")
     try:
-        points = np.load(path, allow_pickle=False)
+        # Mapped first: the header's shape is checked against the file and the limit before reading.
+        points = np.load(path, mmap_mode="r", allow_pickle=False)
     except (ValueError, EOFError, OSError) as error:
-        raise ValueError(f"{path}: not a plain .npy array ({error})") from None
+        raise MetadataError(f"{path}: not a plain .npy array ({_first_line(error)})") from None
+    if not isinstance(points, np.ndarray) or points.dtype.kind not in "iuf":
+        raise MetadataError(f"{path}: expected a numeric (N, 3) array, got {getattr(points, 'dtype', None)}")
     if points.ndim != 2 or points.shape[1] != 3:
-        raise ValueError(f"{path}: expected an (N, 3) array, got shape {points.shape}")
+        raise MetadataError(f"{path}: expected an (N, 3) array, got shape {points.shape}")
     if len(points) == 0:
-        raise ValueError(f"{path}: the point cloud is empty")
+        raise MetadataError(f"{path}: the point cloud is empty")
+    if len(points) > MAX_CLOUD_POINTS:
+        raise MetadataError(f"{path}: {len(points)} points, beyond the limit of {MAX_CLOUD_POINTS}")
+    points = np.array(points, dtype=np.float64)
     if not np.all(np.isfinite(points)):
-        raise ValueError(f"{path}: the point cloud has NaN or infinite coordinates")
-    return points.astype(np.float64)
+        raise MetadataError(f"{path}: the point cloud has NaN or infinite coordinates")
+    return points

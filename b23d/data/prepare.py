@@ -20,18 +20,27 @@ Output (see docs/DATA.md)::
     <out>/metadata/{trainval,train,val,test-full}.pkl      7-Scenes
     <out>/metadata/{train,val,test}.pkl                    RGB-D Scenes V2
 
-Every file is written to a temporary name and renamed; the metadata pickles are written last, so an
-interrupted run never leaves a pair list pointing at missing files.
+A run replaces the data set at ``<out>`` as a whole or not at all. It writes everything into a staging
+folder ``<out>/.prepare-<generation>/`` (``data/``, ``metadata/`` and their manifests, see
+:mod:`b23d.data.manifest`), flushes it to disk, marks it ``COMMITTED`` and only then moves the old
+``data/`` and ``metadata/`` aside and the new ones in, metadata last, and deletes the old ones. A run
+that fails or is killed before the mark leaves the old data set untouched (its staging folder is
+removed at once, or by the next run after a kill); one killed during the few renames after the mark is
+completed by the next run, and :class:`~b23d.data.PairDataset` refuses the root until then. Two runs
+into one ``<out>`` at once are refused (a lock on the folder). The staging folder needs the disk space
+of the new clouds while the old ones still exist; colour and depth are hard links when possible.
 """
 
 from __future__ import annotations
 
 import argparse
-import io
+import contextlib
+import fcntl
 import os
 import shutil
 import sys
 import time
+import uuid
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
@@ -39,10 +48,16 @@ import cv2
 import numpy as np
 
 from b23d.data.fragments import fragment_overlap, fuse_fragment
+from b23d.data.manifest import (
+    COMMITTED_FILE,
+    GENERATION_FILE,
+    STAGING_PREFIX,
+    interrupted_commit,
+    write_manifests,
+)
 from b23d.data.raw import rgbdv2, sevenscenes
 from b23d.data.raw.common import BadFrameError, RawFrame, RawSequence
 from b23d.data.safe_pickle import safe_dump_pickle
-from b23d.fileio import atomic_write, atomic_write_bytes
 from b23d.geometry import invert_transform
 
 DATASETS = ("7scenes", "rgbdv2")
@@ -179,10 +194,11 @@ class _Log:
 
 
 class _Writer:
-    """Writes the prepared files atomically; carries the log and the progress bar."""
+    """Writes the prepared files into the staging folder (atomic as a whole, so plain writes); carries
+    the log and the progress bar."""
 
-    def __init__(self, out: Path, log: _Log, progress_bar) -> None:
-        self.data = out / "data"
+    def __init__(self, staging: Path, log: _Log, progress_bar) -> None:
+        self.data = staging / "data"
         self.log = log
         self.bar = progress_bar
 
@@ -192,22 +208,17 @@ class _Writer:
         return path
 
     def save_npy(self, relative: str, array: np.ndarray) -> None:
-        buffer = io.BytesIO()
-        np.save(buffer, array, allow_pickle=False)
-        atomic_write_bytes(self.path(relative), buffer.getvalue())
+        np.save(self.path(relative), array, allow_pickle=False)
 
     def save_text(self, relative: str, text: str) -> None:
-        atomic_write_bytes(self.path(relative), text.encode())
+        self.path(relative).write_text(text, encoding="utf-8")
 
     def link_or_copy(self, source: Path, relative: str) -> None:
-        def place(tmp: Path) -> None:
-            tmp.unlink()
-            try:
-                os.link(source, tmp)
-            except OSError:  # other file system, or links not allowed
-                shutil.copyfile(source, tmp)
-
-        atomic_write(self.path(relative), place)
+        target = self.path(relative)
+        try:
+            os.link(source, target)
+        except OSError:  # other file system, or links not allowed
+            shutil.copyfile(source, target)
 
     def save_depth(self, frame: RawFrame, relative: str, depth_scale: float) -> None:
         if depth_scale == PREPARED_DEPTH_SCALE:
@@ -217,7 +228,7 @@ class _Writer:
         ok, png = cv2.imencode(".png", millimetres)
         if not ok:
             raise OSError(f"{relative}: could not encode the depth PNG")
-        atomic_write_bytes(self.path(relative), png.tobytes())
+        self.path(relative).write_bytes(png.tobytes())
 
 
 def _jobs(config: PrepareConfig, depth_scale: float) -> list[_Job]:
@@ -369,10 +380,33 @@ def prepare_dataset(config: PrepareConfig) -> PrepareSummary:
 
 
 def _prepare(config: PrepareConfig) -> PrepareSummary:
+    config = config.resolved()
+    out = config.out
+    out.mkdir(parents=True, exist_ok=True)
+    with _locked(out):
+        _recover(out)
+        _check_replaceable(out)
+        generation = uuid.uuid4().hex[:16]
+        staging = out / f"{STAGING_PREFIX}{generation}"
+        staging.mkdir()
+        try:
+            summary = _write_generation(config, staging)
+            write_manifests(staging / "metadata", staging / "data", generation, _description(config, summary))
+            os.sync()  # everything staged is on disk before the mark says it is complete
+            (staging / COMMITTED_FILE).write_text(generation + "\n")
+            _fsync_dir(staging)
+        except BaseException:
+            shutil.rmtree(staging, ignore_errors=True)
+            raise
+        _finish_commit(out, staging)
+    return summary
+
+
+def _write_generation(config: PrepareConfig, staging: Path) -> PrepareSummary:
+    """Write the whole data set (data/ and metadata/) into ``staging``."""
     from tqdm import tqdm
 
     start = time.perf_counter()
-    config = config.resolved()
     log = _Log()
     depth_scale = _resolve_depth_scale(config, log.warn)
     jobs = _jobs(config, depth_scale)
@@ -380,10 +414,11 @@ def _prepare(config: PrepareConfig) -> PrepareSummary:
     lists: dict[str, list[dict]] = {split: [] for split in SPLIT_FILES[config.dataset]}
     written_intrinsics: dict[str, np.ndarray] = {}
     fragments = 0
+    (staging / "data").mkdir()
     with tqdm(
         total=total, unit="fragment", desc="prepare", disable=not config.progress, file=sys.stderr
     ) as bar:
-        writer = _Writer(config.out, log, bar)
+        writer = _Writer(staging, log, bar)
         for job in jobs:
             scene = job.sequence.scene
             matrix = job.sequence.intrinsics.matrix
@@ -396,7 +431,7 @@ def _prepare(config: PrepareConfig) -> PrepareSummary:
             fragments += written
             for split, entry in pairs:
                 lists[split].append(entry)
-    metadata = config.out / "metadata"
+    metadata = staging / "metadata"
     for split, name in SPLIT_FILES[config.dataset].items():
         safe_dump_pickle(lists[split], metadata / name)
     counts: dict[str, dict[str, int]] = {}
@@ -415,6 +450,83 @@ def _prepare(config: PrepareConfig) -> PrepareSummary:
         seconds=time.perf_counter() - start,
         warnings=tuple(log.warnings),
     )
+
+
+def _description(config: PrepareConfig, summary: PrepareSummary) -> dict:
+    settings = {
+        name: (str(value) if isinstance(value, Path) else value)
+        for name, value in vars(config).items()
+        if name not in ("progress", "out")
+    }
+    return {"dataset": config.dataset, "depth_scale": summary.depth_scale, "settings": settings}
+
+
+@contextlib.contextmanager
+def _locked(out: Path):
+    """Hold an exclusive lock on the ``out`` folder itself (no lock file to leave behind)."""
+    fd = os.open(out, os.O_RDONLY)
+    try:
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            raise OSError(f"--out: another b23d prepare is writing to {out}") from None
+        yield
+    finally:
+        os.close(fd)  # releases the lock
+
+
+def _recover(out: Path) -> None:
+    """Complete a run that was stopped while moving its result in; delete killed runs' staging."""
+    committed = interrupted_commit(out)
+    if committed is not None:
+        _finish_commit(out, committed)
+        print(f"prepare: completed the interrupted run {committed.name} in {out}", file=sys.stderr)
+    for staging in out.glob(f"{STAGING_PREFIX}*"):
+        shutil.rmtree(staging, ignore_errors=True)
+
+
+def _check_replaceable(out: Path) -> None:
+    """Refuse to replace a ``data/`` folder that is not a prepared data set (someone else's files)."""
+    data = out / "data"
+    if not data.exists():
+        return
+    if not data.is_dir():
+        raise ValueError(f"--out: {data} exists and is not a folder")
+    prepared = (
+        (out / "metadata").is_dir()
+        or (data / GENERATION_FILE).is_file()
+        or any(data.glob("*/camera-intrinsics.txt"))
+    )
+    if not prepared:
+        raise ValueError(
+            f"--out: {data} exists and is not a prepared data set; remove it or choose another --out"
+        )
+
+
+def _finish_commit(out: Path, staging: Path) -> None:
+    """Move a COMMITTED staging folder's data/ and metadata/ into ``out``; idempotent, so a run killed
+    half-way through is completed by calling it again.
+
+    The old metadata leaves first and the new metadata arrives last: at every moment ``out`` holds
+    either the old data set, or the new one, or pair lists nowhere (refused, never mixed)."""
+    old = staging / "old"
+    old.mkdir(exist_ok=True)
+    for name in ("metadata", "data"):
+        if (staging / name).exists() and (out / name).exists():
+            os.replace(out / name, old / name)
+    for name in ("data", "metadata"):
+        if (staging / name).exists():
+            os.replace(staging / name, out / name)
+    _fsync_dir(out)
+    shutil.rmtree(staging)
+
+
+def _fsync_dir(path: Path) -> None:
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
 
 
 def _matrix_text(matrix: np.ndarray) -> str:
