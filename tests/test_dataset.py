@@ -14,7 +14,8 @@ import pytest
 import torch
 
 from b23d.data import PairDataset, PairSample, collate_single
-from b23d.data.dataset import AUG_JITTER, AUG_MAX_ANGLE
+from b23d.data.dataset import AUG_JITTER, AUG_MAX_ANGLE, MAX_IMAGE_PIXELS, MAX_IMAGE_SIDE
+from b23d.data.manifest import MetadataError
 from b23d.data.prepare import PrepareConfig, prepare_dataset
 from b23d.data.safe_pickle import UnsafePickleError, safe_dump_pickle, safe_load_pickle
 from b23d.geometry import apply_transform, project, rotation_error_deg
@@ -332,3 +333,89 @@ def test_dump_is_atomic_and_overwrites(tmp_path):
     with pytest.raises(RuntimeError, match="cannot pickle"):
         safe_dump_pickle([_Unpicklable()], path)
     assert safe_load_pickle(path) == [2, 3] and os.listdir(path.parent) == ["list.pkl"]
+
+
+# ---------------------------------------------------------------- hostile metadata
+
+
+def _entry(**changes):
+    entry = {
+        "scene_name": "sc",
+        "image_file": "sc/color_000.png",
+        "depth_file": "sc/depth_000.png",
+        "cloud_file": "sc/cloud_000.npy",
+        "overlap": 0.75,
+        "cloud_to_image": np.eye(4),
+    }
+    return {**entry, **changes}
+
+
+def _nan_transform():
+    matrix = np.eye(4)
+    matrix[0, 3] = np.nan
+    return matrix
+
+
+@pytest.mark.parametrize(
+    ("changes", "message"),
+    [
+        ({"cloud_to_image": _nan_transform()}, r"entry 0 cloud_to_image: holds NaN or infinite"),
+        ({"cloud_to_image": np.full((4, 4), np.inf)}, r"entry 0 cloud_to_image: holds NaN or infinite"),
+        ({"cloud_to_image": 2 * np.eye(4)}, r"entry 0 cloud_to_image: not a rigid transform"),
+        ({"cloud_to_image": [["a"] * 4] * 4}, r"entry 0 cloud_to_image: expected"),
+        ({"image_file": "/etc/passwd"}, r"entry 0 image_file: '/etc/passwd' is absolute"),
+        (
+            {"depth_file": "../../secret.png"},
+            r"entry 0 depth_file: '../../secret.png' leaves the data folder",
+        ),
+        ({"cloud_file": "sc/../../x.npy"}, r"entry 0 cloud_file: .* leaves the data folder"),
+        ({"image_file": 7}, r"entry 0 image_file: expected a relative path string, got int"),
+        ({"scene_name": "../.."}, r"entry 0 scene_name: .* leaves the data folder"),
+        ({"overlap": float("nan")}, r"entry 0 overlap: expected a number in \[0, 1\]"),
+        ({"overlap": "high"}, r"entry 0 overlap: expected a number in \[0, 1\]"),
+    ],
+)
+def test_malformed_entries_are_refused_naming_file_and_field(tmp_path, changes, message):
+    write_prepared(tmp_path, entries=[_entry(**changes)])
+    with pytest.raises(MetadataError, match=r"train\.pkl: " + message) as error:
+        PairDataset(tmp_path, "train")
+    assert "\n" not in str(error.value)
+
+
+@pytest.mark.parametrize(
+    ("fx", "fy", "message"),
+    [(-60.0, 60.0, "fx = -60 is not positive"), (60.0, 0.0, "fy = 0 is not positive")],
+)
+def test_non_positive_focal_lengths_are_refused(tmp_path, fx, fy, message):
+    write_prepared(tmp_path)
+    matrix = K.copy()
+    matrix[0, 0], matrix[1, 1] = fx, fy
+    np.savetxt(tmp_path / "data" / "sc" / "camera-intrinsics.txt", matrix)
+    with pytest.raises(MetadataError, match=r"camera-intrinsics\.txt: focal length " + message):
+        PairDataset(tmp_path, "train")[0]
+
+
+@pytest.mark.parametrize(("height", "width"), [(5000, 5000), (2, 9000)])
+def test_an_image_beyond_the_size_limit_is_refused_before_decoding(tmp_path, height, width):
+    write_prepared(tmp_path)
+    cv2.imwrite(str(tmp_path / "data" / "sc" / "color_000.png"), np.zeros((height, width), np.uint8))
+    with pytest.raises(MetadataError, match=rf"color_000\.png: image is {width}x{height}, beyond the limit"):
+        PairDataset(tmp_path, "train")[0]
+    assert height * width > MAX_IMAGE_PIXELS or max(height, width) > MAX_IMAGE_SIDE
+
+
+@pytest.mark.parametrize("rows", [10**9, 6_000_000])
+def test_a_cloud_header_claiming_many_points_is_one_line_without_reading(tmp_path, rows):
+    """A 1000-byte file whose header claims 10^9 points (not read: the file is too short), and a real
+    file beyond the point limit (6 M points, refused from the mapped header)."""
+    write_prepared(tmp_path)
+    path = tmp_path / "data" / "sc" / "cloud_000.npy"
+    with open(path, "wb") as handle:
+        header = {"descr": "<f4", "fortran_order": False, "shape": (rows, 3)}
+        np.lib.format.write_array_header_1_0(handle, header)
+        if rows == 10**9:
+            handle.write(b"\0" * 1000)
+        else:
+            handle.truncate(handle.tell() + rows * 12)  # sparse file: no disk space taken
+    with pytest.raises(MetadataError, match=r"cloud_000\.npy: (not a plain \.npy|6000000 points, beyond)"):
+        PairDataset(tmp_path, "train")[0]

@@ -294,8 +294,11 @@ def _check_image_size(path: Path, what: str) -> None:
                 width, height = image.size
     except (UnidentifiedImageError, OSError, ValueError, SyntaxError):
         raise FileNotFoundError(f"{path}: {what} not found or unreadable") from None
-    except Image.DecompressionBombError:  # PIL's own limit, above ours
-        width = height = MAX_IMAGE_SIDE + 1
+    except Image.DecompressionBombError:  # PIL's own limit, far above ours
+        raise MetadataError(
+            f"{path}: {what} has more than {2 * Image.MAX_IMAGE_PIXELS} pixels, beyond the limit of "
+            f"{MAX_IMAGE_PIXELS} pixels ({MAX_IMAGE_SIDE} a side)"
+        ) from None
     if max(width, height) > MAX_IMAGE_SIDE or width * height > MAX_IMAGE_PIXELS:
         raise MetadataError(
             f"{path}: {what} is {width}x{height}, beyond the limit of {MAX_IMAGE_PIXELS} pixels "
