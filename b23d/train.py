@@ -7,6 +7,14 @@ with the losses the uninterrupted run would have had.
 
 Distributed: under ``torchrun`` the same command trains with DistributedDataParallel (gloo on CPU, nccl
 on GPU); every rank sees its shard of the epoch; only rank 0 logs and writes checkpoints.
+
+A run folder stays truthful across restarts: ``metrics.jsonl`` is cut back to the step a run continues
+from (a killed run's steps after its last checkpoint are redone, not repeated); ``--resume`` refuses a
+command whose seed or optimiser settings differ from those the run was started with (the checkpoint's
+would silently stay in force); a fresh start into a folder that already holds checkpoints is refused.
+``--keep-last N`` deletes all but the newest N checkpoints after each save, except those whose step is a
+multiple of ``--keep-every K`` (kept for learning curves). Only files named ``step-<number>.pt`` are
+checkpoints; anything else in ``checkpoints/`` is left alone.
 """
 
 from __future__ import annotations
@@ -17,6 +25,7 @@ import json
 import math
 import os
 import random
+import re
 import time
 import warnings
 from collections.abc import Callable
@@ -29,10 +38,29 @@ import torch
 import torch.distributed as dist
 from torch.utils.data import DistributedSampler
 
-from b23d.checkpoint import Checkpoint, CheckpointError, check_compatible, load_checkpoint, save_checkpoint
+from b23d.checkpoint import (
+    Checkpoint,
+    CheckpointError,
+    check_compatible,
+    load_checkpoint,
+    load_model_state,
+    save_checkpoint,
+)
 from b23d.config import ModelConfig, config_diff, get_config, parse_overrides
 
 CHECKPOINT_GLOB = "step-*.pt"
+CHECKPOINT_NAME = re.compile(r"step-(\d+)\.pt")
+# TrainConfig fields (dotted into ``optim``) that a resumed run takes from its checkpoint whatever the
+# command says: the optimiser's state holds the learning-rate schedule, the data order follows the seed.
+RESUME_FIXED = (
+    "preset",
+    "ablation",
+    "seed",
+    "optim.lr",
+    "optim.weight_decay",
+    "optim.lr_decay",
+    "optim.grad_clip",
+)
 
 
 @dataclass(frozen=True)
@@ -69,6 +97,8 @@ class TrainConfig:
     init_from: Path | None = None
     seed: int = 0
     checkpoint_every: int = 500
+    keep_last: int | None = None  # prune to the newest N checkpoints (None: keep all)
+    keep_every: int | None = None  # ... but never one whose step is a multiple of this
     device: str = "auto"
     optim: OptimConfig = field(default_factory=OptimConfig)
     max_bad_steps: int = 20  # consecutive non-finite losses before training stops
@@ -125,12 +155,84 @@ def _set_rng_state(state: dict[str, Any]) -> None:
         torch.cuda.set_rng_state_all(state["cuda"])
 
 
-def latest_checkpoint(run_dir: Path) -> Path | None:
-    """The newest ``step-*.pt`` in ``run_dir/checkpoints`` (by step number), or None."""
-    candidates = sorted(
-        (run_dir / "checkpoints").glob(CHECKPOINT_GLOB), key=lambda p: int(p.stem.split("-")[1])
+def checkpoint_files(run_dir: Path) -> list[tuple[int, Path]]:
+    """``(step, path)`` of every ``step-<number>.pt`` in ``run_dir/checkpoints``, by step."""
+    found = []
+    for path in Path(run_dir, "checkpoints").glob(CHECKPOINT_GLOB):
+        match = CHECKPOINT_NAME.fullmatch(path.name)
+        if match and path.is_file():
+            found.append((int(match[1]), path))
+    return sorted(found)
+
+
+def stray_checkpoint_names(run_dir: Path) -> list[Path]:
+    """Files in ``checkpoints/`` that look like checkpoints but are not named ``step-<number>.pt``."""
+    return sorted(
+        path
+        for path in Path(run_dir, "checkpoints").glob(CHECKPOINT_GLOB)
+        if not (CHECKPOINT_NAME.fullmatch(path.name) and path.is_file())
     )
-    return candidates[-1] if candidates else None
+
+
+def latest_checkpoint(run_dir: Path) -> Path | None:
+    """The newest ``step-<number>.pt`` in ``run_dir/checkpoints`` (by step number), or None."""
+    files = checkpoint_files(run_dir)
+    return files[-1][1] if files else None
+
+
+def prune_checkpoints(run_dir: Path, keep_last: int | None, keep_every: int | None = None) -> list[Path]:
+    """Delete all but the newest ``keep_last`` checkpoints, sparing every step that is a multiple of
+    ``keep_every``; returns what was deleted. ``keep_last=None`` keeps everything."""
+    if keep_last is None:
+        return []
+    files = checkpoint_files(run_dir)
+    doomed = [
+        path
+        for step, path in files[: max(len(files) - keep_last, 0)]
+        if not (keep_every and step % keep_every == 0)
+    ]
+    for path in doomed:
+        path.unlink(missing_ok=True)
+    return doomed
+
+
+def truncate_metrics(path: Path, step: int) -> int:
+    """Keep the records of ``metrics.jsonl`` up to ``step`` (and drop a line cut by a kill); returns
+    how many records were dropped."""
+    from b23d.fileio import atomic_write_text
+
+    if not path.is_file():
+        return 0
+    kept, dropped = [], 0
+    for line in path.read_text(encoding="utf-8").splitlines():
+        try:
+            record = json.loads(line)
+            keep = isinstance(record, dict) and int(record.get("step", 0)) <= step
+        except (json.JSONDecodeError, TypeError, ValueError):
+            keep = False
+        if keep:
+            kept.append(line)
+        else:
+            dropped += 1
+    if dropped:
+        atomic_write_text(path, "".join(f"{line}\n" for line in kept))
+    return dropped
+
+
+def _resume_conflicts(saved: dict[str, Any], current: dict[str, Any]) -> list[str]:
+    """``name: saved -> asked`` for every RESUME_FIXED field the command changes."""
+
+    def get(config: dict[str, Any], dotted: str) -> Any:
+        value: Any = config
+        for key in dotted.split("."):
+            value = value.get(key) if isinstance(value, dict) else None
+        return value
+
+    return [
+        f"{name.split('.')[-1]} {get(saved, name)!r} -> {get(current, name)!r}"
+        for name in RESUME_FIXED
+        if get(saved, name) is not None and get(saved, name) != get(current, name)
+    ]
 
 
 def _load_callbacks(specs: tuple[str, ...], run_dir: Path) -> list[Any]:
@@ -194,6 +296,8 @@ class Trainer:
         resumed = config.resume and self._resume()
         if config.init_from is not None and not resumed:
             self._init_from(Path(config.init_from))
+        if not resumed and self.is_main:
+            self._refuse_fresh_start_over_checkpoints()
         self.ddp_model: torch.nn.Module = self.model
         if self.distributed:
             self.ddp_model = torch.nn.parallel.DistributedDataParallel(
@@ -212,10 +316,42 @@ class Trainer:
             return False
         checkpoint: Checkpoint = load_checkpoint(path, map_location=self.device)
         check_compatible(checkpoint, self.model_config)
+        self._check_resume_settings(checkpoint)
         self._load_state(checkpoint)
         if self.is_main:
             print(f"resumed from {path} (step {self.step}, epoch {self.epoch})")
         return True
+
+    def _check_resume_settings(self, checkpoint: Checkpoint) -> None:
+        """Refuse a --resume whose seed / optimiser flags differ from the run's (they would not apply)."""
+        saved = checkpoint.extra.get("train_config")
+        if not isinstance(saved, dict):
+            return  # written before the settings were stored
+        current = json.loads(json.dumps(asdict(self.config), default=str))
+        conflicts = _resume_conflicts(saved, current)
+        if conflicts:
+            raise CheckpointError(
+                f"--resume: {self.run_dir} was trained with other settings than this command asks for ("
+                + ", ".join(conflicts)
+                + "); the run's own would stay in force: drop those flags, or train into another --out"
+            )
+
+    def _refuse_fresh_start_over_checkpoints(self) -> None:
+        """A fresh start would interleave its checkpoints with an older run's; --resume is meant."""
+        latest = latest_checkpoint(self.run_dir)
+        if latest is not None:
+            raise CheckpointError(
+                f"--out {self.run_dir} already holds checkpoints (newest {latest.name}); pass --resume to "
+                "continue that run, or choose another --out"
+            )
+
+    def _prepare_run_dir(self) -> None:
+        """Rank 0, before the first step: metrics.jsonl holds exactly the steps before this one."""
+        dropped = truncate_metrics(self.run_dir / "metrics.jsonl", self.step)
+        if dropped:
+            print(f"metrics.jsonl: dropped {dropped} records after step {self.step} (redone from here)")
+        for path in stray_checkpoint_names(self.run_dir):
+            print(f"ignored {path}: not a checkpoint name (step-<number>.pt)")
 
     def _init_from(self, path: Path) -> None:
         if not path.is_file():
@@ -233,7 +369,14 @@ class Trainer:
             print(f"started from {path} (step {self.step}, epoch {self.epoch}); config changed: {changed}")
 
     def _load_state(self, checkpoint: Checkpoint) -> None:
-        self.model.load_state_dict(checkpoint.model_state)
+        missing = [key for key in ("optimizer", "scheduler", "epoch") if key not in checkpoint.extra]
+        if missing:
+            kind = "a weights-only export" if checkpoint.is_compact else "not a training checkpoint"
+            raise CheckpointError(
+                f"{checkpoint.path}: {kind} (no {', '.join(missing)} state to continue from); "
+                "start from a training checkpoint, <run>/checkpoints/step-<number>.pt"
+            )
+        load_model_state(self.model, checkpoint)
         self.optimizer.load_state_dict(checkpoint.extra["optimizer"])
         self.scheduler.load_state_dict(checkpoint.extra["scheduler"])
         # Each rank restores its own RNG stream when one was saved for it.
@@ -266,6 +409,7 @@ class Trainer:
             bad_steps=self.bad_steps_total,
             train_config=json.loads(json.dumps(asdict(self.config), default=str)),
         )
+        prune_checkpoints(self.run_dir, self.config.keep_last, self.config.keep_every)
         for callback in self.callbacks:
             if hasattr(callback, "on_checkpoint"):
                 callback.on_checkpoint(self, path)
@@ -314,6 +458,7 @@ class Trainer:
         config = self.config
         if self.is_main:
             self.run_dir.mkdir(parents=True, exist_ok=True)
+            self._prepare_run_dir()
             (self.run_dir / "config.json").write_text(
                 json.dumps(
                     {"train": asdict(config), "model": _model_dict(self.model_config)}, indent=2, default=str
@@ -436,6 +581,20 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--checkpoint-every", type=int, default=500, metavar="N")
+    parser.add_argument(
+        "--keep-last",
+        type=int,
+        default=None,
+        metavar="N",
+        help="after each checkpoint delete all but the newest N (default: keep all)",
+    )
+    parser.add_argument(
+        "--keep-every",
+        type=int,
+        default=None,
+        metavar="K",
+        help="with --keep-last, also keep every checkpoint whose step is a multiple of K",
+    )
     parser.add_argument("--device", default="auto", help="auto | cpu | cuda | cuda:N")
     parser.add_argument(
         "--callback",
@@ -462,9 +621,16 @@ def main(args: argparse.Namespace) -> int:
         optim = replace(optim, epochs=args.epochs)
     if args.lr is not None:
         optim = replace(optim, lr=args.lr)
-    for name, value in (("--max-steps", args.max_steps), ("--checkpoint-every", args.checkpoint_every)):
+    for name, value in (
+        ("--max-steps", args.max_steps),
+        ("--checkpoint-every", args.checkpoint_every),
+        ("--keep-last", args.keep_last),
+        ("--keep-every", args.keep_every),
+    ):
         if value is not None and value <= 0:
             raise ValueError(f"{name} must be positive, got {value}")
+    if args.keep_every is not None and args.keep_last is None:
+        raise ValueError("--keep-every needs --keep-last (without it every checkpoint is kept)")
     config = TrainConfig(
         preset=args.preset,
         data=args.data,
@@ -476,6 +642,8 @@ def main(args: argparse.Namespace) -> int:
         init_from=args.init_from,
         seed=args.seed,
         checkpoint_every=args.checkpoint_every,
+        keep_last=args.keep_last,
+        keep_every=args.keep_every,
         device=args.device,
         optim=optim,
         callbacks=tuple(args.callback),
@@ -509,6 +677,9 @@ __all__ = [
     "Trainer",
     "TrainCallback",
     "TrainingError",
+    "checkpoint_files",
     "latest_checkpoint",
+    "prune_checkpoints",
     "run",
+    "truncate_metrics",
 ]

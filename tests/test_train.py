@@ -13,8 +13,17 @@ from pathlib import Path
 import pytest
 import torch
 
-from b23d.checkpoint import CheckpointError, load_checkpoint
-from b23d.train import TrainConfig, Trainer, TrainingError, latest_checkpoint, run
+from b23d import cli
+from b23d.checkpoint import CheckpointError, export_compact, load_checkpoint
+from b23d.train import (
+    OptimConfig,
+    TrainConfig,
+    Trainer,
+    TrainingError,
+    checkpoint_files,
+    latest_checkpoint,
+    run,
+)
 from tests.conftest import TINY_MODEL_OVERRIDES
 
 REPO = Path(__file__).resolve().parents[1]
@@ -177,3 +186,94 @@ def test_time_limit_stops_with_a_final_checkpoint(tiny_prepared, tmp_path):
     out = tmp_path / "timed"
     final = run(_config(tiny_prepared, out, max_steps=50, checkpoint_every=100, time_limit_minutes=0.0))
     assert final is not None and load_checkpoint(final).step == 1  # the budget is checked after each step
+
+
+# ---------------------------------------------------------------- run folders that stay truthful
+
+
+def _steps(run_dir: Path) -> list[int]:
+    return [json.loads(line)["step"] for line in (run_dir / "metrics.jsonl").read_text().splitlines()]
+
+
+def test_resume_cuts_metrics_back_to_the_resumed_step(tiny_prepared, tmp_path):
+    out = tmp_path / "run"
+    run(_config(tiny_prepared, out, max_steps=3, checkpoint_every=2))
+    (out / "checkpoints" / "step-0000003.pt").unlink()  # as if killed after step 3, before its checkpoint
+    with open(out / "metrics.jsonl", "a") as handle:
+        handle.write('{"step": 4, "lo')  # and mid-write
+    run(_config(tiny_prepared, out, max_steps=4, checkpoint_every=2, resume=True))
+    assert _steps(out) == [1, 2, 3, 4]  # step 3 redone once, not logged twice; the cut line gone
+
+
+def test_resume_with_other_settings_is_refused_and_config_json_kept(tiny_prepared, tmp_path):
+    out = tmp_path / "run"
+    run(_config(tiny_prepared, out, max_steps=1))
+    before = (out / "config.json").read_text()
+    changed = replace(
+        _config(tiny_prepared, out, max_steps=2, resume=True),
+        seed=7,
+        optim=replace(OptimConfig(), lr=0.5),
+    )
+    with pytest.raises(CheckpointError, match=r"--resume: .*seed 1 -> 7, lr 0\.0001 -> 0\.5") as error:
+        Trainer(changed)
+    assert "\n" not in str(error.value)
+    assert (out / "config.json").read_text() == before
+    # Changing what may change (the step budget) resumes.
+    assert Trainer(_config(tiny_prepared, out, max_steps=5, resume=True)).step == 1
+
+
+def test_a_fresh_start_into_a_run_with_checkpoints_is_refused(tiny_prepared, tmp_path):
+    out = tmp_path / "run"
+    run(_config(tiny_prepared, out, max_steps=1))
+    with pytest.raises(CheckpointError, match=r"already holds checkpoints \(newest step-0000001\.pt\)"):
+        Trainer(_config(tiny_prepared, out, max_steps=2))
+
+
+def test_keep_last_prunes_to_the_newest_and_every_kth(tiny_prepared, tmp_path):
+    out = tmp_path / "run"
+    run(_config(tiny_prepared, out, max_steps=5, checkpoint_every=1, keep_last=2, keep_every=2))
+    assert [step for step, _ in checkpoint_files(out)] == [2, 4, 5]
+    assert not list((out / "checkpoints").glob("*.tmp"))
+
+
+def test_keep_every_alone_is_a_clear_error(tmp_path, capsys):
+    argv = _cli(tmp_path, tmp_path / "run", "--keep-every", "3")
+    assert cli.main(argv) == 1
+    assert "--keep-every needs --keep-last" in capsys.readouterr().err
+
+
+def test_init_from_a_compact_export_is_one_line(tiny_prepared, tmp_path):
+    source = run(_config(tiny_prepared, tmp_path / "source", max_steps=1))
+    checkpoint = load_checkpoint(source)
+    compact = export_compact(
+        tmp_path / "model.safetensors", config=checkpoint.config, model_state=checkpoint.model_state, step=1
+    )
+    with pytest.raises(CheckpointError, match=r"model\.safetensors: a weights-only export \(no optimizer"):
+        Trainer(_config(tiny_prepared, tmp_path / "new", init_from=compact))
+
+
+def test_stray_files_in_checkpoints_are_ignored_by_name(tiny_prepared, tmp_path, capsys):
+    out = tmp_path / "run"
+    run(_config(tiny_prepared, out, max_steps=1))
+    (out / "checkpoints" / "step-abc.pt").write_bytes(b"not mine")
+    (out / "checkpoints" / "step-0000009.pt.bak").write_bytes(b"a backup")
+    (out / "checkpoints" / "step-0000099.pt").mkdir()  # a folder is not a checkpoint either
+    assert latest_checkpoint(out).name == "step-0000001.pt"
+    run(_config(tiny_prepared, out, max_steps=2, resume=True))
+    printed = capsys.readouterr().out
+    assert "resumed from" in printed and "ignored" in printed and "step-abc.pt" in printed
+    assert latest_checkpoint(out).name == "step-0000002.pt"
+
+
+def test_a_full_disk_during_training_is_one_line(tiny_prepared, tmp_path, capsys):
+    mount = tmp_path / "small"
+    mount.mkdir()
+    if subprocess.run(["mount", "-t", "tmpfs", "-o", "size=256k", "tmpfs", str(mount)]).returncode != 0:
+        pytest.skip("mounting a tmpfs needs root (test_checkpoint injects ENOSPC without it)")
+    try:
+        assert cli.main(_cli(tiny_prepared, mount / "run")) == 1
+        error = capsys.readouterr().err.strip()
+        assert "\n" not in error and "No space left on device" in error
+        assert not list((mount / "run").rglob("*.tmp"))
+    finally:
+        subprocess.run(["umount", str(mount)], check=True)
