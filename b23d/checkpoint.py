@@ -297,8 +297,10 @@ def check_config_limits(config: Mapping[str, Any], source: str = "config") -> No
             raise CheckpointError(f"{source}: config field {dotted}: nested too deeply")
         if isinstance(value, Mapping):
             for key, item in value.items():
-                if not isinstance(key, str):
-                    raise CheckpointError(f"{source}: config field {dotted}: key {key!r} is not a string")
+                if not (isinstance(key, str) and key.isidentifier()):
+                    raise CheckpointError(
+                        f"{source}: config field {dotted or '<root>'}: {str(key)[:40]!r} is not a field name"
+                    )
                 visit(item, f"{dotted}.{key}" if dotted else key, depth + 1)
             return
         if isinstance(value, list | tuple):
