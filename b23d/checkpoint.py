@@ -418,7 +418,14 @@ def model_from_checkpoint(
     checkpoint = load_checkpoint(path, map_location="cpu")
     if overrides:
         updates = {key.replace("__", "."): value for key, value in overrides.items()}
-        check_config_limits({key: value for key, value in updates.items()}, "--override")
+        nested: dict[str, Any] = {}
+        for dotted, value in updates.items():
+            *sections, leaf = dotted.split(".")
+            target = nested
+            for section in sections:
+                target = target.setdefault(section, {})
+            target[leaf] = value
+        check_config_limits(nested, "--override")
         checkpoint = replace(checkpoint, config=replace_fields(checkpoint.config, updates))
     check_weights_fit(checkpoint)
     model = B23DNet(checkpoint.config)

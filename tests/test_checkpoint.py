@@ -294,3 +294,11 @@ def test_a_write_error_is_one_line_and_removes_the_temp_file(tmp_path, monkeypat
     monkeypatch.undo()
     assert sorted(p.name for p in tmp_path.iterdir()) == ["step-1.pt"]
     assert load_checkpoint(first).step == 1
+
+
+def test_overrides_are_held_to_the_same_limits(tmp_path):
+    path, _ = _tiny_model_export(tmp_path)
+    model, checkpoint = model_from_checkpoint(path, overrides={"matching__fine_topk": 2})
+    assert checkpoint.config.matching.fine_topk == 2
+    with pytest.raises(CheckpointError, match=r"--override: config field matching.fine_topk = 5000000"):
+        model_from_checkpoint(path, overrides={"matching__fine_topk": 5_000_000})
