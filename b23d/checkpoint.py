@@ -26,6 +26,7 @@ import json
 import math
 import pickle
 import re
+import warnings
 from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
@@ -224,7 +225,10 @@ def _torch_load(path: Path, map_location) -> Any:
     if head != b"PK\x03\x04" and not head.startswith(b"\x80"):
         raise CheckpointError(f"{path}: not a PyTorch checkpoint (neither a zip archive nor a pickle)")
     try:
-        return torch.load(path, map_location=map_location, weights_only=True)
+        with warnings.catch_warnings():
+            # torch's note that the pickle protocol is not its default is noise next to a one-line error.
+            warnings.filterwarnings("ignore", message="Detected pickle protocol", category=UserWarning)
+            return torch.load(path, map_location=map_location, weights_only=True)
     except pickle.UnpicklingError as error:
         # Never pass on torch's advice to retry with weights_only=False: that is what runs code.
         found = re.search(r"GLOBAL ([\w.]+)", str(error))

@@ -106,6 +106,26 @@ def test_malformed_metadata_rows_end_in_one_line_errors(root, metadata):
         _one_line(error)
 
 
+@SETTINGS
+@given(
+    content=st.one_of(
+        st.binary(max_size=80),
+        st.lists(st.lists(SCALARS.map(str), max_size=4), max_size=4).map(
+            lambda rows: "\n".join(" ".join(row) for row in rows)
+        ),
+        arrays(np.float64, (3, 3)).map(lambda m: "\n".join(" ".join(repr(v) for v in row) for row in m)),
+    )
+)
+def test_malformed_intrinsics_end_in_one_line_errors(root, content):
+    write_prepared(root)
+    target = root / "data" / "sc" / "camera-intrinsics.txt"
+    target.write_bytes(content if isinstance(content, bytes) else content.encode())
+    try:
+        PairDataset(root, "train")[0]
+    except (MetadataError, FileNotFoundError) as error:
+        _one_line(error)
+
+
 # ---------------------------------------------------------------- safetensors
 
 JSON_VALUES = st.recursive(

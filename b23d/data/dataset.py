@@ -22,6 +22,7 @@ the field.
 from __future__ import annotations
 
 import os
+import warnings
 from pathlib import Path
 
 import cv2
@@ -215,12 +216,20 @@ def check_entries(entries: object, path: Path) -> list[dict]:
             or not 0.0 <= float(overlap) <= 1.0
         ):
             raise MetadataError(
-                f"{path}: entry {i} overlap: expected a number in [0, 1], got {overlap!r:.60}"
+                f"{path}: entry {i} overlap: expected a number in [0, 1], got {_describe(overlap)}"
             )
         problem = _transform_problem(entry["cloud_to_image"])
         if problem:
             raise MetadataError(f"{path}: entry {i} cloud_to_image: {problem}")
     return entries
+
+
+def _describe(value: object) -> str:
+    """A short one-line description of a metadata value for an error message."""
+    if isinstance(value, np.ndarray):
+        return f"an array of shape {value.shape}"
+    text = repr(value).replace("\n", " ")
+    return text if len(text) <= 60 else text[:57] + "..."
 
 
 def _path_problem(value: object) -> str | None:
@@ -230,9 +239,9 @@ def _path_problem(value: object) -> str | None:
     if not value or "\x00" in value:
         return "empty or holds a NUL character"
     if os.path.isabs(value) or value.startswith("~"):
-        return f"{value!r:.80} is absolute; paths are relative to data/"
+        return f"{_describe(value)} is absolute; paths are relative to data/"
     if ".." in Path(value).parts:
-        return f"{value!r:.80} leaves the data folder through '..'"
+        return f"{_describe(value)} leaves the data folder through '..'"
     return None
 
 
@@ -263,7 +272,9 @@ def read_intrinsics(path: Path) -> np.ndarray:
     if not path.is_file():
         raise FileNotFoundError(f"{path}: camera intrinsics not found")
     try:
-        matrix = np.loadtxt(path, dtype=np.float64)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", UserWarning)  # "input contained no data": refused below
+            matrix = np.loadtxt(path, dtype=np.float64)
     except (ValueError, UnicodeDecodeError) as error:
         raise MetadataError(f"{path}: not a 3x3 text matrix ({_first_line(error)})") from None
     if matrix.shape != (3, 3) or not np.all(np.isfinite(matrix)):
@@ -283,8 +294,6 @@ def _first_line(error: BaseException) -> str:
 
 def _check_image_size(path: Path, what: str) -> None:
     """Refuse an image beyond the limits from its header, before it is decoded."""
-    import warnings
-
     from PIL import Image, UnidentifiedImageError
 
     try:
