@@ -10,9 +10,11 @@ from typing import TYPE_CHECKING, Any
 
 if TYPE_CHECKING:
     from b23d.data.dataset import PairDataset
+    from b23d.data.manifest import MetadataError
     from b23d.data.sample import PairSample, collate_single
 
 _LAZY = {
+    "MetadataError": "b23d.data.manifest",
     "PairDataset": "b23d.data.dataset",
     "PairSample": "b23d.data.sample",
     "collate_single": "b23d.data.sample",
@@ -27,4 +29,4 @@ def __getattr__(name: str) -> Any:
     raise AttributeError(f"module 'b23d.data' has no attribute {name!r}")
 
 
-__all__ = ["PairDataset", "PairSample", "collate_single"]
+__all__ = ["MetadataError", "PairDataset", "PairSample", "collate_single"]
