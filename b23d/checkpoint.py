@@ -12,7 +12,7 @@ anything is built from it (:func:`check_config_limits`, :func:`check_weights_fit
 - every number is finite, every list at most :data:`MAX_LIST_LENGTH` long, every integer in
   ``[0, MAX_INT]``, and the fields that size allocations within :data:`CONFIG_LIMITS` (image sides,
   channel widths, point counts, block and head counts);
-- the model the config describes is built with fake tensors (shapes only, no storage), and every
+- the model the config describes is built on the meta device (shapes only, no storage), and every
   tensor's shape is compared with the file's. This needs no table of the architecture's shapes, so it
   follows the model code wherever it goes.
 
@@ -347,18 +347,16 @@ def check_compatible(checkpoint: Checkpoint, config: ModelConfig) -> None:
 def expected_state_shapes(config: ModelConfig) -> dict[str, tuple[int, ...]]:
     """Name -> shape of every tensor in the state dict of the model ``config`` describes.
 
-    The model is built under fake tensors (shapes and dtypes, no storage), so a config asking for a
-    40000-wide transformer costs nothing here. Should the model code ever do something fake tensors
+    The model is built on the ``meta`` device (shapes and dtypes, no storage), so a config asking for a
+    40000-wide transformer costs nothing here. Should the model code ever do something the meta device
     cannot (read a value back to Python), it is built for real: the limits bound what that costs.
     """
     from b23d.model.b23dnet import B23DNet
 
     try:
-        from torch._subclasses.fake_tensor import FakeTensorMode
-
-        with FakeTensorMode(allow_non_fake_inputs=True):
+        with torch.device("meta"):
             return {name: tuple(t.shape) for name, t in B23DNet(config).state_dict().items()}
-    except (ImportError, RuntimeError, NotImplementedError, TypeError):
+    except (RuntimeError, NotImplementedError, TypeError):
         return {name: tuple(t.shape) for name, t in B23DNet(config).state_dict().items()}
 
 

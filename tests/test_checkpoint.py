@@ -181,7 +181,7 @@ def test_weights_of_another_preset_are_named_in_one_line_before_building(tmp_pat
 
 def test_the_weights_check_needs_no_memory_for_a_huge_config(tmp_path):
     """A config within the limits but far wider than its tensors: the shape check builds the model with
-    fake tensors, so the process does not grow by the gigabytes a real build would take."""
+    the meta device, so the process does not grow by the gigabytes a real build would take."""
     path, config = _tiny_model_export(tmp_path)
     config["point_backbone"]["widths"] = [4096] * 4
     config["point_backbone"]["init_channels"] = 4096
