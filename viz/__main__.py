@@ -1,4 +1,4 @@
-"""``python -m viz``: the debugger's command line (record, gap, serve).
+"""``python -m viz``: the debugger's command line (record, gap, atlas, serve).
 
 Like ``b23d``, each sub-command is a module exposing ``add_arguments(parser)`` and ``main(args) -> int``,
 imported only when chosen.
@@ -13,6 +13,10 @@ from b23d.cli import dispatch
 COMMANDS: dict[str, tuple[str, str]] = {
     "record": ("viz.record", "write per-pair Rerun recordings that step through the pipeline"),
     "gap": ("viz.gap", "modality gap across checkpoints: t-SNE and MMD of image vs point features"),
+    "atlas": (
+        "viz.atlas",
+        "failure atlas: where each pair first fails, what a second checkpoint changed",
+    ),
     "serve": ("viz.serve", "open recordings in the browser viewer, on 127.0.0.1 only"),
 }
 

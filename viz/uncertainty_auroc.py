@@ -41,6 +41,20 @@ def _auroc(score: np.ndarray, positive: np.ndarray) -> float | None:
     return float(roc_auc_score(positive, score))
 
 
+def pooled_auroc(
+    variance: np.ndarray, scale: np.ndarray, wrong: np.ndarray
+) -> tuple[float | None, dict[str, float | None]]:
+    """AUROC of (K,) variances against (K,) bool ``wrong``, pooled over the (K,) scales after dividing each
+    scale's variances by their median, and per scale."""
+    normalised = variance.astype(np.float64)
+    per_scale = {}
+    for s in np.unique(scale):
+        at = scale == s
+        normalised[at] = variance[at] / np.median(variance[at])
+        per_scale[str(int(s))] = _auroc(variance[at], wrong[at])
+    return _auroc(normalised, wrong), per_scale
+
+
 def match_variances(trace) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(K,) variance of each coarse match's image patch, (K,) its scale, (K,) bool wrong."""
     layout, coarse = trace.layout, trace.coarse
@@ -80,19 +94,14 @@ def measure(
     variance, scale, is_wrong = (np.concatenate(x) for x in (variances, scales, wrong))
     keep = np.isfinite(variance)
     variance, scale, is_wrong = variance[keep], scale[keep], is_wrong[keep]
-    normalised = variance.copy()
-    per_scale = {}
-    for s in np.unique(scale):
-        at = scale == s
-        normalised[at] = variance[at] / np.median(variance[at])
-        per_scale[str(int(s))] = _auroc(variance[at], is_wrong[at])
+    pooled, per_scale = pooled_auroc(variance, scale, is_wrong)
     return AurocResult(
         checkpoint=str(checkpoint),
         split=split,
         pairs=count,
         matches=int(len(variance)),
         wrong=int(is_wrong.sum()),
-        auroc=_auroc(normalised, is_wrong),
+        auroc=pooled,
         auroc_per_scale=per_scale,
         mean_variance_correct=float(variance[~is_wrong].mean()) if (~is_wrong).any() else None,
         mean_variance_wrong=float(variance[is_wrong].mean()) if is_wrong.any() else None,

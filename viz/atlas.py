@@ -1,0 +1,807 @@
+"""The failure atlas: every pair of a split sorted by the first pipeline stage that went wrong.
+
+    python -m viz atlas --checkpoint CK [CK2] --data ROOT [--split test] [--out atlas.json]
+
+For each pair the checkpoint runs once (eval mode) and the ground truth judges each stage in pipeline
+order; the pair's class is the first stage that failed (docs/ATLAS.md has the reasoning and the
+measurements behind the default thresholds):
+
+1. ``no_overlap``: too small a share of the image's finest patches sees the cloud (a ground-truth patch
+   pair, :func:`b23d.losses.targets.build_patch_targets`); no matcher could do better, the data is at fault.
+2. ``coarse``: the patch inlier ratio (PIR) of the coarse matches is below ``min_patch_inlier_ratio``.
+3. ``fine``: the coarse matches are good but the fine inlier ratio (IR) is below ``min_inlier_ratio``
+   or fewer than ``min_correct_matches`` fine matches are inliers.
+4. ``pose``: enough correct fine matches, but PnP + RANSAC did not register (RMSE >= 0.1 m).
+5. ``registered``: the pair is registered; a registered pair is never a failure, whatever its figures.
+
+The per-pair figures are :func:`b23d.metrics.evaluate_output`'s (what ``b23d eval`` reports) and the
+coarse-match correctness of :func:`viz.correctness.evaluate_matches`. Next to them the atlas keeps the
+uncertainty layer's variance of every matched image patch, so it can say per class whether the paper's
+uncertainty flags the failing pairs, beside :mod:`viz.uncertainty_auroc`'s match-level AUROC.
+
+Measurements are thresholds-free and cached per pair under a content hash (checkpoint bytes, inference
+overrides, split metadata bytes, data root, split, pair): a rerun, or a rerun with other thresholds,
+reads them back without loading the model. :class:`Atlas` is the typed result with a JSON round trip
+(:meth:`Atlas.to_dict` / :meth:`Atlas.from_dict`), what the app's Atlas tab renders.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import hashlib
+import json
+import math
+import os
+from collections.abc import Callable, Iterable, Sequence
+from dataclasses import dataclass, field
+from enum import StrEnum
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+if TYPE_CHECKING:
+    from b23d.config import ModelConfig
+    from b23d.data.sample import PairSample
+    from b23d.model.outputs import B23DOutput
+
+ATLAS_VERSION = 1  # of the per-pair cache files and the JSON; bump when a measurement changes
+
+
+class Stage(StrEnum):
+    """A pair's class: the first stage that failed, in pipeline order, or ``registered``."""
+
+    NO_OVERLAP = "no_overlap"
+    COARSE = "coarse"
+    FINE = "fine"
+    POSE = "pose"
+    REGISTERED = "registered"
+
+
+STAGES: tuple[Stage, ...] = tuple(Stage)  # pipeline order: rows and columns of every table
+
+
+@dataclass(frozen=True)
+class AtlasThresholds:
+    """Where each stage counts as failed. A stage passes when its figure is *at least* the threshold.
+
+    The defaults are measured on the generated benchmark (docs/ATLAS.md, ``benchmarks/atlas_thresholds.py``):
+    each is a level below which no registered pair of the trained checkpoints fell.
+    """
+
+    min_overlap_fraction: float = 0.2  # share of the finest-grid image patches with a ground-truth partner
+    min_patch_inlier_ratio: float = 0.3  # PIR of the coarse matches
+    min_inlier_ratio: float = 0.03  # IR of the fine matches
+    min_correct_matches: int = 8  # fine matches that are IR inliers
+
+    def __post_init__(self) -> None:
+        for name in ("min_overlap_fraction", "min_patch_inlier_ratio", "min_inlier_ratio"):
+            value = getattr(self, name)
+            if not 0.0 <= value <= 1.0:
+                raise ValueError(f"{_option(name)} must be in [0, 1], got {value}")
+        if self.min_correct_matches < 0:
+            raise ValueError(f"{_option('min_correct_matches')} must be >= 0, got {self.min_correct_matches}")
+
+
+def _option(name: str) -> str:
+    return "--" + name.replace("_", "-")
+
+
+# ----------------------------------------------------------------------------- measurement of one pair
+
+
+@dataclass(frozen=True)
+class PairMeasurement:
+    """Everything the atlas needs of one pair under one checkpoint; no threshold applied (cached)."""
+
+    index: int  # position in the split's metadata
+    scene: str
+    image_file: str
+    overlap_patches: int  # finest-grid image patches with a ground-truth partner patch (overlap > 0)
+    grid_patches: int  # finest-grid image patches in all
+    patch_inlier_ratio: float  # PIR of the coarse matches (0 without matches)
+    inlier_ratio: float  # IR of the fine matches (0 without matches)
+    fine_matches: int
+    correct_matches: int  # fine matches that are IR inliers
+    ransac_inliers: int  # PnP + RANSAC inliers of the final pose (0 when it failed)
+    pose_success: bool
+    registered: bool  # RMSE < 0.1 m
+    rmse: float | None  # metres; None without a pose
+    rre: float | None  # degrees; None without a pose
+    rte: float | None  # metres; None without a pose
+    match_variances: tuple[float, ...] = ()  # (K,) variance of each coarse match's image patch; empty: none
+    match_scales: tuple[int, ...] = ()  # (K,) scale of each coarse match's image patch
+    match_correct: tuple[bool, ...] = ()  # (K,) the coarse match is a ground-truth patch pair
+
+    @property
+    def overlap_fraction(self) -> float:
+        return self.overlap_patches / self.grid_patches if self.grid_patches else 0.0
+
+    @property
+    def mean_variance(self) -> float | None:
+        """Mean variance of the matched image patches (channel mean, each on its own scale's map)."""
+        return float(np.mean(self.match_variances)) if self.match_variances else None
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, values: dict[str, Any]) -> PairMeasurement:
+        values = dict(values)
+        values["match_variances"] = tuple(float(v) for v in values.get("match_variances", ()))
+        values["match_scales"] = tuple(int(v) for v in values.get("match_scales", ()))
+        values["match_correct"] = tuple(bool(v) for v in values.get("match_correct", ()))
+        return cls(**values)
+
+
+def _finite_or_none(value: float) -> float | None:
+    return float(value) if math.isfinite(value) else None
+
+
+def match_variances(output: B23DOutput) -> tuple[np.ndarray, np.ndarray] | None:
+    """(K,) variance of each coarse match's image patch on its scale's map and (K,) that scale, or None
+    when a matched scale has no uncertainty layer (the BL and M1 ablations have none at all)."""
+    coarse, layout = output.coarse, output.layout
+    scales = coarse.scales.cpu().numpy()
+    tokens = coarse.image_indices.cpu().numpy()
+    variance = np.full(len(tokens), np.nan)
+    for scale, maps in enumerate(output.variance_maps):
+        at = scales == scale
+        if maps is None:
+            if at.any():
+                return None
+            continue
+        variance[at] = maps.detach().cpu().numpy().ravel()[tokens[at] - layout.offsets[scale]]
+    return variance, scales
+
+
+def measure_pair(sample: PairSample, output: B23DOutput, config: ModelConfig) -> PairMeasurement:
+    """The atlas's measurement of one pair from the model's ``output`` and the sample's ground truth."""
+    from viz.correctness import evaluate_matches
+
+    judged = evaluate_matches(sample, output, config)
+    metrics = judged.metrics
+    layout = output.layout
+    targets = judged.patch_targets
+    finest = targets.image_indices[targets.overlaps > 0].cpu().numpy()
+    finest = finest[finest < layout.offsets[1]]
+    estimate = output.pose_estimate
+    variances = match_variances(output)
+    return PairMeasurement(
+        index=int(sample.index),
+        scene=str(sample.scene_name),
+        image_file=str(sample.image_file),
+        overlap_patches=int(len(np.unique(finest))),
+        grid_patches=int(layout.offsets[1]),
+        patch_inlier_ratio=float(metrics.patch_inlier_ratio or 0.0),
+        inlier_ratio=float(metrics.inlier_ratio),
+        fine_matches=int(metrics.num_correspondences),
+        correct_matches=int(judged.fine_correct.sum()),
+        ransac_inliers=0 if estimate is None or not estimate.success else int(estimate.num_inliers),
+        pose_success=bool(metrics.pose_success),
+        registered=bool(metrics.registered),
+        rmse=_finite_or_none(metrics.rmse),
+        rre=_finite_or_none(metrics.rre),
+        rte=_finite_or_none(metrics.rte),
+        match_variances=() if variances is None else tuple(float(v) for v in variances[0]),
+        match_scales=tuple(int(s) for s in output.coarse.scales.cpu().numpy()),
+        match_correct=tuple(bool(c) for c in judged.coarse_correct),
+    )
+
+
+def classify(pair: PairMeasurement, thresholds: AtlasThresholds = AtlasThresholds()) -> Stage:
+    """The first stage ``pair`` failed under ``thresholds``, or :attr:`Stage.REGISTERED`."""
+    if pair.registered:
+        return Stage.REGISTERED
+    if pair.overlap_fraction < thresholds.min_overlap_fraction:
+        return Stage.NO_OVERLAP
+    if pair.patch_inlier_ratio < thresholds.min_patch_inlier_ratio:
+        return Stage.COARSE
+    if (
+        pair.inlier_ratio < thresholds.min_inlier_ratio
+        or pair.correct_matches < thresholds.min_correct_matches
+    ):
+        return Stage.FINE
+    return Stage.POSE
+
+
+# ----------------------------------------------------------------------------- the per-pair cache
+
+
+def default_cache_dir() -> Path:
+    """``$XDG_CACHE_HOME/b23d/atlas`` (``~/.cache/b23d/atlas``)."""
+    return Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "b23d" / "atlas"
+
+
+def run_key(checkpoint_sha256: str, data: Path, split: str, metadata_sha256: str, overrides: dict) -> str:
+    """Content hash of everything a checkpoint's measurements on a split depend on."""
+    fields = {
+        "version": ATLAS_VERSION,
+        "checkpoint": checkpoint_sha256,
+        "overrides": overrides,
+        "metadata": metadata_sha256,
+        "data": str(Path(data).resolve()),
+        "split": split,
+    }
+    return hashlib.sha256(json.dumps(fields, sort_keys=True).encode()).hexdigest()
+
+
+class MeasurementCache:
+    """Per-pair measurements as JSON under ``<folder>/<run key>/<index>.json``, written atomically; an
+    unreadable file, or one of another version, is a miss."""
+
+    def __init__(self, folder: str | Path) -> None:
+        self.folder = Path(folder)
+
+    def path(self, key: str, index: int) -> Path:
+        return self.folder / key[:32] / f"{index:05d}.json"
+
+    def load(self, key: str, index: int) -> PairMeasurement | None:
+        path = self.path(key, index)
+        try:
+            payload = json.loads(path.read_text(encoding="utf-8"))
+            if payload.get("version") != ATLAS_VERSION or payload.get("key") != key:
+                return None
+            return PairMeasurement.from_dict(payload["pair"])
+        except (OSError, ValueError, KeyError, TypeError):
+            return None
+
+    def save(self, key: str, pair: PairMeasurement) -> Path:
+        from b23d.fileio import atomic_write_text
+
+        payload = {"version": ATLAS_VERSION, "key": key, "pair": pair.to_dict()}
+        return atomic_write_text(self.path(key, pair.index), json.dumps(payload))
+
+
+# ----------------------------------------------------------------------------- one checkpoint on a split
+
+
+@dataclass
+class CheckpointMeasurements:
+    """A checkpoint's measurements on every pair of a split, in split order."""
+
+    checkpoint: str
+    label: str  # "<run> step N"
+    sha256: str
+    step: int
+    ablation: str
+    pairs: list[PairMeasurement]
+    computed: int = 0  # pairs the model ran on in this call (the rest came from the cache)
+
+
+def measure_checkpoint(
+    checkpoint: str | Path,
+    data: str | Path,
+    split: str = "test",
+    *,
+    cache: MeasurementCache | None = None,
+    device: str = "cpu",
+    limit: int | None = None,
+    overrides: dict[str, Any] | None = None,
+    progress: bool = True,
+) -> CheckpointMeasurements:
+    """Measure every pair of ``split`` (the first ``limit``) under ``checkpoint``; cached pairs are read
+    back, and the model is loaded only when a pair is missing."""
+    from tqdm import tqdm
+
+    from b23d.checkpoint import load_checkpoint
+    from b23d.data import PairDataset
+    from viz.checkpoints import checkpoint_label, file_sha256, pick_device
+
+    checkpoint = Path(checkpoint)
+    overrides = dict(overrides or {})
+    header = load_checkpoint(checkpoint)  # reads the config without building the model
+    config = header.config
+    dataset = PairDataset(
+        data, split, image_size=config.image_size, max_points=config.point_backbone.max_points
+    )
+    if len(dataset) == 0:
+        raise ValueError(f"--data: {data}: split {split!r} has no pairs")
+    digest = file_sha256(checkpoint)
+    key = run_key(digest, Path(data), split, file_sha256(dataset.metadata_file), overrides)
+    count = len(dataset) if limit is None else min(limit, len(dataset))
+    model = None
+    pairs: list[PairMeasurement] = []
+    computed = 0
+    label = checkpoint_label(checkpoint, header.step)
+    for index in tqdm(range(count), desc=f"atlas {label}", disable=not progress, dynamic_ncols=True):
+        pair = cache.load(key, index) if cache is not None else None
+        if pair is None:
+            if model is None:
+                from b23d.checkpoint import model_from_checkpoint
+
+                model, loaded = model_from_checkpoint(checkpoint, pick_device(device), overrides)
+                config = loaded.config
+            sample = dataset[index]
+            output = model.predict(sample.to(next(model.parameters()).device))
+            pair = measure_pair(sample, output.cpu(), config)
+            computed += 1
+            if cache is not None:
+                cache.save(key, pair)
+        pairs.append(pair)
+    return CheckpointMeasurements(
+        checkpoint=str(checkpoint),
+        label=label,
+        sha256=digest,
+        step=header.step,
+        ablation=config.ablation,
+        pairs=pairs,
+        computed=computed,
+    )
+
+
+# ----------------------------------------------------------------------------- the atlas of a checkpoint
+
+
+@dataclass(frozen=True)
+class AtlasRow:
+    """One line of the per-pair table."""
+
+    index: int
+    scene: str
+    image_file: str
+    stage: Stage
+    overlap_fraction: float
+    patch_inlier_ratio: float
+    inlier_ratio: float
+    fine_matches: int
+    correct_matches: int
+    ransac_inliers: int
+    rmse: float | None
+    registered: bool
+    mean_variance: float | None  # of the matched image patches; None without an uncertainty layer
+    normalised_variance: float | None  # the same after dividing each scale by its median over the split
+
+
+@dataclass(frozen=True)
+class Uncertainty:
+    """The paper's uncertainty claim on this checkpoint: do failing matches and pairs carry more variance?"""
+
+    match_auroc: float | None  # wrong coarse match vs its patch's variance (viz.uncertainty_auroc's pooling)
+    match_auroc_per_scale: dict[str, float | None]
+    coarse_failure_auroc: float | None  # pair failing at the coarse stage vs its normalised mean variance
+    mean_variance: dict[str, float | None]  # per class, mean over its pairs of the raw mean variance
+    normalised_variance: dict[str, float | None]  # per class, of the normalised mean variance
+
+
+@dataclass(frozen=True)
+class CheckpointAtlas:
+    checkpoint: str
+    label: str
+    sha256: str
+    step: int
+    ablation: str
+    counts: dict[str, int]  # per class, over the split (every class present, in pipeline order)
+    counts_per_scene: dict[str, dict[str, int]]  # scene -> class -> pairs
+    rows: list[AtlasRow]
+    uncertainty: Uncertainty | None  # None for a model without an uncertainty layer
+
+    def stages(self) -> dict[int, Stage]:
+        """Pair index -> class."""
+        return {row.index: row.stage for row in self.rows}
+
+
+def _zero_counts() -> dict[str, int]:
+    return {stage.value: 0 for stage in STAGES}
+
+
+def _mean_or_none(values: Iterable[float | None]) -> float | None:
+    kept = [v for v in values if v is not None]
+    return float(np.mean(kept)) if kept else None
+
+
+def _scale_medians(pairs: Sequence[PairMeasurement]) -> dict[int, float]:
+    """Median variance of the matched patches per scale over the split (their ranges differ by decades)."""
+    variance = np.array([v for p in pairs for v in p.match_variances], dtype=np.float64)
+    scales = np.array([s for p in pairs if p.match_variances for s in p.match_scales], dtype=np.int64)
+    return {int(s): float(np.median(variance[scales == s])) for s in np.unique(scales)}
+
+
+def build_checkpoint_atlas(
+    measured: CheckpointMeasurements, thresholds: AtlasThresholds = AtlasThresholds()
+) -> CheckpointAtlas:
+    """Classify every pair and gather the counts, the table and the uncertainty figures."""
+    from viz.uncertainty_auroc import pooled_auroc
+
+    pairs = measured.pairs
+    has_variance = any(p.match_variances for p in pairs)
+    medians = _scale_medians(pairs) if has_variance else {}
+
+    def normalised(pair: PairMeasurement) -> float | None:
+        if not pair.match_variances:
+            return None
+        scale = np.array([medians[s] for s in pair.match_scales])
+        return float(np.mean(np.asarray(pair.match_variances) / np.where(scale > 0, scale, 1.0)))
+
+    rows = [
+        AtlasRow(
+            index=p.index,
+            scene=p.scene,
+            image_file=p.image_file,
+            stage=classify(p, thresholds),
+            overlap_fraction=p.overlap_fraction,
+            patch_inlier_ratio=p.patch_inlier_ratio,
+            inlier_ratio=p.inlier_ratio,
+            fine_matches=p.fine_matches,
+            correct_matches=p.correct_matches,
+            ransac_inliers=p.ransac_inliers,
+            rmse=p.rmse,
+            registered=p.registered,
+            mean_variance=p.mean_variance,
+            normalised_variance=normalised(p),
+        )
+        for p in pairs
+    ]
+    counts = _zero_counts()
+    per_scene: dict[str, dict[str, int]] = {}
+    for row in rows:
+        counts[row.stage] += 1
+        per_scene.setdefault(row.scene, _zero_counts())[row.stage] += 1
+
+    uncertainty = None
+    if has_variance:
+        with_variance = [p for p in pairs if p.match_variances]
+        variance = np.concatenate([p.match_variances for p in with_variance])
+        scales = np.concatenate([p.match_scales for p in with_variance]).astype(np.int64)
+        wrong = ~np.concatenate([p.match_correct for p in with_variance]).astype(bool)
+        match_auroc, per_scale = pooled_auroc(variance, scales, wrong)
+        # Pair level: among pairs that reached the coarse stage, does more variance mean a coarse failure?
+        judged = [r for r in rows if r.stage != Stage.NO_OVERLAP and r.normalised_variance is not None]
+        coarse_failure_auroc, _ = pooled_auroc(
+            np.array([r.normalised_variance for r in judged]),
+            np.zeros(len(judged), dtype=np.int64),
+            np.array([r.stage == Stage.COARSE for r in judged], dtype=bool),
+        )
+        uncertainty = Uncertainty(
+            match_auroc=match_auroc,
+            match_auroc_per_scale=per_scale,
+            coarse_failure_auroc=coarse_failure_auroc,
+            mean_variance={
+                s.value: _mean_or_none(r.mean_variance for r in rows if r.stage == s) for s in STAGES
+            },
+            normalised_variance={
+                s.value: _mean_or_none(r.normalised_variance for r in rows if r.stage == s) for s in STAGES
+            },
+        )
+    return CheckpointAtlas(
+        checkpoint=measured.checkpoint,
+        label=measured.label,
+        sha256=measured.sha256,
+        step=measured.step,
+        ablation=measured.ablation,
+        counts=counts,
+        counts_per_scene=dict(sorted(per_scene.items())),
+        rows=rows,
+        uncertainty=uncertainty,
+    )
+
+
+# ----------------------------------------------------------------------------- two checkpoints compared
+
+
+@dataclass(frozen=True)
+class Transition:
+    """How the pairs' classes moved from checkpoint ``before`` to ``after``."""
+
+    before: str  # label
+    after: str
+    matrix: dict[str, dict[str, int]]  # before class -> after class -> pairs
+    fixed: list[int]  # pair indices: not registered before, registered after
+    broken: list[int]  # registered before, not after
+    moved: list[int]  # failing in both, at another stage
+    unchanged: int  # pairs in the same class in both
+
+
+def transition(before: CheckpointAtlas, after: CheckpointAtlas) -> Transition:
+    """The class-to-class transition matrix of two atlases of the same pairs."""
+    first, second = before.stages(), after.stages()
+    if first.keys() != second.keys():
+        raise ValueError(
+            f"the two checkpoints were measured on different pairs ({len(first)} vs {len(second)})"
+        )
+    matrix = {stage.value: _zero_counts() for stage in STAGES}
+    fixed, broken, moved, unchanged = [], [], [], 0
+    for index in sorted(first):
+        a, b = first[index], second[index]
+        matrix[a][b] += 1
+        if a == b:
+            unchanged += 1
+        elif b == Stage.REGISTERED:
+            fixed.append(index)
+        elif a == Stage.REGISTERED:
+            broken.append(index)
+        else:
+            moved.append(index)
+    return Transition(before.label, after.label, matrix, fixed, broken, moved, unchanged)
+
+
+# ----------------------------------------------------------------------------- the atlas and its JSON
+
+
+@dataclass(frozen=True)
+class Atlas:
+    """The failure atlas of one or two checkpoints on one split: what ``--out`` holds."""
+
+    data: str
+    split: str
+    thresholds: AtlasThresholds
+    checkpoints: list[CheckpointAtlas]
+    transition: Transition | None = None  # with two checkpoints: first -> second
+    version: int = field(default=ATLAS_VERSION)
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-able: ``{"version", "data", "split", "thresholds", "stages", "checkpoints", "transition"}``;
+        each checkpoint has ``counts``, ``counts_per_scene``, ``rows`` and ``uncertainty``."""
+        return {
+            "version": self.version,
+            "data": self.data,
+            "split": self.split,
+            "stages": [s.value for s in STAGES],
+            "thresholds": dataclasses.asdict(self.thresholds),
+            "checkpoints": [dataclasses.asdict(c) for c in self.checkpoints],
+            "transition": None if self.transition is None else dataclasses.asdict(self.transition),
+        }
+
+    @classmethod
+    def from_dict(cls, values: dict[str, Any]) -> Atlas:
+        if values.get("version") != ATLAS_VERSION:
+            raise ValueError(f"atlas version {values.get('version')!r}, this code reads {ATLAS_VERSION}")
+        checkpoints = []
+        for c in values["checkpoints"]:
+            rows = [AtlasRow(**{**r, "stage": Stage(r["stage"])}) for r in c["rows"]]
+            u = c["uncertainty"]
+            checkpoints.append(
+                CheckpointAtlas(**{**c, "rows": rows, "uncertainty": None if u is None else Uncertainty(**u)})
+            )
+        t = values.get("transition")
+        return cls(
+            data=values["data"],
+            split=values["split"],
+            thresholds=AtlasThresholds(**values["thresholds"]),
+            checkpoints=checkpoints,
+            transition=None if t is None else Transition(**t),
+        )
+
+    def write(self, path: str | Path) -> Path:
+        from b23d.fileio import atomic_write_text
+
+        return atomic_write_text(path, json.dumps(self.to_dict(), indent=1) + "\n")
+
+    @classmethod
+    def read(cls, path: str | Path) -> Atlas:
+        path = Path(path)
+        try:
+            return cls.from_dict(json.loads(path.read_text(encoding="utf-8")))
+        except (ValueError, KeyError, TypeError) as error:
+            raise ValueError(f"{path}: not an atlas file ({error})") from None
+
+
+def build_atlas(
+    checkpoints: Sequence[str | Path],
+    data: str | Path,
+    split: str = "test",
+    thresholds: AtlasThresholds = AtlasThresholds(),
+    *,
+    cache: MeasurementCache | None = None,
+    device: str = "cpu",
+    limit: int | None = None,
+    overrides: dict[str, Any] | None = None,
+    progress: bool = True,
+    on_measured: Callable[[CheckpointMeasurements], None] | None = None,
+) -> Atlas:
+    """The atlas of one or two checkpoints (two: with the transition from the first to the second)."""
+    if not 1 <= len(checkpoints) <= 2:
+        raise ValueError(f"--checkpoint: give one or two checkpoints, got {len(checkpoints)}")
+    atlases = []
+    for path in checkpoints:
+        measured = measure_checkpoint(
+            path,
+            data,
+            split,
+            cache=cache,
+            device=device,
+            limit=limit,
+            overrides=overrides,
+            progress=progress,
+        )
+        if on_measured is not None:
+            on_measured(measured)
+        atlases.append(build_checkpoint_atlas(measured, thresholds))
+    return Atlas(
+        data=str(data),
+        split=split,
+        thresholds=thresholds,
+        checkpoints=atlases,
+        transition=transition(*atlases) if len(atlases) == 2 else None,
+    )
+
+
+# ----------------------------------------------------------------------------- text report
+
+
+def _cell(value: float | None, digits: int = 3) -> str:
+    return "-" if value is None else f"{value:.{digits}g}"
+
+
+def format_atlas(atlas: Atlas) -> str:
+    """The printed summary: per checkpoint the class counts per scene and the variance per class, then
+    the transition matrix."""
+    names = [s.value for s in STAGES]
+    width = max(len(n) for n in names) + 2
+    lines = []
+    for c in atlas.checkpoints:
+        scenes = list(c.counts_per_scene)
+        columns = [*scenes, "all"]
+        col = max(8, *(len(s) + 2 for s in columns))
+        lines += ["", f"{c.label} ({c.ablation}) on {atlas.split}: {sum(c.counts.values())} pairs"]
+        lines.append(f"{'class':<{width}}" + "".join(f"{s:>{col}}" for s in columns))
+        for name in names:
+            values = [c.counts_per_scene[s][name] for s in scenes] + [c.counts[name]]
+            lines.append(f"{name:<{width}}" + "".join(f"{v:>{col}}" for v in values))
+        u = c.uncertainty
+        if u is None:
+            lines.append("no uncertainty layer: no variance figures")
+            continue
+        lines.append(
+            "mean patch variance per class (raw / normalised per scale): "
+            + ", ".join(f"{n} {_cell(u.mean_variance[n])} / {_cell(u.normalised_variance[n])}" for n in names)
+        )
+        lines.append(
+            f"AUROC of variance: wrong coarse match {_cell(u.match_auroc)}, "
+            f"pair failing at the coarse stage {_cell(u.coarse_failure_auroc)}"
+        )
+    t = atlas.transition
+    if t is not None:
+        lines += ["", f"transition {t.before} -> {t.after} (rows: before, columns: after)"]
+        lines.append(f"{'':<{width}}" + "".join(f"{n:>{width}}" for n in names))
+        for name in names:
+            lines.append(f"{name:<{width}}" + "".join(f"{t.matrix[name][m]:>{width}}" for m in names))
+        lines.append(
+            f"fixed {len(t.fixed)}, broken {len(t.broken)}, moved between failures {len(t.moved)}, "
+            f"unchanged {t.unchanged}"
+        )
+    return "\n".join(lines[1:])
+
+
+# ----------------------------------------------------------------------------- command line
+
+_DEFAULTS = AtlasThresholds()
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "--checkpoint",
+        required=True,
+        nargs="+",
+        type=Path,
+        metavar="CK",
+        help="one checkpoint (.pt or .safetensors), or two to compare (the transition goes first -> second)",
+    )
+    parser.add_argument("--data", required=True, type=Path, help="prepared data root (metadata/, data/)")
+    parser.add_argument("--split", default="test", help="split to classify (default test)")
+    parser.add_argument("--out", type=Path, default=None, help="write the atlas as JSON")
+    parser.add_argument(
+        "--cache", type=Path, default=None, help="per-pair measurement cache (default ~/.cache/b23d/atlas)"
+    )
+    parser.add_argument("--no-cache", action="store_true", help="measure every pair, keep nothing")
+    parser.add_argument("--device", default="cpu", help="cpu, cuda, ... or auto")
+    parser.add_argument("--limit", type=int, default=None, help="only the first N pairs")
+    parser.add_argument(
+        "--override",
+        action="append",
+        default=[],
+        metavar="SECTION__FIELD=VALUE",
+        help="change an inference setting, e.g. matching__fine_min_similarity=0 (JSON values)",
+    )
+    parser.add_argument(
+        "--min-overlap-fraction",
+        type=float,
+        default=_DEFAULTS.min_overlap_fraction,
+        help="no_overlap below this share of finest-grid image patches with a ground-truth partner "
+        f"(default {_DEFAULTS.min_overlap_fraction})",
+    )
+    parser.add_argument(
+        "--min-patch-inlier-ratio",
+        type=float,
+        default=_DEFAULTS.min_patch_inlier_ratio,
+        help=f"coarse below this patch inlier ratio (default {_DEFAULTS.min_patch_inlier_ratio})",
+    )
+    parser.add_argument(
+        "--min-inlier-ratio",
+        type=float,
+        default=_DEFAULTS.min_inlier_ratio,
+        help=f"fine below this fine inlier ratio (default {_DEFAULTS.min_inlier_ratio})",
+    )
+    parser.add_argument(
+        "--min-correct-matches",
+        type=int,
+        default=_DEFAULTS.min_correct_matches,
+        help=f"fine below this many correct fine matches (default {_DEFAULTS.min_correct_matches})",
+    )
+    parser.add_argument("--no-progress", action="store_true")
+
+
+def main(args: argparse.Namespace) -> int:
+    from b23d.checkpoint import CheckpointError
+    from b23d.config import parse_overrides
+    from b23d.data.dataset import metadata_path
+
+    # Every input is checked before the first pair runs, so a mistake costs no time.
+    thresholds = AtlasThresholds(
+        min_overlap_fraction=args.min_overlap_fraction,
+        min_patch_inlier_ratio=args.min_patch_inlier_ratio,
+        min_inlier_ratio=args.min_inlier_ratio,
+        min_correct_matches=args.min_correct_matches,
+    )
+    if len(args.checkpoint) > 2:
+        raise ValueError(f"--checkpoint: give one or two checkpoints, got {len(args.checkpoint)}")
+    for path in args.checkpoint:
+        if not path.is_file():
+            raise ValueError(f"--checkpoint: {path} not found")
+    if not (args.data / "metadata").is_dir():
+        raise ValueError(f"--data: {args.data} is not a prepared root (no metadata/ folder)")
+    try:
+        metadata_path(args.data, args.split)
+    except FileNotFoundError:
+        folder = args.data / "metadata"
+        known = sorted({p.name.removesuffix(".pkl").removesuffix("-full") for p in folder.glob("*.pkl")})
+        raise ValueError(
+            f"--split: no split {args.split!r} in {folder} (it has: {', '.join(known) or 'none'})"
+        ) from None
+    if args.limit is not None and args.limit <= 0:
+        raise ValueError(f"--limit must be positive, got {args.limit}")
+    if args.out is not None and args.out.is_dir():
+        raise ValueError(f"--out: {args.out} is a folder; give a file name such as atlas.json")
+    cache = None if args.no_cache else MeasurementCache(args.cache or default_cache_dir())
+
+    def report(measured: CheckpointMeasurements) -> None:
+        reused = len(measured.pairs) - measured.computed
+        print(f"{measured.label}: {measured.computed} pairs measured, {reused} from the cache")
+
+    try:
+        atlas = build_atlas(
+            args.checkpoint,
+            args.data,
+            args.split,
+            thresholds,
+            cache=cache,
+            device=args.device,
+            limit=args.limit,
+            overrides=parse_overrides(args.override),
+            progress=not args.no_progress,
+            on_measured=report,
+        )
+    except CheckpointError as error:
+        raise ValueError(str(error)) from None
+    print(format_atlas(atlas))
+    if args.out is not None:
+        atlas.write(args.out)
+        print(f"wrote {args.out}")
+    return 0
+
+
+__all__ = [
+    "ATLAS_VERSION",
+    "STAGES",
+    "Atlas",
+    "AtlasRow",
+    "AtlasThresholds",
+    "CheckpointAtlas",
+    "CheckpointMeasurements",
+    "MeasurementCache",
+    "PairMeasurement",
+    "Stage",
+    "Transition",
+    "Uncertainty",
+    "build_atlas",
+    "build_checkpoint_atlas",
+    "classify",
+    "default_cache_dir",
+    "format_atlas",
+    "match_variances",
+    "measure_checkpoint",
+    "measure_pair",
+    "run_key",
+    "transition",
+]
