@@ -13,6 +13,7 @@ import pytest
 
 from viz.atlas import (
     STAGES,
+    STEPPER_STAGE,
     Atlas,
     AtlasThresholds,
     CheckpointMeasurements,
@@ -29,7 +30,8 @@ from viz.atlas import (
 
 pytest_plugins = ["tests.viz_support"]
 
-ASSETS = Path(__file__).resolve().parents[1] / "assets"
+ROOT = Path(__file__).resolve().parents[1]
+ASSETS = ROOT / "assets"
 # Thresholds exactly representable in binary, so "at the threshold" is exact.
 THRESHOLDS = AtlasThresholds(
     min_overlap_fraction=0.25, min_patch_inlier_ratio=0.5, min_inlier_ratio=0.125, min_correct_matches=8
@@ -118,6 +120,20 @@ def test_the_first_failing_stage_wins():
     assert classify(dataclasses.replace(everything_wrong, overlap_patches=80), THRESHOLDS) == Stage.COARSE
     coarse_ok = measurement(inlier_ratio=0.0, correct_matches=0)
     assert classify(coarse_ok, THRESHOLDS) == Stage.FINE
+
+
+def test_every_class_opens_a_stage_of_the_pipeline_stepper():
+    from viz.record import STAGES as STEPPER
+
+    assert set(STEPPER_STAGE) == set(STAGES)
+    assert all(name in STEPPER for name in STEPPER_STAGE.values())
+
+
+def test_the_default_thresholds_are_the_documented_ones():
+    documented = (ROOT / "docs" / "ATLAS.md").read_text(encoding="utf-8")
+    for field in dataclasses.fields(AtlasThresholds):
+        option = "--" + field.name.replace("_", "-")
+        assert f"`{option}` | {field.default} |" in documented, option
 
 
 def test_a_pair_without_any_grid_patch_has_no_overlap():
@@ -402,6 +418,19 @@ def test_cli_bad_input_is_one_line_and_keeps_an_existing_out(
     assert len(lines) == 1 and lines[0].startswith("viz atlas: error: "), captured.err
     assert needle.format(tmp=tmp_path) in lines[0]
     assert out.read_text() == "an earlier atlas"
+
+
+def test_cli_names_an_unreadable_second_checkpoint_before_measuring(
+    viz_checkpoints, tiny_prepared, tmp_path, capsys
+):
+    junk = tmp_path / "junk.pt"
+    junk.write_bytes(b"not a checkpoint")
+    cache = tmp_path / "cache"
+    argv = ["--checkpoint", str(viz_checkpoints[0]), str(junk), "--data", str(tiny_prepared)]
+    assert run_cli(*argv, "--cache", str(cache)) == 1
+    lines = capsys.readouterr().err.strip().splitlines()
+    assert len(lines) == 1 and f"{junk}: " in lines[0], lines
+    assert not cache.exists()  # nothing ran
 
 
 def test_cli_refuses_three_checkpoints(viz_checkpoints, tiny_prepared, capsys):

@@ -61,19 +61,31 @@ class Stage(StrEnum):
 
 STAGES: tuple[Stage, ...] = tuple(Stage)  # pipeline order: rows and columns of every table
 
+# The stage of the pipeline stepper (viz.record.STAGES) that shows why a pair of each class failed.
+STEPPER_STAGE: dict[Stage, str] = {
+    Stage.NO_OVERLAP: "inputs",
+    Stage.COARSE: "coarse matches",
+    Stage.FINE: "fine matches",
+    Stage.POSE: "RANSAC inliers",
+    Stage.REGISTERED: "pose and metrics",
+}
+
 
 @dataclass(frozen=True)
 class AtlasThresholds:
     """Where each stage counts as failed. A stage passes when its figure is *at least* the threshold.
 
-    The defaults are measured on the generated benchmark (docs/ATLAS.md, ``benchmarks/atlas_thresholds.py``):
-    each is a level below which no registered pair of the trained checkpoints fell.
+    Each default is the level a stage's output needs for the next stage to have a chance, measured on the
+    generated benchmark (docs/ATLAS.md, ``benchmarks/atlas_thresholds.py``): with less overlap no pair's
+    coarse matching reached the PIR threshold; below PIR 0.5 no pair's fine matching reached the IR
+    threshold; IR 0.1 is where 50 000 RANSAC draws of 4 matches find an all-inlier sample with 99 %
+    confidence (and the paper's FMR threshold); no pair with fewer correct fine matches registered.
     """
 
     min_overlap_fraction: float = 0.2  # share of the finest-grid image patches with a ground-truth partner
-    min_patch_inlier_ratio: float = 0.3  # PIR of the coarse matches
-    min_inlier_ratio: float = 0.03  # IR of the fine matches
-    min_correct_matches: int = 8  # fine matches that are IR inliers
+    min_patch_inlier_ratio: float = 0.5  # PIR of the coarse matches
+    min_inlier_ratio: float = 0.1  # IR of the fine matches
+    min_correct_matches: int = 6  # fine matches that are IR inliers
 
     def __post_init__(self) -> None:
         for name in ("min_overlap_fraction", "min_patch_inlier_ratio", "min_inlier_ratio"):
@@ -723,7 +735,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def main(args: argparse.Namespace) -> int:
-    from b23d.checkpoint import CheckpointError
+    from b23d.checkpoint import load_checkpoint
     from b23d.config import parse_overrides
     from b23d.data.dataset import metadata_path
 
@@ -739,6 +751,7 @@ def main(args: argparse.Namespace) -> int:
     for path in args.checkpoint:
         if not path.is_file():
             raise ValueError(f"--checkpoint: {path} not found")
+        load_checkpoint(path)  # an unreadable one raises CheckpointError (a ValueError) with its one line
     if not (args.data / "metadata").is_dir():
         raise ValueError(f"--data: {args.data} is not a prepared root (no metadata/ folder)")
     try:
@@ -759,21 +772,18 @@ def main(args: argparse.Namespace) -> int:
         reused = len(measured.pairs) - measured.computed
         print(f"{measured.label}: {measured.computed} pairs measured, {reused} from the cache")
 
-    try:
-        atlas = build_atlas(
-            args.checkpoint,
-            args.data,
-            args.split,
-            thresholds,
-            cache=cache,
-            device=args.device,
-            limit=args.limit,
-            overrides=parse_overrides(args.override),
-            progress=not args.no_progress,
-            on_measured=report,
-        )
-    except CheckpointError as error:
-        raise ValueError(str(error)) from None
+    atlas = build_atlas(
+        args.checkpoint,
+        args.data,
+        args.split,
+        thresholds,
+        cache=cache,
+        device=args.device,
+        limit=args.limit,
+        overrides=parse_overrides(args.override),
+        progress=not args.no_progress,
+        on_measured=report,
+    )
     print(format_atlas(atlas))
     if args.out is not None:
         atlas.write(args.out)
@@ -784,6 +794,7 @@ def main(args: argparse.Namespace) -> int:
 __all__ = [
     "ATLAS_VERSION",
     "STAGES",
+    "STEPPER_STAGE",
     "Atlas",
     "AtlasRow",
     "AtlasThresholds",
