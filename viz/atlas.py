@@ -82,7 +82,7 @@ class AtlasThresholds:
     confidence (and the paper's FMR threshold); no pair with fewer correct fine matches registered.
     """
 
-    min_overlap_fraction: float = 0.2  # share of the finest-grid image patches with a ground-truth partner
+    min_overlap_fraction: float = 0.6  # share of the finest-grid image patches with a ground-truth partner
     min_patch_inlier_ratio: float = 0.5  # PIR of the coarse matches
     min_inlier_ratio: float = 0.1  # IR of the fine matches
     min_correct_matches: int = 6  # fine matches that are IR inliers
