@@ -308,9 +308,17 @@ def test_each_match_takes_the_variance_of_its_own_patch(viz_model, tiny_prepared
 
 
 def test_transition_of_two_small_models(viz_checkpoints, tiny_prepared, single_thread, tmp_path):
+    seen = []
     atlas = build_atlas(
-        viz_checkpoints, tiny_prepared, "test", cache=MeasurementCache(tmp_path), limit=4, progress=False
+        viz_checkpoints,
+        tiny_prepared,
+        "test",
+        cache=MeasurementCache(tmp_path),
+        limit=4,
+        progress=False,
+        on_pair=lambda done, count: seen.append((done, count)),
     )
+    assert seen == [(done, 4) for done in range(1, 5)] * 2
     first, second = atlas.checkpoints
     t = atlas.transition
     assert sum(first.counts.values()) == sum(second.counts.values()) == 4

@@ -6,8 +6,8 @@ For each pair the checkpoint runs once (eval mode) and the ground truth judges e
 order; the pair's class is the first stage that failed (docs/ATLAS.md has the reasoning and the
 measurements behind the default thresholds):
 
-1. ``no_overlap``: too small a share of the image's finest patches sees the cloud (a ground-truth patch
-   pair, :func:`b23d.losses.targets.build_patch_targets`); no matcher could do better, the data is at fault.
+1. ``no_overlap``: too small a share of the image's finest patches sees the cloud (has a ground-truth
+   partner patch, :func:`b23d.losses.targets.build_patch_targets`): the data, not the model, failed.
 2. ``coarse``: the patch inlier ratio (PIR) of the coarse matches is below ``min_patch_inlier_ratio``.
 3. ``fine``: the coarse matches are good but the fine inlier ratio (IR) is below ``min_inlier_ratio``
    or fewer than ``min_correct_matches`` fine matches are inliers.
@@ -292,9 +292,11 @@ def measure_checkpoint(
     limit: int | None = None,
     overrides: dict[str, Any] | None = None,
     progress: bool = True,
+    on_pair: Callable[[int, int], None] | None = None,
 ) -> CheckpointMeasurements:
     """Measure every pair of ``split`` (the first ``limit``) under ``checkpoint``; cached pairs are read
-    back, and the model is loaded only when a pair is missing."""
+    back, and the model is loaded only when a pair is missing. ``on_pair(done, count)`` follows the
+    progress (for a background job; ``progress`` is the terminal's bar)."""
     from tqdm import tqdm
 
     from b23d.checkpoint import load_checkpoint
@@ -303,7 +305,7 @@ def measure_checkpoint(
 
     checkpoint = Path(checkpoint)
     overrides = dict(overrides or {})
-    header = load_checkpoint(checkpoint)  # reads the config without building the model
+    header = load_checkpoint(checkpoint)  # config and step; the model is built only for a cache miss
     config = header.config
     dataset = PairDataset(
         data, split, image_size=config.image_size, max_points=config.point_backbone.max_points
@@ -332,6 +334,8 @@ def measure_checkpoint(
             if cache is not None:
                 cache.save(key, pair)
         pairs.append(pair)
+        if on_pair is not None:
+            on_pair(len(pairs), count)
     return CheckpointMeasurements(
         checkpoint=str(checkpoint),
         label=label,
@@ -600,9 +604,13 @@ def build_atlas(
     limit: int | None = None,
     overrides: dict[str, Any] | None = None,
     progress: bool = True,
+    on_pair: Callable[[int, int], None] | None = None,
     on_measured: Callable[[CheckpointMeasurements], None] | None = None,
 ) -> Atlas:
-    """The atlas of one or two checkpoints (two: with the transition from the first to the second)."""
+    """The atlas of one or two checkpoints (two: with the transition from the first to the second).
+
+    ``on_pair(done, count)`` follows each checkpoint's pairs, ``on_measured`` gets each checkpoint's
+    measurements once they are complete."""
     if not 1 <= len(checkpoints) <= 2:
         raise ValueError(f"--checkpoint: give one or two checkpoints, got {len(checkpoints)}")
     atlases = []
@@ -616,6 +624,7 @@ def build_atlas(
             limit=limit,
             overrides=overrides,
             progress=progress,
+            on_pair=on_pair,
         )
         if on_measured is not None:
             on_measured(measured)
