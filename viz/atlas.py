@@ -699,15 +699,21 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         metavar="CK",
         help="one checkpoint (.pt or .safetensors), or two to compare (the transition goes first -> second)",
     )
-    parser.add_argument("--data", required=True, type=Path, help="prepared data root (metadata/, data/)")
-    parser.add_argument("--split", default="test", help="split to classify (default test)")
-    parser.add_argument("--out", type=Path, default=None, help="write the atlas as JSON")
     parser.add_argument(
-        "--cache", type=Path, default=None, help="per-pair measurement cache (default ~/.cache/b23d/atlas)"
+        "--data", required=True, type=Path, metavar="ROOT", help="prepared data root (metadata/, data/)"
+    )
+    parser.add_argument("--split", default="test", metavar="NAME", help="split to classify (default test)")
+    parser.add_argument("--out", type=Path, default=None, metavar="FILE", help="write the atlas as JSON")
+    parser.add_argument(
+        "--cache",
+        type=Path,
+        default=None,
+        metavar="DIR",
+        help="per-pair measurement cache (default ~/.cache/b23d/atlas)",
     )
     parser.add_argument("--no-cache", action="store_true", help="measure every pair, keep nothing")
     parser.add_argument("--device", default="cpu", help="cpu, cuda, ... or auto")
-    parser.add_argument("--limit", type=int, default=None, help="only the first N pairs")
+    parser.add_argument("--limit", type=int, default=None, metavar="N", help="only the first N pairs")
     parser.add_argument(
         "--override",
         action="append",
@@ -717,6 +723,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument(
         "--min-overlap-fraction",
+        metavar="F",
         type=float,
         default=_DEFAULTS.min_overlap_fraction,
         help="no_overlap below this share of finest-grid image patches with a ground-truth partner "
@@ -724,18 +731,21 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument(
         "--min-patch-inlier-ratio",
+        metavar="F",
         type=float,
         default=_DEFAULTS.min_patch_inlier_ratio,
         help=f"coarse below this patch inlier ratio (default {_DEFAULTS.min_patch_inlier_ratio})",
     )
     parser.add_argument(
         "--min-inlier-ratio",
+        metavar="F",
         type=float,
         default=_DEFAULTS.min_inlier_ratio,
         help=f"fine below this fine inlier ratio (default {_DEFAULTS.min_inlier_ratio})",
     )
     parser.add_argument(
         "--min-correct-matches",
+        metavar="N",
         type=int,
         default=_DEFAULTS.min_correct_matches,
         help=f"fine below this many correct fine matches (default {_DEFAULTS.min_correct_matches})",
