@@ -213,9 +213,11 @@ def test_mean_variance_per_class_raw_and_normalised_by_the_scale_median():
     assert atlas.rows[0].normalised_variance == pytest.approx(2.0)
     # Every coarse failure has more variance than every other pair.
     assert u.coarse_failure_auroc == 1.0
-    # Matches: wrong ones are 3 of the 2.0/20.0 matches and one 10.0 match; scale 0 separates perfectly.
-    assert u.match_auroc_per_scale["0"] == pytest.approx(1.0)
-    assert 0.5 < u.match_auroc <= 1.0
+    # Matches, by hand: scale 0, wrong 2, 2 against right 1, 1, 1, separates perfectly; scale 1, wrong
+    # 20, 10 against right 20, 10, 10, gives (0.5 + 1 + 1 + 0 + 0.5 + 0.5) / 6; pooled after
+    # dividing by the medians (1, 10): wrong 2, 2, 2, 1 against right 2, 1, 1, 1, 1, 1 gives 19 / 24.
+    assert u.match_auroc_per_scale == {"0": pytest.approx(1.0), "1": pytest.approx(3.5 / 6)}
+    assert u.match_auroc == pytest.approx(19 / 24)
 
 
 def test_a_model_without_uncertainty_has_no_variance_figures():
