@@ -4,7 +4,7 @@ With no arguments it opens the demo pairs and checkpoints that ``assets/manifest
 
     python app.py --data prepared/7scenes --split test --checkpoints 'runs/full/checkpoints/*.pt'
 
-See docs/APP.md for what the app shows.
+Every browser tab is its own view. See docs/APP.md for what the app shows.
 """
 
 from __future__ import annotations
@@ -13,6 +13,7 @@ import argparse
 import sys
 from pathlib import Path
 
+from b23d.options import add_device_argument, from_args
 from viz.app.assets import DEFAULT_ASSETS, resolve_sources
 from viz.app.server import LOOPBACK, AppOptions, serve
 
@@ -27,9 +28,16 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--split", help="split of --data to list (default: the manifest's, else test)")
     parser.add_argument("--host", default=LOOPBACK, help="address to listen on (default: loopback only)")
     parser.add_argument("--port", type=int, default=8080, help="taken: the next free one is used")
+    parser.add_argument(
+        "--token",
+        nargs="?",
+        const="",
+        default=None,
+        help="serve only URLs carrying this token (printed in the URL); without a value: a random one",
+    )
     parser.add_argument("--cache", type=Path, help="trace cache folder (default ~/.cache/b23d/app)")
     parser.add_argument("--recordings", type=Path, default=Path("recordings"), help="where .rrd files go")
-    parser.add_argument("--device", default="auto", help="auto | cpu | cuda | cuda:N")
+    add_device_argument(parser)
     parser.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
     parser.add_argument(
         "--no-background",
@@ -46,16 +54,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
     try:
         sources = resolve_sources(args.assets, data=args.data, checkpoints=args.checkpoints, split=args.split)
-        options = AppOptions(
-            host=args.host,
-            port=args.port,
-            cache=args.cache,
-            recordings=args.recordings,
-            device=args.device,
-            threads=args.threads,
-            background=not args.no_background,
-            demo_pairs=args.demo_pairs,
-        )
+        options = from_args(AppOptions, args, background=not args.no_background)
     except (OSError, ValueError) as error:
         print(f"app.py: error: {error}", file=sys.stderr)
         return 1

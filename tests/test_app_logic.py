@@ -1,16 +1,13 @@
 """The viser app without a browser: setting a control's value runs the same callback a browser does.
 
-One app (module scope) on the tiny prepared dataset and small checkpoints, each exported compact like
-the demo assets: two that run, one whose pose step can never succeed, one that is not a checkpoint and
-one that does not exist. Tests set the state they need through the controls and assert what the scene
-handles and panels then hold.
+One app (module scope) on the tiny prepared dataset and small checkpoints (``tests.support.app``),
+driven through one session in the server's own handles (:meth:`App.local_session`). Tests set the state
+they need through the controls and assert what the scene handles and panels then hold.
 """
 
 from __future__ import annotations
 
 import dataclasses
-import json
-import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -19,6 +16,7 @@ import numpy as np
 import pytest
 import viser
 
+from tests.support.app import BROKEN, GOOD, MISSING, NO_POSE, OTHER, options
 from viz.app.assets import (
     CheckpointSource,
     Sources,
@@ -26,61 +24,22 @@ from viz.app.assets import (
     read_manifest,
     resolve_sources,
 )
-from viz.app.cache import TraceCache
-from viz.app.server import NEXT, NO_COMPARISON, PREVIOUS, App, AppOptions
+from viz.app.controls import NEXT, NO_COMPARISON, PREVIOUS
+from viz.app.server import App, AppOptions
 from viz.app.state import (
     COLOR_BY_HEIGHT,
     COLOR_BY_SCORE,
-    STAGES,
     TOGGLE,
     patch_matches,
     ray_to_pixel,
 )
 from viz.app.worker import BACKGROUND, INTERACTIVE, Worker
+from viz.stages import VIEW_STAGES
 
-pytest_plugins = ["tests.viz_support"]
+pytest_plugins = ["tests.support.viz"]
 pytestmark = pytest.mark.usefixtures("single_thread")
 
 REPO = Path(__file__).resolve().parents[1]
-GOOD, OTHER, NO_POSE, BROKEN, MISSING = "untrained", "other-seed", "no-pose", "broken", "missing"
-# Fine matches at any similarity, so random weights still give fine matches, RANSAC and a pose.
-APP_OVERRIDES = {"matching__fine_min_similarity": -1.0}
-
-
-def write_demo_assets(folder: Path, data: Path, overrides: dict) -> Path:
-    """A manifest like assets/manifest.json with compact checkpoints; returns the folder."""
-    from b23d.checkpoint import export_compact
-    from tests.viz_support import small_model
-
-    folder.mkdir(parents=True, exist_ok=True)
-    entries = []
-    for name, seed, extra in (
-        (GOOD, 0, {}),
-        (OTHER, 1, {}),
-        (NO_POSE, 0, {"pose__min_correspondences": 10**6}),
-    ):
-        model = small_model(overrides | APP_OVERRIDES | extra, seed)
-        export_compact(
-            folder / f"{name}.safetensors", config=model.config, model_state=model.state_dict(), step=seed
-        )
-        entries.append({"name": name, "path": f"{name}.safetensors", "ablation": "full", "step": seed})
-    (folder / f"{BROKEN}.safetensors").write_bytes(b"this is not a checkpoint")
-    entries.append({"name": BROKEN, "path": f"{BROKEN}.safetensors"})
-    entries.append({"name": MISSING, "path": "nowhere/missing.safetensors"})
-    manifest = {"data": str(data), "split": "test", "checkpoints": entries}
-    (folder / "manifest.json").write_text(json.dumps(manifest), encoding="utf-8")
-    return folder
-
-
-@pytest.fixture(scope="session")
-def demo_assets(tiny_prepared, tiny_model_overrides, tmp_path_factory) -> Path:
-    return write_demo_assets(tmp_path_factory.mktemp("app_assets"), tiny_prepared, tiny_model_overrides)
-
-
-def options(tmp: Path, **changes) -> AppOptions:
-    fields = dict(port=0, cache=tmp / "cache", recordings=tmp / "recordings", background=False)
-    fields.update(gap_pairs=1, gap_points=40)
-    return AppOptions(**(fields | changes))
 
 
 @pytest.fixture(scope="module")
@@ -91,22 +50,32 @@ def app(single_thread, demo_assets, tmp_path_factory):
     app.close()
 
 
-def show(app: App, *, checkpoint: str = GOOD, pair: int = 0, stage: int | None = None, compare=NO_COMPARISON):
+@pytest.fixture(scope="module")
+def view(app):
+    """The session the tests drive (in the server's own GUI and scene)."""
+    view = app.local_session()
+    assert app.wait_idle(120)
+    return view
+
+
+def show(
+    app, view, *, checkpoint: str = GOOD, pair: int = 0, stage: int | None = None, compare=NO_COMPARISON
+):
     """Drive the controls to a state and wait until its traces are drawn."""
-    controls = app.controls
+    controls = view.controls
     controls.compare.value = compare
     controls.checkpoint.value = checkpoint
-    controls.pair.value = app.pairs[pair].label
+    controls.pair.value = app.results.pairs[pair].label
     assert app.wait_idle(120)
     if stage is not None:
         controls.stage.value = stage
-    return app._shown[0].geometry
+    return view.shown[0].geometry
 
 
 def ray_through(geometry, uv: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """A world-space ray from the ground-truth camera centre through pixel ``uv`` (scene A, no offset)."""
     pose = geometry.gt_camera
-    direction = np.linalg.inv(geometry.trace.inputs.intrinsics) @ np.array([uv[0], uv[1], 1.0])
+    direction = np.linalg.inv(geometry.trace.sample.intrinsics) @ np.array([uv[0], uv[1], 1.0])
     camera_to_cloud = np.linalg.inv(pose.cloud_to_camera)
     return pose.position, camera_to_cloud[:3, :3] @ direction
 
@@ -114,35 +83,35 @@ def ray_through(geometry, uv: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 # ------------------------------------------------------------------------------------------ smoke
 
 
-def test_serves_on_loopback_and_draws_the_first_pair(app):
+def test_serves_on_loopback_and_draws_the_first_pair(app, view):
     assert app.url.startswith("http://127.0.0.1:")
-    assert len(app.controls.pair.options) == len(app.pairs) > 1
-    assert not app.controls.pair.disabled
-    geometry = app._shown[0].geometry
-    assert geometry is not None and app.scenes[0].frame.visible
-    np.testing.assert_array_equal(app.scenes[0].fragment.points, geometry.trace.inputs.points)
-    assert not app.scenes[1].frame.visible  # no comparison yet
-    assert any("pairs in" in m for m in app.messages)
+    assert len(view.controls.pair.options) == len(app.results.pairs) > 1
+    assert not view.controls.pair.disabled
+    geometry = view.shown[0].geometry
+    assert geometry is not None and view.scenes[0].frame.visible
+    np.testing.assert_array_equal(view.scenes[0].fragment.points, geometry.trace.points)
+    assert not view.scenes[1].frame.visible  # no comparison yet
+    assert any("pairs in" in m for m in view.messages)
 
 
-def test_stage_names_are_the_recordings(app):
+def test_stage_names_are_the_recordings(app, view):
     from viz.record import STAGES as RECORDING_STAGES
 
-    assert STAGES == RECORDING_STAGES
-    assert app.controls.stage.max == len(STAGES) - 1
+    assert VIEW_STAGES == RECORDING_STAGES
+    assert view.controls.stage.max == len(VIEW_STAGES) - 1
 
 
 # ------------------------------------------------------------------------------- stage stepping
 
 
-def test_each_stage_updates_the_same_handles_in_place(app):
-    geometry = show(app, stage=0)
-    scene = app.scenes[0]
+def test_each_stage_updates_the_same_handles_in_place(app, view):
+    geometry = show(app, view, stage=0)
+    scene = view.scenes[0]
     nodes_before = {name: id(handle) for name, handle in app.server.scene._handle_from_node_name.items()}
     trace = geometry.trace
     seen = {}
-    for stage in range(len(STAGES)):
-        app.controls.stage.value = stage
+    for stage in range(len(VIEW_STAGES)):
+        view.controls.stage.value = stage
         seen[stage] = (
             scene.fragment.colors.copy(),
             scene.image_plane.image.copy(),
@@ -153,95 +122,97 @@ def test_each_stage_updates_the_same_handles_in_place(app):
         )
     # Nothing was added or replaced: every stage only assigned properties of the handles made at start.
     assert {name: id(h) for name, h in app.server.scene._handle_from_node_name.items()} == nodes_before
-    np.testing.assert_array_equal(seen[1][0], trace.backbone.point_colors)  # features: PCA colours
+    np.testing.assert_array_equal(seen[1][0], trace.colors.points)  # features: PCA colours
     assert not np.array_equal(seen[0][0], seen[1][0])
     assert [seen[s][2] for s in range(8)] == [s == 4 for s in range(8)]  # coarse lines at stage 4 only
     assert [seen[s][3] for s in range(8)] == [s == 5 for s in range(8)]
-    has_inliers = bool(trace.pose.inliers.any())
+    has_inliers = bool(trace.ransac_inliers.any())
     assert [seen[s][4] for s in range(8)] == [has_inliers and s >= 6 for s in range(8)]
-    has_pose = trace.pose.transform is not None
+    has_pose = trace.output.pose is not None
     assert [seen[s][5] for s in range(8)] == [has_pose and s == 7 for s in range(8)]
     for a, b in ((0, 1), (1, 2), (2, 3), (3, 4), (4, 5)):
         assert not np.array_equal(seen[a][1], seen[b][1]), f"stages {a} and {b} show the same picture"
-    assert app.image_panel.main[0].label.endswith(STAGES[7])
+    assert view.panels.image.main[0].label.endswith(VIEW_STAGES[7])
 
 
-def test_coarse_lines_run_from_lifted_patch_centres_to_nodes(app):
-    geometry = show(app, stage=4)
+def test_coarse_lines_run_from_lifted_patch_centres_to_nodes(app, view):
+    geometry = show(app, view, stage=4)
     trace = geometry.trace
-    segments = app.scenes[0].coarse.points  # (K, 2, 3)
-    assert len(segments) == len(trace.coarse.scores) > 0
-    np.testing.assert_allclose(segments[:, 1], trace.patches.nodes[trace.coarse.node_indices], atol=1e-6)
+    coarse, gt_pose, k = trace.output.coarse, trace.sample.cloud_to_image, trace.sample.intrinsics
+    segments = view.scenes[0].coarse.points  # (K, 2, 3)
+    assert len(segments) == len(coarse.scores) > 0
+    np.testing.assert_allclose(segments[:, 1], trace.nodes[coarse.node_indices], atol=1e-6)
     # The start of each line is its patch centre on the ground-truth image plane: it projects back there.
-    camera = segments[:, 0].astype(np.float64) @ trace.inputs.gt_pose[:3, :3].T + trace.inputs.gt_pose[:3, 3]
+    camera = segments[:, 0].astype(np.float64) @ gt_pose[:3, :3].T + gt_pose[:3, 3]
     np.testing.assert_allclose(camera[:, 2], geometry.plane_distance, rtol=1e-5)
-    uv = camera[:, :2] / camera[:, 2:] * np.diag(trace.inputs.intrinsics)[:2] + trace.inputs.intrinsics[:2, 2]
-    np.testing.assert_allclose(uv, trace.layout.token_centers[trace.coarse.image_indices], atol=1e-3)
-    green = np.all(app.scenes[0].coarse.colors[:, 0] == (40, 200, 90), axis=1)
-    np.testing.assert_array_equal(green, trace.coarse.correct)
+    uv = camera[:, :2] / camera[:, 2:] * np.diag(k)[:2] + k[:2, 2]
+    np.testing.assert_allclose(uv, trace.layout.token_centers[coarse.image_indices], atol=1e-3)
+    green = np.all(view.scenes[0].coarse.colors[:, 0] == (40, 200, 90), axis=1)
+    np.testing.assert_array_equal(green, trace.truth.coarse_correct)
 
 
-def test_next_and_previous_buttons_step_and_clamp(app):
-    show(app, stage=6)
-    step = app.controls.stage_step
+def test_next_and_previous_buttons_step_and_clamp(app, view):
+    show(app, view, stage=6)
+    step = view.controls.stage_step
     step.value = NEXT
-    assert app.state.stage == 7 and app.controls.stage.value == 7
+    assert view.state.stage == 7 and view.controls.stage.value == 7
     step.value = NEXT
-    assert app.state.stage == 7  # clamped
-    app.controls.stage.value = 1
+    assert view.state.stage == 7  # clamped
+    view.controls.stage.value = 1
     step.value = PREVIOUS
     step.value = PREVIOUS
-    assert app.state.stage == 0 and "0. inputs" in app.controls.stage_text.content
+    assert view.state.stage == 0 and "0. inputs" in view.controls.stage_text.content
 
 
-def test_variance_overlay_follows_the_patch_scale(app):
-    geometry = show(app, stage=2)
-    for label, scale in zip(app.controls.scale.options, range(3), strict=True):
-        app.controls.scale.value = label
+def test_variance_overlay_follows_the_patch_scale(app, view):
+    geometry = show(app, view, stage=2)
+    for label, scale in zip(view.controls.scale.options, range(3), strict=True):
+        view.controls.scale.value = label
         expected = geometry.variance_textures[scale]
-        np.testing.assert_array_equal(app.scenes[0].image_plane.image, expected)
-        np.testing.assert_array_equal(app.image_panel.main[0].image, expected)
-    app.controls.scale.value = app.controls.scale.options[0]
+        np.testing.assert_array_equal(view.scenes[0].image_plane.image, expected)
+        np.testing.assert_array_equal(view.panels.image.main[0].image, expected)
+    view.controls.scale.value = view.controls.scale.options[0]
 
 
-def test_colour_modes(app):
-    geometry = show(app, stage=0)
-    app.controls.color.value = COLOR_BY_HEIGHT
-    height_colors = app.scenes[0].fragment.colors.copy()
-    app.controls.color.value = COLOR_BY_SCORE
-    score_colors = app.scenes[0].fragment.colors.copy()
+def test_colour_modes(app, view):
+    geometry = show(app, view, stage=0)
+    view.controls.color.value = COLOR_BY_HEIGHT
+    height_colors = view.scenes[0].fragment.colors.copy()
+    view.controls.color.value = COLOR_BY_SCORE
+    score_colors = view.scenes[0].fragment.colors.copy()
     assert not np.array_equal(height_colors, score_colors)
     # Height: the points highest up (smallest y, the cloud frame's y points down) are the brightest.
-    y = geometry.trace.inputs.points[:, 1]
+    y = geometry.trace.points[:, 1]
     top, bottom = y < np.percentile(y, 5), y > np.percentile(y, 95)
     assert height_colors[top].astype(int).sum(1).mean() > height_colors[bottom].astype(int).sum(1).mean()
-    app.controls.color.value = app.controls.color.options[0]
+    view.controls.color.value = view.controls.color.options[0]
 
 
 # -------------------------------------------------------------------------------- patch clicks
 
 
-def test_click_on_the_image_plane_selects_the_patch_and_its_matches(app):
-    geometry = show(app, stage=5)
+def test_click_on_the_image_plane_selects_the_patch_and_its_matches(app, view):
+    geometry = show(app, view, stage=5)
     trace = geometry.trace
     # A patch that has fine matches, when there is one: then its fine lines must be highlighted too.
-    tokens = trace.coarse.image_indices[trace.fine.coarse_indices] if len(trace.fine.scores) else [0]
+    coarse, fine = trace.output.coarse, trace.output.fine
+    tokens = coarse.image_indices[fine.coarse_indices] if len(fine.scores) else [0]
     token = int(tokens[0])
     scale = int(trace.layout.token_scales[token])
-    app.controls.scale.value = app.controls.scale.options[scale]
+    view.controls.scale.value = view.controls.scale.options[scale]
     origin, direction = ray_through(geometry, trace.layout.token_centers[token])
     # Through viser's own click dispatch: the handler the image plane registered.
-    plane = app.scenes[0].image_plane
+    plane = view.scenes[0].image_plane
     event = viser.SceneNodePointerEvent(
         client=None, client_id=0, event="click", target=plane, ray_origin=tuple(origin),
         ray_direction=tuple(direction), screen_pos=(0.5, 0.5), instance_index=None, modifier=None,
     )  # fmt: skip
     for entry in plane._impl.click_cb:
         entry.callback(event)
-    assert app.state.selected_token == token
+    assert view.state.selected_token == token
     expected = patch_matches(trace, token)
     assert len(expected.fine) > 0  # APP_OVERRIDES give every coarse match fine matches
-    scene = app.scenes[0]
+    scene = view.scenes[0]
     assert scene.highlight.visible
     shown = [label for label in scene.labels if label.visible]
     assert len(shown) == len(expected.nodes) > 0
@@ -249,24 +220,24 @@ def test_click_on_the_image_plane_selects_the_patch_and_its_matches(app):
     assert scores == sorted(scores, reverse=True)
     np.testing.assert_allclose(scores, expected.scores, atol=5e-4)
     assert len(scene.selection.points) == len(expected.nodes) + len(expected.fine)
-    assert f"patch {token}" in app.score_panel.selection.content
+    assert f"patch {token}" in view.panels.scores.selection.content
     # The yellow box is drawn on the picture, and the fragment is coloured by similarity to the patch.
     assert np.any(np.all(scene.texture == (255, 220, 0), axis=-1))
     np.testing.assert_array_equal(scene.fragment.colors, geometry.selection_colors(token))
     # The selection survives a stage change and is cleared by its button.
-    app.controls.stage.value = 3
-    assert app.state.selected_token == token and scene.highlight.visible
-    app.controls.clear_selection.value = True
-    assert app.state.selected_token is None and not scene.highlight.visible
-    app.controls.scale.value = app.controls.scale.options[0]
+    view.controls.stage.value = 3
+    assert view.state.selected_token == token and scene.highlight.visible
+    view.controls.clear_selection.value = True
+    assert view.state.selected_token is None and not scene.highlight.visible
+    view.controls.scale.value = view.controls.scale.options[0]
 
 
-def test_click_outside_the_picture_selects_nothing(app):
-    geometry = show(app, stage=0)
-    app.controls.clear_selection.value = True
+def test_click_outside_the_picture_selects_nothing(app, view):
+    geometry = show(app, view, stage=0)
+    view.controls.clear_selection.value = True
     origin, direction = ray_through(geometry, np.array([-50.0, -50.0]))
-    app.click_ray(0, "gt", origin, direction)
-    assert app.state.selected_token is None
+    view.click_ray(0, "gt", origin, direction)
+    assert view.state.selected_token is None
 
 
 def test_ray_to_pixel_inverts_the_projection():
@@ -296,81 +267,84 @@ def test_ray_to_pixel_inverts_the_projection():
 
 def test_patch_matches_rank_valid_nodes_by_the_final_score(viz_trace):
     trace = viz_trace
-    token = int(np.argmax(trace.uhmm.scores.max(axis=1)))
+    scores = trace.output.uhmm.scores
+    token = int(np.argmax(scores.max(axis=1)))
     matches = patch_matches(trace, token, k=4)
-    valid = np.flatnonzero(trace.patches.node_masks)
-    best = valid[np.argsort(-trace.uhmm.scores[token, valid], kind="stable")[:4]]
+    valid = np.flatnonzero(trace.node_masks)
+    best = valid[np.argsort(-scores[token, valid], kind="stable")[:4]]
     np.testing.assert_array_equal(matches.nodes, best)
     assert np.all(np.diff(matches.scores) <= 0)
-    assert np.all(trace.coarse.image_indices[matches.coarse] == token)
-    assert set(trace.fine.coarse_indices[matches.fine]) <= set(matches.coarse)
+    assert np.all(trace.output.coarse.image_indices[matches.coarse] == token)
+    assert set(trace.output.fine.coarse_indices[matches.fine]) <= set(matches.coarse)
 
 
 # ----------------------------------------------------------------------- checkpoints, comparison
 
 
-def test_switching_checkpoint_draws_its_trace_and_keeps_the_stage(app):
-    show(app, stage=1)
-    first = app.scenes[0].fragment.colors.copy()
-    app.controls.checkpoint.value = OTHER
+def test_switching_checkpoint_draws_its_trace_and_keeps_the_stage(app, view):
+    show(app, view, stage=1)
+    first = view.scenes[0].fragment.colors.copy()
+    view.controls.checkpoint.value = OTHER
     assert app.wait_idle(120)
-    geometry = app._shown[0].geometry
+    geometry = view.shown[0].geometry
     assert geometry.trace.info.checkpoint == OTHER
-    assert app.state.stage == 1
-    np.testing.assert_array_equal(app.scenes[0].fragment.colors, geometry.trace.backbone.point_colors)
-    assert not np.array_equal(first, app.scenes[0].fragment.colors)
+    assert view.state.stage == 1
+    np.testing.assert_array_equal(view.scenes[0].fragment.colors, geometry.trace.colors.points)
+    assert not np.array_equal(first, view.scenes[0].fragment.colors)
 
 
-def test_compare_side_by_side_then_toggled(app):
-    show(app, stage=2, compare=OTHER)
-    a, b = app.scenes
+def test_compare_side_by_side_then_toggled(app, view):
+    show(app, view, stage=2, compare=OTHER)
+    a, b = view.scenes
     assert a.frame.visible and b.frame.visible
-    right = np.linalg.inv(app._shown[0].geometry.gt_camera.cloud_to_camera)[:3, 0]
+    right = np.linalg.inv(view.shown[0].geometry.gt_camera.cloud_to_camera)[:3, 0]
     assert b.offset @ right > 0  # B to the right of A, as the ground-truth camera looks
-    assert app._shown[1].geometry.trace.info.checkpoint == OTHER
+    assert view.shown[1].geometry.trace.info.checkpoint == OTHER
     assert a.title.text == f"A: {GOOD}" and b.title.text == f"B: {OTHER}"
     # Both checkpoints' patch variances are on screen.
-    assert app.image_panel.variances[0].visible and app.image_panel.variances[1].visible
-    assert app.image_panel.variances[1].label.startswith(f"B: {OTHER}")
-    app.controls.compare_layout.value = TOGGLE
+    assert view.panels.image.variances[0].visible and view.panels.image.variances[1].visible
+    assert view.panels.image.variances[1].label.startswith(f"B: {OTHER}")
+    view.controls.compare_layout.value = TOGGLE
     assert np.allclose(b.offset, 0) and a.frame.visible and not b.frame.visible
-    assert app.controls.compare_show.visible
-    app.controls.compare_show.value = "B"
+    assert view.controls.compare_show.visible
+    view.controls.compare_show.value = "B"
     assert b.frame.visible and not a.frame.visible
-    app.controls.compare_show.value = "A"
-    app.controls.compare_layout.value = app.controls.compare_layout.options[0]
-    app.controls.compare.value = NO_COMPARISON
-    assert not b.frame.visible and not app.image_panel.variances[1].visible and a.title.text == ""
+    view.controls.compare_show.value = "A"
+    view.controls.compare_layout.value = view.controls.compare_layout.options[0]
+    view.controls.compare.value = NO_COMPARISON
+    assert not b.frame.visible and not view.panels.image.variances[1].visible and a.title.text == ""
 
 
 # ------------------------------------------------------------------------------------- errors
 
 
 @pytest.mark.parametrize(("name", "says"), [(BROKEN, "not a readable"), (MISSING, "not found")])
-def test_a_bad_checkpoint_shows_a_message_and_the_app_keeps_working(app, name, says):
-    show(app, stage=3)
-    app.controls.checkpoint.value = name
+def test_a_bad_checkpoint_shows_a_message_and_the_app_keeps_working(app, view, name, says):
+    show(app, view, stage=3)
+    view.controls.checkpoint.value = name
     assert app.wait_idle(60)
-    assert app.messages[-1].startswith(name) and says in app.messages[-1]
-    assert app.controls.status.content.startswith("**Error:**")
-    assert not app.scenes[0].frame.visible
-    app.controls.checkpoint.value = GOOD
+    assert view.messages[-1].startswith(name) and says in view.messages[-1]
+    assert view.controls.status.content.startswith("**Error:**")
+    assert not view.scenes[0].frame.visible
+    view.controls.checkpoint.value = GOOD
     assert app.wait_idle(60)
-    assert app.scenes[0].frame.visible and app._shown[0].geometry.trace.info.checkpoint == GOOD
-    app.controls.stage.value = 4
-    assert app.scenes[0].coarse.visible
+    assert view.scenes[0].frame.visible and view.shown[0].geometry.trace.info.checkpoint == GOOD
+    view.controls.stage.value = 4
+    assert view.scenes[0].coarse.visible
 
 
-def test_a_pair_that_fails_registration_says_so(app):
-    show(app, checkpoint=NO_POSE, stage=7)
-    trace = app._shown[0].geometry.trace
-    assert not trace.pose.success and trace.pose.transform is None
-    assert "registration failed" in app.controls.status.content
-    assert not app.scenes[0].est_frame.visible
-    assert "| pose estimated | no |" in app.metrics_panel.pair.content
+def test_a_pair_that_fails_registration_says_so(app, view):
+    show(app, view, checkpoint=NO_POSE, stage=7)
+    trace = view.shown[0].geometry.trace
+    assert not trace.output.pose_estimate.success and trace.output.pose is None
+    assert "registration failed" in view.controls.status.content
+    assert not view.scenes[0].est_frame.visible
+    assert "| pose estimated | no |" in view.panels.metrics.pair.content
 
 
 def test_a_missing_pair_file_fails_that_pair_only(demo_assets, tiny_prepared, tmp_path):
+    import shutil
+
     data = tmp_path / "prepared"
     shutil.copytree(tiny_prepared, data)
     good = read_manifest(demo_assets)
@@ -381,13 +355,14 @@ def test_a_missing_pair_file_fails_that_pair_only(demo_assets, tiny_prepared, tm
     broken.unlink()
     app = App(sources, options(tmp_path))
     try:
-        assert app.wait_idle(120) and app.scenes[0].frame.visible
-        app.controls.pair.value = app.pairs[1].label
+        view = app.local_session()
+        assert app.wait_idle(120) and view.scenes[0].frame.visible
+        view.controls.pair.value = app.results.pairs[1].label
         assert app.wait_idle(60)
-        assert str(broken) in app.controls.status.content and not app.scenes[0].frame.visible
-        app.controls.pair.value = app.pairs[2].label
+        assert str(broken) in view.controls.status.content and not view.scenes[0].frame.visible
+        view.controls.pair.value = app.results.pairs[2].label
         assert app.wait_idle(60)
-        assert app.scenes[0].frame.visible and app._shown[0].geometry.trace.info.pair_index == 2
+        assert view.scenes[0].frame.visible and view.shown[0].geometry.trace.sample.index == 2
     finally:
         app.close()
 
@@ -395,72 +370,61 @@ def test_a_missing_pair_file_fails_that_pair_only(demo_assets, tiny_prepared, tm
 # ---------------------------------------------------------------------- cache, background work
 
 
-def test_a_second_visit_reads_the_disk_cache_without_loading_a_model(app, demo_assets):
-    show(app, pair=1)
+def test_a_second_visit_reads_the_disk_cache_without_loading_a_model(app, view, demo_assets):
+    show(app, view, pair=1)
     reopened = App(read_manifest(demo_assets), dataclasses.replace(app.options, port=0))
     try:
+        second = reopened.local_session()
         assert reopened.wait_idle(60)
-        reopened.controls.pair.value = reopened.pairs[1].label
+        second.controls.pair.value = reopened.results.pairs[1].label
         assert reopened.wait_idle(60)
-        assert reopened._shown[0].geometry.trace.info.pair_index == 1
+        assert second.shown[0].geometry.trace.sample.index == 1
         assert not reopened.jobs._models  # served from disk: no checkpoint was loaded
     finally:
         reopened.close()
 
 
-def test_cache_key_follows_file_content_not_path(demo_assets, tmp_path, tiny_prepared):
-    cache = TraceCache(tmp_path)
-    source = demo_assets / f"{GOOD}.safetensors"
-    copy = tmp_path / "renamed.safetensors"
-    shutil.copyfile(source, copy)
-    assert cache.key(source, tiny_prepared, "test", 0) == cache.key(copy, tiny_prepared, "test", 0)
-    assert cache.key(source, tiny_prepared, "test", 0) != cache.key(source, tiny_prepared, "test", 1)
-    other = demo_assets / f"{OTHER}.safetensors"
-    assert cache.key(source, tiny_prepared, "test", 0) != cache.key(other, tiny_prepared, "test", 0)
-    cache.path("x").parent.mkdir(parents=True)
-    cache.path("x").write_bytes(b"garbage")
-    assert cache.load("x") is None  # unreadable: a miss, recomputed
-
-
-def test_demo_set_metrics_aggregate_every_pair(app):
+def test_demo_set_metrics_aggregate_every_pair(app, view):
     from b23d.metrics import PairMetrics, aggregate
 
-    show(app)
-    app.request_demo_metrics(0)
+    show(app, view)
+    with app.lock:
+        app.results.request_demo(0)
     assert app.wait_idle(180)
-    traces = [app.jobs.cached_trace(0, p) for p in range(len(app.pairs))]
-    expected = aggregate((t.info.scene_name, PairMetrics(**t.metrics)) for t in traces)
-    row = next(line for line in app.metrics_panel.demo.content.splitlines() if line.startswith(f"| {GOOD} "))
-    assert f"| {len(app.pairs)} / {len(app.pairs)} |" in row
+    per_pair = [app.jobs.metrics(0, p) for p in range(len(app.results.pairs))]  # from the cache now
+    expected = aggregate((scene, PairMetrics(**metrics)) for scene, metrics in per_pair)
+    content = view.panels.metrics.demo.content
+    row = next(line for line in content.splitlines() if line.startswith(f"| {GOOD} "))
+    assert f"| {len(app.results.pairs)} / {len(app.results.pairs)} |" in row
     assert f"| {100 * expected.mean.inlier_ratio:.1f} |" in row
 
 
-def test_modality_gap_plots_tsne_and_mmd_across_checkpoints(app):
-    show(app)
-    app.request_gap(0)
-    app.request_gap(1)
-    app.request_gap(3)  # the broken one: an error row, not a crash
+def test_modality_gap_plots_tsne_and_mmd_across_checkpoints(app, view):
+    show(app, view)
+    with app.lock:
+        for checkpoint in (0, 1, 3):  # 3: the broken one, an error row, not a crash
+            app.results.request_gap(checkpoint)
     assert app.wait_idle(240)
-    tsne = app.gap_panel.tsne.figure
+    tsne = view.panels.gap.tsne.figure
     assert [t.name for t in tsne.data] == ["image f_i'", "point f_p'"]
     assert all(len(t.x) > 0 for t in tsne.data)
-    bars = app.gap_panel.mmd.figure.data[0]
+    bars = view.panels.gap.mmd.figure.data[0]
     assert list(bars.x) == [GOOD, OTHER]
-    assert np.allclose(bars.y, [app._gap[0].mmd, app._gap[1].mmd])
-    assert f"| {BROKEN} | error |" in app.gap_panel.info.content
+    assert np.allclose(bars.y, [app.results.gap[0].mmd, app.results.gap[1].mmd])
+    assert f"| {BROKEN} | error |" in view.panels.gap.info.content
 
 
-def test_recording_button_writes_the_rrd_and_says_how_to_open_it(app):
-    show(app, pair=0)
-    app.controls.record.value = True
+def test_recording_button_writes_the_rrd_and_says_how_to_open_it(app, view):
+    show(app, view, pair=0)
+    view.controls.record.value = True
     assert app.wait_idle(120)
-    path = app.recording
+    path = view.recording
     assert path.is_file() and path.suffix == ".rrd" and path.parent == app.options.recordings
-    assert f"rerun {path}" in app.controls.record_text.content
+    assert f"rerun {path}" in view.controls.record_text.content
 
 
-def test_progress_bar_reports_the_running_job(app):
-    show(app)
+def test_progress_bar_reports_the_running_job(app, view):
+    show(app, view)
     seen = []
     original = app._on_worker_status
 
@@ -470,12 +434,12 @@ def test_progress_bar_reports_the_running_job(app):
 
     app.worker._on_status = spy
     try:
-        app.controls.pair.value = app.pairs[3].label
+        view.controls.pair.value = app.results.pairs[3].label
         assert app.wait_idle(60)
     finally:
         app.worker._on_status = original
     assert any(busy and label.endswith("pair 3") for busy, _, label in seen)
-    assert seen[-1][0] is False and not app.controls.progress.visible
+    assert seen[-1][0] is False and not view.controls.progress.visible
 
 
 # ------------------------------------------------------------------------------------- worker

@@ -16,7 +16,7 @@ from b23d.checkpoint import load_checkpoint
 from b23d.data import PairDataset
 from b23d.evaluate import evaluate
 
-pytest_plugins = ["tests.viz_support"]
+pytest_plugins = ["tests.support.viz"]
 
 ASSETS = Path(__file__).resolve().parents[1] / "assets"
 NAMES = ("untrained", "in-training", "trained", "BL")

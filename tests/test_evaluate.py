@@ -11,7 +11,7 @@ import torch
 from b23d.cli import main as b23d_main
 from b23d.evaluate import evaluate
 
-pytest_plugins = ["tests.viz_support"]
+pytest_plugins = ["tests.support.viz"]
 
 
 def test_eval_cli_writes_the_table_json_and_caches(viz_checkpoints, tiny_prepared, tmp_path, capsys):

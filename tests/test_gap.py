@@ -14,7 +14,7 @@ from viz.__main__ import main as viz_main
 from viz.gap import IMAGE_LABEL, POINT_LABEL, GapSettings, analyse, analyse_checkpoint, embed, pair_indices
 from viz.mmd import gaussian_mmd2, median_bandwidth, mmd2_unbiased
 
-pytest_plugins = ["tests.viz_support"]
+pytest_plugins = ["tests.support.viz"]
 pytestmark = pytest.mark.usefixtures("single_thread")
 
 SETTINGS = GapSettings(pairs=2, max_per_modality=120, perplexity=10.0)

@@ -17,7 +17,7 @@ from viz.probe import STAGES, Probe
 
 pytestmark = pytest.mark.usefixtures("single_thread")
 
-pytest_plugins = ["tests.viz_support"]
+pytest_plugins = ["tests.support.viz"]
 
 
 @pytest.fixture(scope="module")

@@ -20,7 +20,7 @@ from viz.record import OVERLAY_ALPHA, STAGES, record_trace, recording_id, record
 from viz.serve import serve
 from viz.trace import Trace
 
-pytest_plugins = ["tests.viz_support"]
+pytest_plugins = ["tests.support.viz"]
 pytestmark = pytest.mark.usefixtures("single_thread")
 
 

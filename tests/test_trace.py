@@ -12,7 +12,7 @@ import pytest
 
 from viz.trace import Trace
 
-pytest_plugins = ["tests.viz_support"]
+pytest_plugins = ["tests.support.viz"]
 
 
 def _assert_same(a, b, where: str = "trace") -> None:

@@ -13,7 +13,7 @@ from viz.checkpoints import load_model
 from viz.gap import pair_indices
 from viz.train_log import RerunTrainLogger, probe_statistics
 
-pytest_plugins = ["tests.viz_support"]
+pytest_plugins = ["tests.support.viz"]
 pytestmark = pytest.mark.usefixtures("single_thread")
 
 CALLBACK = "viz.train_log:RerunTrainLogger"

@@ -11,7 +11,7 @@ import sys
 from b23d.cli import dispatch
 
 COMMANDS: dict[str, tuple[str, str]] = {
-    "record": ("viz.record", "write per-pair Rerun recordings that step through the pipeline"),
+    "record": ("viz.record_cli", "write per-pair Rerun recordings that step through the pipeline"),
     "gap": ("viz.gap", "modality gap across checkpoints: t-SNE and MMD of image vs point features"),
     "serve": ("viz.serve", "open recordings in the browser viewer, on 127.0.0.1 only"),
 }

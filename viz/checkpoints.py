@@ -2,24 +2,46 @@
 
 from __future__ import annotations
 
+import dataclasses
+import hashlib
+import tempfile
 from pathlib import Path
 
 import torch
 
-from b23d.checkpoint import Checkpoint, file_digest, model_from_checkpoint
+from b23d.checkpoint import Checkpoint, CheckpointError, file_digest, model_from_checkpoint
+from b23d.device import pick_device
 from b23d.model.b23dnet import B23DNet
-
-
-def pick_device(name: str = "auto") -> torch.device:
-    """``auto``: the first CUDA device when there is one, else the CPU."""
-    if name == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    return torch.device(name)
 
 
 def load_model(path: str | Path, device: torch.device | str = "cpu") -> tuple[B23DNet, Checkpoint]:
     """The network a checkpoint (``.pt`` or ``.safetensors``) describes, with its weights, in eval mode."""
     return model_from_checkpoint(path, device)
+
+
+def load_model_snapshot(
+    path: str | Path, device: torch.device | str = "cpu"
+) -> tuple[B23DNet, Checkpoint, str]:
+    """:func:`load_model` from one read of the file, and the SHA-256 of exactly those bytes.
+
+    The bytes are read once, hashed, and the model is built from a private copy of them, so a file
+    replaced meanwhile can never pair one content's digest with another content's weights: whatever
+    is cached under the digest was computed from those bytes. Errors name ``path``.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise CheckpointError(f"{path}: checkpoint not found")
+    data = path.read_bytes()
+    digest = hashlib.sha256(data).hexdigest()
+    with tempfile.TemporaryDirectory(prefix="b23d-checkpoint-") as folder:
+        snapshot = Path(folder) / path.name
+        snapshot.write_bytes(data)
+        del data
+        try:
+            model, checkpoint = model_from_checkpoint(snapshot, device)
+        except CheckpointError as error:
+            raise CheckpointError(str(error).replace(str(snapshot), str(path))) from None
+    return model, dataclasses.replace(checkpoint, path=path), digest
 
 
 def checkpoint_label(path: str | Path, step: int) -> str:
@@ -34,4 +56,4 @@ def file_sha256(path: str | Path) -> str:
     return file_digest(path)
 
 
-__all__ = ["checkpoint_label", "file_sha256", "load_model", "pick_device"]
+__all__ = ["checkpoint_label", "file_sha256", "load_model", "load_model_snapshot", "pick_device"]

@@ -142,33 +142,37 @@ def analyse_checkpoint(
     """The modality gap of one checkpoint on ``settings.pairs`` pairs of ``data``'s split (cached)."""
     from b23d.data import PairDataset
     from b23d.data.dataset import metadata_path
-    from viz.checkpoints import checkpoint_label, file_sha256, load_model
+    from viz.checkpoints import checkpoint_label, file_sha256, load_model_snapshot
 
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"--checkpoints: {path} not found")
-    digest = file_sha256(path)
-    metadata = metadata_path(Path(data), settings.split)
-    key = hashlib.sha256(
-        json.dumps(
-            {
-                "version": CACHE_VERSION,
-                "checkpoint": digest,
-                "metadata": file_sha256(metadata),
-                "data": str(Path(data).resolve()),
-                "settings": dataclasses.asdict(settings),
-            },
-            sort_keys=True,
-        ).encode()
-    ).hexdigest()
-    cache_file = None if cache_dir is None else Path(cache_dir) / f"{key}.npz"
-    if cache_file is not None and cache_file.is_file():
-        cached = _read_cache(cache_file)
+    metadata_digest = file_sha256(metadata_path(Path(data), settings.split))
+
+    def cache_file(checkpoint_digest: str) -> Path | None:
+        key = hashlib.sha256(
+            json.dumps(
+                {
+                    "version": CACHE_VERSION,
+                    "checkpoint": checkpoint_digest,
+                    "metadata": metadata_digest,
+                    "data": str(Path(data).resolve()),
+                    "settings": dataclasses.asdict(settings),
+                },
+                sort_keys=True,
+            ).encode()
+        ).hexdigest()
+        return None if cache_dir is None else Path(cache_dir) / f"{key}.npz"
+
+    hit = cache_file(file_sha256(path))
+    if hit is not None and hit.is_file():
+        cached = _read_cache(hit)
         if cached is not None:
             label = checkpoint_label(path, cached.step)  # the same weights may sit in another run folder
             return dataclasses.replace(cached, checkpoint=str(path), label=label, cached=True)
 
-    model, checkpoint = load_model(path, device)
+    # The result is filed under the digest of the bytes the model came from, whatever the file holds now.
+    model, checkpoint, digest = load_model_snapshot(path, device)
     config = model.config
     dataset = PairDataset(
         data, settings.split, image_size=config.image_size, max_points=config.point_backbone.max_points
@@ -190,8 +194,9 @@ def analyse_checkpoint(
         embedding=embedding,
         modality=modality,
     )
-    if cache_file is not None:
-        _write_cache(cache_file, result)
+    destination = cache_file(digest)
+    if destination is not None:
+        _write_cache(destination, result)
     return result
 
 
@@ -322,7 +327,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def main(args: argparse.Namespace) -> int:
-    from viz.checkpoints import pick_device
+    from b23d.device import pick_device
 
     settings = GapSettings(
         split=args.split,

@@ -1,4 +1,4 @@
-"""The probe: forward hooks on B2-3Dnet's stages that turn one run into a :class:`viz.trace.Trace`.
+"""The probe: forward hooks on B2-3Dnet's stages, and one run turned into a :class:`viz.trace.Trace`.
 
 ::
 
@@ -7,10 +7,12 @@
         trace = probe.trace(checkpoint="full step 4000", step=4000)
     # the hooks are gone: the model is exactly as it was
 
-A hook only keeps a reference to what its stage returned (no copy, no sync), so an attached probe costs
-the forward pass next to nothing and changes none of its results; the trace is built afterwards. The
-hooks fire whether the model runs in training or eval mode, whoever calls it. ``stop_after`` ends the
-forward pass once a stage has run (the modality-gap analysis needs the transformer only).
+The trace is the model's own :class:`B23DOutput` (and its input sample) converted to NumPy, plus what
+only the viewers add: ground-truth correctness, feature colours and metrics. The hooks are for what the
+output cannot give: the stage outputs of a run stopped early (``stop_after``: the modality-gap analysis
+needs the transformer only) and a stage-by-stage view of a run in progress. A hook only keeps a reference
+to what its stage returned (no copy, no sync), so an attached probe changes none of the results. The
+hooks fire whether the model runs in training or eval mode, whoever calls it.
 """
 
 from __future__ import annotations
@@ -27,23 +29,11 @@ from torch import nn
 from b23d.config import ModelConfig
 from b23d.data.sample import PairSample
 from b23d.metrics import MetricThresholds
-from b23d.model.b23dnet import STAGE_MODULES
 from b23d.model.outputs import B23DOutput
 from viz.correctness import evaluate_matches
-from viz.trace import (
-    BackboneTrace,
-    CoarseTrace,
-    FeaturesTrace,
-    FineTrace,
-    PairInputs,
-    PointPatchesTrace,
-    PoseTrace,
-    Trace,
-    TraceInfo,
-    UHMMTrace,
-)
+from viz.stages import MODEL_STAGES
+from viz.trace import FeatureColors, GroundTruth, Trace, TraceInfo, to_numpy
 
-STAGES = STAGE_MODULES
 PCA_FIT_ROWS = 20000  # rows per modality the feature PCA is fitted on
 
 
@@ -64,8 +54,8 @@ class Probe:
     """
 
     def __init__(self, model: nn.Module, *, stop_after: str | None = None) -> None:
-        if stop_after is not None and stop_after not in STAGES:
-            raise ValueError(f"stop_after: unknown stage {stop_after!r}; valid: {', '.join(STAGES)}")
+        if stop_after is not None and stop_after not in MODEL_STAGES:
+            raise ValueError(f"stop_after: unknown stage {stop_after!r}; valid: {', '.join(MODEL_STAGES)}")
         self.model = model
         self.stop_after = stop_after
         self.captured: dict[str, Any] = {}
@@ -80,7 +70,7 @@ class Probe:
             raise RuntimeError("Probe: already attached")
         self._handles.append(self.model.register_forward_pre_hook(self._capture_input))
         self._handles.append(self.model.register_forward_hook(functools.partial(self._capture, "output")))
-        for name in STAGES:
+        for name in MODEL_STAGES:
             module = getattr(self.model, name, None)
             if isinstance(module, nn.Module):
                 self._handles.append(module.register_forward_hook(functools.partial(self._capture, name)))
@@ -123,114 +113,51 @@ class Probe:
             step: training step of the weights (-1: unknown).
             thresholds: metric thresholds (IR radius, PIR overlap, ...).
         """
-        missing = [
-            name for name in ("sample", "output", *STAGES[:3], *STAGES[4:7]) if name not in self.captured
-        ]
-        if missing:
+        if "output" not in self.captured:
             raise ValueError(
-                f"Probe.trace: the latest run did not reach {', '.join(missing)} "
-                f"(stop_after={self.stop_after!r}, or no run yet)"
+                f"Probe.trace: the latest run did not finish (stop_after={self.stop_after!r}, or no run yet)"
             )
         return build_trace(
-            self.captured, self.model.config, checkpoint=checkpoint, step=step, thresholds=thresholds
+            self.captured["sample"],
+            self.captured["output"],
+            self.model.config,
+            checkpoint=checkpoint,
+            step=step,
+            thresholds=thresholds,
         )
 
 
 def build_trace(
-    captured: dict[str, Any],
+    sample: PairSample,
+    output: B23DOutput,
     config: ModelConfig,
     *,
     checkpoint: str = "",
     step: int = -1,
     thresholds: MetricThresholds | None = None,
 ) -> Trace:
-    """Turn a probe's captures (stage name -> stage output, plus ``sample`` / ``output``) into a trace."""
-    sample: PairSample = captured["sample"]
-    output: B23DOutput = captured["output"]
-    _, image_fine = captured["image_backbone"]  # (1, Cf, H, W)
-    point_feats = captured["point_backbone"]  # PointFeatures: coarse (M, C), fine (N0, Cf)
-    image_tokens, point_tokens = captured["transformer"]  # (h*w, D), (M, D)
-    uhmm = captured["uhmm"]
-    coarse = captured["coarse_matching"]
-    fine = captured["fine_matching"]
-    pose = captured.get("pose_estimator")
-    amam = captured.get("amam")
+    """``sample`` and the model's ``output`` for it as a trace, with what the viewers add."""
     truth = evaluate_matches(sample, output, config, thresholds)
-
-    patches = output.point_patches
-    point_to_node = torch.full((len(output.points),), -1, dtype=torch.long, device=output.points.device)
-    node_of_slot = torch.arange(len(patches.knn_indices), device=point_to_node.device)[:, None]
-    node_of_slot = node_of_slot.expand_as(patches.knn_indices)
-    point_to_node[patches.knn_indices[patches.knn_masks]] = node_of_slot[patches.knn_masks]
-    image_colors, point_colors = joint_pca_colors(image_fine[0], point_feats.fine)
-
-    height, width = output.layout.height, output.layout.width
+    image_colors, point_colors = joint_pca_colors(output.backbone.image_fine[0], output.backbone.point_fine)
     index = int(sample.index)
     where = Path(sample.image_file)
     pair = f"pair {index:03d}" if index >= 0 else "pair"
     info = TraceInfo(
         name=f"{pair} ({sample.scene_name} {where.parent.name}/{where.stem})",
-        scene_name=sample.scene_name,
-        image_file=sample.image_file,
-        cloud_file=sample.cloud_file,
-        pair_index=index,
         checkpoint=checkpoint,
         step=int(step),
-        patch_size=output.layout.patch_size,
-        num_scales=output.layout.num_scales,
-        training=amam is not None,
+        training=output.amam is not None,
     )
     return Trace(
         info=info,
-        inputs=PairInputs(
-            image=_np(sample.image, np.float32).reshape(height, width),
-            depth=_np(sample.depth, np.float32).reshape(height, width),
-            points=_np(output.points, np.float32),
-            intrinsics=_np(sample.intrinsics, np.float64),
-            gt_pose=_np(sample.cloud_to_image, np.float64),
-            rgb=None if sample.rgb is None else _np(sample.rgb, np.uint8),
+        sample=to_numpy(sample),
+        output=to_numpy(output),
+        truth=GroundTruth(
+            coarse_correct=truth.coarse_correct,
+            coarse_overlaps=truth.coarse_overlaps.astype(np.float32),
+            fine_correct=truth.fine_correct,
         ),
-        patches=PointPatchesTrace(
-            nodes=_np(output.point_pyramid.points[-1], np.float32),
-            node_masks=_np(patches.node_masks, bool),
-            point_to_node=_np(point_to_node, np.int64),
-        ),
-        backbone=BackboneTrace(image_colors=image_colors, point_colors=point_colors),
-        uhmm=UHMMTrace(
-            means=[None if m is None else _np(m[0], np.float32) for m in uhmm.means],
-            variances=[None if v is None else _np(v[0], np.float32) for v in uhmm.variances],
-            variance_maps=[None if v is None else _np(v, np.float32) for v in uhmm.variance_maps],
-            entropies=_np(uhmm.entropies, np.float32),
-            initial_scores=_np(uhmm.initial_scores, np.float32),
-            scores=_np(uhmm.scores, np.float32),
-        ),
-        features=FeaturesTrace(
-            image=_np(image_tokens, np.float32),
-            points=_np(point_tokens, np.float32),
-            domain_logits=None if amam is None else _np(amam.logits, np.float32),
-        ),
-        coarse=CoarseTrace(
-            image_indices=_np(coarse.image_indices, np.int64),
-            node_indices=_np(coarse.node_indices, np.int64),
-            scores=_np(coarse.scores, np.float32),
-            scales=_np(coarse.scales, np.int64),
-            correct=truth.coarse_correct,
-            overlaps=truth.coarse_overlaps,
-        ),
-        fine=FineTrace(
-            pixels=_np(fine.pixels, np.float32),
-            points=_np(fine.points, np.float32),
-            point_indices=_np(fine.point_indices, np.int64),
-            scores=_np(fine.scores, np.float32),
-            coarse_indices=_np(fine.coarse_indices, np.int64),
-            scales=_np(fine.scales, np.int64),
-            correct=truth.fine_correct,
-        ),
-        pose=PoseTrace(
-            inliers=np.zeros(len(fine), dtype=bool) if pose is None else _np(pose.inliers, bool),
-            success=bool(pose is not None and pose.success),
-            transform=None if pose is None or pose.transform is None else _np(pose.transform, np.float64),
-        ),
+        colors=FeatureColors(image=image_colors, points=point_colors),
         metrics=truth.metrics_dict(),
     )
 
@@ -272,8 +199,4 @@ def joint_pca_colors(
     return colors(image).reshape(height, width, 3), colors(points)
 
 
-def _np(tensor: torch.Tensor, dtype: Any) -> np.ndarray:
-    return tensor.detach().cpu().numpy().astype(dtype, copy=False)
-
-
-__all__ = ["PCA_FIT_ROWS", "STAGES", "Probe", "build_trace", "joint_pca_colors"]
+__all__ = ["PCA_FIT_ROWS", "Probe", "build_trace", "joint_pca_colors"]

@@ -1,7 +1,7 @@
 """Per-pair Rerun recordings: scrub the ``stage`` timeline to walk through B2-3Dnet on one pair.
 
-``python -m viz record --checkpoint CK --data DIR --pair I [--out FILE.rrd]`` (or ``--trace FILE``) writes
-one recording per (pair, checkpoint). Stages (the ``stage`` sequence timeline):
+``python -m viz record --checkpoint CK --data DIR --pair I [--out FILE.rrd]`` (or ``--trace FILE``,
+:mod:`viz.record_cli`) writes one recording per (pair, checkpoint). Stages (the ``stage`` sequence timeline):
 
 0. inputs: picture, depth, fragment, ground-truth camera frustum with the picture;
 1. backbone: fine image and point features as PCA colours (one PCA for both modalities);
@@ -23,7 +23,6 @@ cloud -> camera transforms. Rerun puts pixel centres at half-integers, the proje
 
 from __future__ import annotations
 
-import argparse
 import re
 from pathlib import Path
 
@@ -32,19 +31,10 @@ import numpy as np
 from b23d.fileio import atomic_write
 from b23d.geometry import apply_transform, backproject, invert_transform, project
 from viz import colors
+from viz.stages import VIEW_STAGES as STAGES
 from viz.trace import Trace
 
 APPLICATION_ID = "b23d"
-STAGES = (
-    "inputs",
-    "backbone features",
-    "variance maps",
-    "score maps",
-    "coarse matches",
-    "fine matches",
-    "RANSAC inliers",
-    "pose and metrics",
-)
 OVERLAY_ALPHA = 150  # of the variance maps over the picture (0-255)
 PLANE_FRACTION = 0.25  # frustum image plane at this fraction of the fragment's median depth
 
@@ -69,7 +59,7 @@ def recording_name(trace: Trace) -> str:
 def recording_id(trace: Trace) -> str:
     """Deterministic id per (pair, checkpoint), so re-recording replaces rather than duplicates."""
     label = re.sub(r"[^A-Za-z0-9]+", "-", trace.info.checkpoint or "untrained").strip("-")
-    index = trace.info.pair_index
+    index = trace.sample.index
     return f"pair{index:03d}-{label}" if index >= 0 else f"pair-{label}"
 
 
@@ -88,7 +78,7 @@ def default_blueprint(trace: Trace):
     ]
     score_views = [
         rrb.TensorView(name=f"initial score map {k + 1}", origin=f"scores/initial/{k + 1}")
-        for k in range(len(trace.uhmm.initial_scores))
+        for k in range(len(trace.output.uhmm.initial_scores))
     ]
     return rrb.Blueprint(
         rrb.Vertical(
@@ -157,14 +147,14 @@ class _Scene:
     def __init__(self, trace: Trace) -> None:
         self.trace = trace
         self.layout = trace.layout
-        inputs = trace.inputs
-        self.intrinsics = inputs.intrinsics
-        self.camera_to_cloud = invert_transform(inputs.gt_pose)
-        camera_points = apply_transform(inputs.gt_pose, inputs.points.astype(np.float64))
+        self.intrinsics = np.asarray(trace.sample.intrinsics, dtype=np.float64)
+        self.gt_pose = np.asarray(trace.sample.cloud_to_image, dtype=np.float64)
+        self.camera_to_cloud = invert_transform(self.gt_pose)
+        camera_points = apply_transform(self.gt_pose, trace.points.astype(np.float64))
         in_front = camera_points[:, 2] > 0
         median = float(np.median(camera_points[in_front, 2])) if in_front.any() else 1.0
         self.plane_distance = max(PLANE_FRACTION * median, 0.05)
-        self.picture = _picture(trace)
+        self.picture = trace.picture
 
     def lift(self, uv: np.ndarray) -> np.ndarray:
         """(N, 2) pixels -> (N, 3) cloud-frame points on the ground-truth frustum's image plane."""
@@ -174,9 +164,7 @@ class _Scene:
 
     def project_gt(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(N, 3) cloud-frame points -> (N, 2) pixels under the ground truth and (N,) in-front mask."""
-        camera = apply_transform(
-            self.trace.inputs.gt_pose, np.asarray(points, dtype=np.float64).reshape(-1, 3)
-        )
+        camera = apply_transform(self.gt_pose, np.asarray(points, dtype=np.float64).reshape(-1, 3))
         uv, z = project(camera, self.intrinsics)
         return uv, z > 1e-6
 
@@ -247,16 +235,16 @@ class _Scene:
 def _inputs(rec, scene: _Scene) -> str:
     import rerun as rr
 
-    inputs = scene.trace.inputs
+    trace = scene.trace
     rec.log("image/picture", rr.Image(scene.picture))
-    rec.log("depth", rr.DepthImage(inputs.depth, meter=1.0))
+    rec.log("depth", rr.DepthImage(trace.sample.depth, meter=1.0))
     rec.log(
-        "world/fragment", rr.Points3D(inputs.points, colors=colors.NEUTRAL, radii=rr.Radius.ui_points(1.5))
+        "world/fragment", rr.Points3D(trace.points, colors=colors.NEUTRAL, radii=rr.Radius.ui_points(1.5))
     )
-    scene.log_camera(rec, "world/camera_gt", inputs.gt_pose, colors.GT_CAMERA)
-    valid = float(np.mean(inputs.depth > 0))
+    scene.log_camera(rec, "world/camera_gt", scene.gt_pose, colors.GT_CAMERA)
+    valid = float(np.mean(trace.sample.depth > 0))
     return (
-        f"Image {scene.layout.width}x{scene.layout.height}, {len(inputs.points)} fragment points, "
+        f"Image {scene.layout.width}x{scene.layout.height}, {len(trace.points)} fragment points, "
         f"{valid:.0%} of pixels with depth. The green frustum is the ground-truth camera."
     )
 
@@ -264,9 +252,9 @@ def _inputs(rec, scene: _Scene) -> str:
 def _backbone(rec, scene: _Scene) -> str:
     import rerun as rr
 
-    backbone = scene.trace.backbone
-    rec.log("image/overlay", rr.Image(backbone.image_colors, draw_order=1.0))
-    rec.log("world/fragment", rr.Points3D.from_fields(colors=backbone.point_colors))
+    feature_colors = scene.trace.colors
+    rec.log("image/overlay", rr.Image(feature_colors.image, draw_order=1.0))
+    rec.log("world/fragment", rr.Points3D.from_fields(colors=feature_colors.points))
     return (
         "Fine backbone features as colours: one PCA of image and point features together, so a pixel and "
         "a point with similar features look alike. A colour shift between the views is the modality gap."
@@ -283,7 +271,7 @@ def _variance(rec, scene: _Scene) -> str:
         "to its own range:",
         "",
     ]
-    for s, variance in enumerate(trace.uhmm.variance_maps):
+    for s, variance in enumerate(trace.output.uhmm.variance_maps):
         if variance is None:
             lines.append(f"- scale {s}: no uncertainty layer")
             continue
@@ -298,7 +286,7 @@ def _variance(rec, scene: _Scene) -> str:
         )
         rec.log(f"variance/s{s}", rr.Tensor(variance, dim_names=("patch row", "patch column")))
         lines.append(f"- scale {s} ({size} px): variance {variance.min():.3g} .. {variance.max():.3g}")
-    rec.log("world/fragment", rr.Points3D.from_fields(colors=_fragment_variance_colors(trace)))
+    rec.log("world/fragment", rr.Points3D.from_fields(colors=trace.point_variance_colors()))
     lines += [
         "",
         "Fragment points: the variance of the image patch their node's best coarse match points to "
@@ -310,13 +298,13 @@ def _variance(rec, scene: _Scene) -> str:
 def _scores(rec, scene: _Scene) -> str:
     import rerun as rr
 
-    uhmm, layout, trace = scene.trace.uhmm, scene.layout, scene.trace
+    uhmm, layout, trace = scene.trace.output.uhmm, scene.layout, scene.trace
     names = ("image token", "point node")
     for k, initial in enumerate(uhmm.initial_scores):
         rec.log(f"scores/initial/{k + 1}", rr.Tensor(initial, dim_names=names))
     rec.log("scores/final", rr.Tensor(uhmm.scores, dim_names=names))
     rec.log("world/fragment", rr.Points3D.from_fields(colors=colors.NEUTRAL))
-    valid = trace.patches.node_masks
+    valid = trace.node_masks
     finest = uhmm.scores[: layout.offsets[1], valid] if valid.any() else np.zeros((layout.offsets[1], 1))
     best = finest.max(axis=1).reshape(layout.grid_shapes[0])  # (h0, w0)
     size = layout.patch_pixels(0)
@@ -333,16 +321,23 @@ def _scores(rec, scene: _Scene) -> str:
 def _coarse(rec, scene: _Scene) -> str:
     import rerun as rr
 
-    coarse, layout, trace = scene.trace.coarse, scene.layout, scene.trace
+    coarse, layout, trace = scene.trace.output.coarse, scene.layout, scene.trace
+    correct = trace.truth.coarse_correct
     rec.log("image/overlay", rr.Clear(recursive=False))
     boxes = layout.token_boxes[coarse.image_indices]  # (K, 4) [u0, v0, u1, v1) pixel centres
-    match_colors = colors.correctness_colors(coarse.correct)
+    match_colors = colors.correctness_colors(correct)
     # A patch covering pixel centres [u0, u1) spans [u0, u1] in the viewer's corner-based coordinates.
     rec.log(
         "image/matches/boxes",
         rr.Boxes2D(mins=boxes[:, :2], sizes=boxes[:, 2:] - boxes[:, :2], colors=match_colors),
     )
-    fields = (coarse.image_indices, coarse.scales, coarse.node_indices, coarse.scores, coarse.overlaps)
+    fields = (
+        coarse.image_indices,
+        coarse.scales,
+        coarse.node_indices,
+        coarse.scores,
+        trace.truth.coarse_overlaps,
+    )
     labels = [
         f"coarse {i}: token {t} (scale {s}) <-> node {n}, score {c:.3f}, gt overlap {o:.2f}"
         for i, (t, s, n, c, o) in enumerate(zip(*fields, strict=True))
@@ -350,14 +345,14 @@ def _coarse(rec, scene: _Scene) -> str:
     scene.log_matches(
         rec,
         layout.token_centers[coarse.image_indices],
-        trace.patches.nodes[coarse.node_indices],
-        coarse.correct,
+        trace.nodes[coarse.node_indices],
+        correct,
         labels,
     )
     per_scale = ", ".join(f"scale {s}: {int(np.sum(coarse.scales == s))}" for s in range(layout.num_scales))
     return (
-        f"{len(coarse.correct)} coarse patch matches ({per_scale}); "
-        f"{int(coarse.correct.sum())} overlap under the ground truth (green), the rest do not (red). "
+        f"{len(correct)} coarse patch matches ({per_scale}); "
+        f"{int(correct.sum())} overlap under the ground truth (green), the rest do not (red). "
         "Lines: patch centre to where the ground truth projects the node."
     )
 
@@ -365,26 +360,26 @@ def _coarse(rec, scene: _Scene) -> str:
 def _fine(rec, scene: _Scene) -> str:
     import rerun as rr
 
-    fine = scene.trace.fine
+    fine, correct = scene.trace.output.fine, scene.trace.truth.fine_correct
     rec.log("image/matches/boxes", rr.Clear(recursive=False))
     labels = [
         f"fine {i}: score {c:.3f}, scale {s}"
         for i, (c, s) in enumerate(zip(fine.scores, fine.scales, strict=True))
     ]
-    scene.log_matches(rec, fine.pixels, fine.points, fine.correct, labels)
+    scene.log_matches(rec, fine.pixels, fine.points, correct, labels)
     return (
-        f"{len(fine.correct)} fine pixel-point matches, {int(fine.correct.sum())} within 5 cm under the "
+        f"{len(correct)} fine pixel-point matches, {int(correct.sum())} within 5 cm under the "
         "ground truth (green, IR inliers)."
     )
 
 
 def _inliers(rec, scene: _Scene) -> str:
-    fine, pose = scene.trace.fine, scene.trace.pose
-    keep = pose.inliers
+    fine, correct = scene.trace.output.fine, scene.trace.truth.fine_correct
+    keep = scene.trace.ransac_inliers
     labels = [f"fine {i}: score {fine.scores[i]:.3f}" for i in np.flatnonzero(keep)]
-    scene.log_matches(rec, fine.pixels[keep], fine.points[keep], fine.correct[keep], labels)
+    scene.log_matches(rec, fine.pixels[keep], fine.points[keep], correct[keep], labels)
     return (
-        f"{int(keep.sum())} of {len(keep)} fine matches are RANSAC inliers; {int(fine.correct[keep].sum())} "
+        f"{int(keep.sum())} of {len(keep)} fine matches are RANSAC inliers; {int(correct[keep].sum())} "
         "of them are correct (green)."
     )
 
@@ -393,23 +388,15 @@ def _pose(rec, scene: _Scene) -> str:
     import rerun as rr
 
     trace = scene.trace
-    if trace.pose.transform is not None:
-        scene.log_camera(rec, "world/camera_est", trace.pose.transform, colors.EST_CAMERA)
+    if trace.output.pose is not None:
+        scene.log_camera(rec, "world/camera_est", trace.output.pose, colors.EST_CAMERA)
     rec.log("metrics", rr.TextDocument(_metrics_markdown(trace), media_type="text/markdown"))
-    if trace.pose.transform is None:
+    if trace.output.pose is None:
         return "No pose estimate (too few matches or PnP failed)."
     return "Magenta: the estimated camera; green: the ground truth."
 
 
 # ----------------------------------------------------------------------------- helpers
-
-
-def _picture(trace: Trace) -> np.ndarray:
-    """(H, W, 3) uint8 colour picture, or the network's grayscale input stretched to 0-255."""
-    if trace.inputs.rgb is not None:
-        return trace.inputs.rgb
-    gray = np.rint(colors.normalize(trace.inputs.image) * 255.0).astype(np.uint8)
-    return np.repeat(gray[..., None], 3, axis=2)
 
 
 def _grid_lines(layout, scale: int) -> np.ndarray:
@@ -420,25 +407,6 @@ def _grid_lines(layout, scale: int) -> np.ndarray:
     vertical = [[[x, 0.0], [x, height]] for x in np.arange(cols + 1) * size]
     horizontal = [[[0.0, y], [width, y]] for y in np.arange(rows + 1) * size]
     return np.asarray(vertical + horizontal, dtype=np.float32)
-
-
-def node_variance(trace: Trace) -> np.ndarray:
-    """(M,) per-scale normalised variance in [0, 1] of the image patch each node's best coarse match
-    points to; NaN for nodes without a match (or whose patch's scale has no uncertainty layer)."""
-    layout, coarse = trace.layout, trace.coarse
-    normalised = [None if v is None else colors.normalize(v).ravel() for v in trace.uhmm.variance_maps]
-    values = np.full(len(trace.patches.nodes), np.nan)
-    # Matches are sorted by decreasing score: walking them backwards leaves each node's best one.
-    best_first = zip(coarse.image_indices, coarse.node_indices, coarse.scales, strict=True)
-    for token, node, scale in reversed(list(best_first)):
-        if normalised[scale] is not None:
-            values[node] = normalised[scale][token - layout.offsets[scale]]
-    return values
-
-
-def _fragment_variance_colors(trace: Trace) -> np.ndarray:
-    values = np.append(node_variance(trace), np.nan)  # index -1 (no patch) -> NaN
-    return colors.uncertainty_colors(values[trace.patches.point_to_node])
 
 
 def _metrics_markdown(trace: Trace) -> str:
@@ -453,7 +421,7 @@ def _metrics_markdown(trace: Trace) -> str:
         ("RRE (deg)", m.get("rre")),
         ("RTE (m)", m.get("rte")),
         ("PIR (patch inlier ratio)", m.get("patch_inlier_ratio")),
-        ("RANSAC inliers", int(trace.pose.inliers.sum())),
+        ("RANSAC inliers", int(trace.ransac_inliers.sum())),
     ]
     body = "\n".join(f"| {name} | {_format(value)} |" for name, value in rows)
     return f"**{recording_name(trace)}**\n\n| metric | value |\n|---|---|\n{body}\n"
@@ -467,83 +435,3 @@ def _format(value) -> str:
     if isinstance(value, float):
         return f"{value:.4g}"
     return str(value)
-
-
-# ----------------------------------------------------------------------------- command line
-
-
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument(
-        "--checkpoint", nargs="+", type=Path, default=[], metavar="CK", help=".pt or .safetensors"
-    )
-    parser.add_argument("--data", type=Path, help="prepared data root (metadata/, data/)")
-    parser.add_argument("--split", default="test")
-    parser.add_argument(
-        "--pair", nargs="+", type=int, default=[], metavar="I", help="pair indices in the split"
-    )
-    parser.add_argument(
-        "--trace", nargs="+", type=Path, default=[], metavar="FILE", help="record saved traces instead"
-    )
-    parser.add_argument(
-        "--out",
-        type=Path,
-        default=None,
-        help="FILE.rrd for one recording; a folder for several (default: ./recordings)",
-    )
-    parser.add_argument(
-        "--save-traces", action="store_true", help="also write each trace (.npz) beside its recording"
-    )
-    parser.add_argument("--device", default="auto", help="auto | cpu | cuda | cuda:N")
-
-
-def main(args: argparse.Namespace) -> int:
-    if args.trace and (args.checkpoint or args.pair):
-        raise ValueError("--trace records saved traces: do not combine it with --checkpoint / --pair")
-    if args.trace:
-        jobs = len(args.trace)
-    else:
-        if not args.checkpoint or args.data is None or not args.pair:
-            raise ValueError("need --checkpoint, --data and --pair (or --trace FILE)")
-        jobs = len(args.checkpoint) * len(args.pair)
-    single = jobs == 1 and args.out is not None and args.out.suffix == ".rrd"
-    folder = None if single else (args.out or Path("recordings"))
-    if folder is not None and folder.suffix == ".rrd":
-        raise ValueError(f"--out {folder}: {jobs} recordings need a folder, not one .rrd file")
-
-    def destination(trace: Trace) -> Path:
-        return args.out if single else folder / f"{recording_id(trace)}.rrd"
-
-    for trace in _traces(args):
-        path = record_trace(trace, destination(trace))
-        if args.save_traces:
-            trace.save(path.with_suffix(".npz"))
-        print(f"{path}  ({recording_name(trace)})")
-    return 0
-
-
-def _traces(args: argparse.Namespace):
-    if args.trace:
-        for path in args.trace:
-            yield Trace.load(path)
-        return
-    from b23d.data import PairDataset
-    from viz.checkpoints import checkpoint_label, load_model, pick_device
-    from viz.probe import Probe
-
-    device = pick_device(args.device)
-    for checkpoint_path in args.checkpoint:
-        model, checkpoint = load_model(checkpoint_path, device)
-        config = model.config
-        dataset = PairDataset(
-            args.data, args.split, image_size=config.image_size, max_points=config.point_backbone.max_points
-        )
-        for index in args.pair:
-            if not 0 <= index < len(dataset):
-                raise ValueError(
-                    f"--pair {index}: the {args.split} split of {args.data} has {len(dataset)} pairs"
-                )
-            with Probe(model) as probe:
-                probe.run(dataset[index])
-                yield probe.trace(
-                    checkpoint=checkpoint_label(checkpoint_path, checkpoint.step), step=checkpoint.step
-                )

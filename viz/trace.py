@@ -1,30 +1,41 @@
-"""The trace: everything one probed run of B2-3Dnet shows, as NumPy arrays that replay without the model.
+"""The trace: one probed run of B2-3Dnet as NumPy arrays, replayable without the model.
 
-A :class:`Trace` is what :class:`viz.probe.Probe` turns a forward pass into and what the Rerun recorder
-and the viser app draw. It saves to one ``.npz`` file (arrays only, read back with
-``allow_pickle=False``, so loading a trace from someone else runs no code) plus a JSON header for the
-scalars. Shapes: ``H, W`` image; ``h_s, w_s`` patch grid of scale ``s``; ``T`` image tokens of all
-scales in :class:`b23d.model.image_patches.ImagePatchLayout` order; ``N0`` points the network saw;
-``M`` point nodes; ``D`` feature width; ``K`` coarse and ``F`` fine matches.
+A :class:`Trace` holds the model's own input and output dataclasses (:class:`b23d.data.sample.PairSample`,
+:class:`b23d.model.outputs.B23DOutput` with every part, :class:`b23d.model.uhmm.UHMMOutput` included)
+with each tensor turned into a NumPy array by :func:`to_numpy`, so a viewer reads ``trace.output.coarse.
+scores`` exactly as the losses read ``output.coarse.scores``. Next to them sits only what the viewers add:
+ground-truth correctness of the matches (:class:`GroundTruth`), the feature PCA colours
+(:class:`FeatureColors`) and the pair's metrics.
+
+On disk a trace is one ``.npz`` (arrays only, read back with ``allow_pickle=False``, so loading someone
+else's trace runs no code). The conversion and the file walk the dataclass fields recursively: a field
+the model gains is carried without a change here. Each node's kind and, for dataclasses, its class and
+field names go into a JSON header; loading rebuilds only dataclasses of the ``b23d`` / ``viz.trace``
+modules and refuses, in one line, a file of another format version or whose classes no longer match.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import importlib
 import json
-import typing
 import zipfile
 from dataclasses import dataclass, field
+from functools import cached_property
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+import torch
 
+from b23d.data.sample import PairSample
 from b23d.fileio import atomic_write
 from b23d.model.image_patches import ImagePatchLayout
+from b23d.model.outputs import B23DOutput, map_tensors
+from viz import colors
 
 FORMAT = "b23d-trace"
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2  # 2: the model's own output dataclasses (1: mirror classes, refused)
 _HEADER = "__header__"
 
 
@@ -33,119 +44,123 @@ class TraceInfo:
     """Which pair and which weights the trace shows."""
 
     name: str  # "pair 003 (synth-00 seq-02/color_001)"
-    scene_name: str
-    image_file: str
-    cloud_file: str
-    pair_index: int  # position in the split's metadata, -1 unknown
     checkpoint: str  # label of the weights ("full step 4000", "untrained")
     step: int  # training step of the weights, -1 unknown
-    patch_size: int  # of the finest image patches (the layout's)
-    num_scales: int
     training: bool = False  # the model ran in training mode (AMAM on, patch features sampled)
 
 
 @dataclass
-class PairInputs:
-    image: np.ndarray  # (H, W) float32 mean-subtracted grayscale, as the network saw it
-    depth: np.ndarray  # (H, W) float32 metres, 0 = invalid
-    points: np.ndarray  # (N0, 3) float32 fragment points the network saw, cloud frame
-    intrinsics: np.ndarray  # (3, 3) float64
-    gt_pose: np.ndarray  # (4, 4) float64 ground-truth cloud -> camera
-    rgb: np.ndarray | None = None  # (H, W, 3) uint8 colour picture, for display
+class GroundTruth:
+    """Correctness of the matches under the ground truth (:mod:`viz.correctness`), never the model's."""
+
+    coarse_correct: np.ndarray  # (K,) bool the matched patches overlap
+    coarse_overlaps: np.ndarray  # (K,) float32 their ground-truth overlap
+    fine_correct: np.ndarray  # (F,) bool an IR inlier
 
 
 @dataclass
-class PointPatchesTrace:
-    nodes: np.ndarray  # (M, 3) float32 coarse nodes (last pyramid level), cloud frame
-    node_masks: np.ndarray  # (M,) bool nodes with enough points to be matched
-    point_to_node: np.ndarray  # (N0,) int64 node of each point's patch, -1 in no patch
-
-
-@dataclass
-class BackboneTrace:
+class FeatureColors:
     """Fine backbone features as colours: one PCA fitted on both modalities, so that matching features
     get similar colours and a modality gap shows as a colour shift."""
 
-    image_colors: np.ndarray  # (H, W, 3) uint8
-    point_colors: np.ndarray  # (N0, 3) uint8
-
-
-@dataclass
-class UHMMTrace:
-    means: list[np.ndarray | None]  # S x (D, h_s, w_s) float32 patch Gaussian means; None: no uncertainty
-    variances: list[np.ndarray | None]  # S x (D, h_s, w_s) float32 diagonal variances
-    variance_maps: list[np.ndarray | None]  # S x (h_s, w_s) float32 channel-mean variance per patch
-    entropies: np.ndarray  # (S,) float32 per-scale entropy q^(x)
-    initial_scores: np.ndarray  # (K, T, M) float32 initial score maps (f_p1, f_p2, f_p3)
-    scores: np.ndarray  # (T, M) float32 final score map
-
-
-@dataclass
-class FeaturesTrace:
-    """The transformer outputs f_i', f_p': what AMAM sees and what the modality gap is measured on."""
-
-    image: np.ndarray  # (h_0 * w_0, D) float32 finest-grid image tokens, row-major
-    points: np.ndarray  # (M, D) float32 node features
-    domain_logits: np.ndarray | None = None  # (h_0 w_0 + M, 2) AMAM logits, training mode only
-
-
-@dataclass
-class CoarseTrace:
-    image_indices: np.ndarray  # (K,) int64 image token (all scales, layout order)
-    node_indices: np.ndarray  # (K,) int64 point node
-    scores: np.ndarray  # (K,) float32 final-score-map similarity
-    scales: np.ndarray  # (K,) int64 scale of the image token
-    correct: np.ndarray  # (K,) bool ground truth: the pair overlaps (viz.correctness)
-    overlaps: np.ndarray  # (K,) float32 ground-truth overlap of the pair
-
-
-@dataclass
-class FineTrace:
-    pixels: np.ndarray  # (F, 2) float32 (u, v), integer = pixel centre
-    points: np.ndarray  # (F, 3) float32 cloud frame
-    point_indices: np.ndarray  # (F,) int64 into PairInputs.points
-    scores: np.ndarray  # (F,) float32 fine-feature cosine similarity
-    coarse_indices: np.ndarray  # (F,) int64 the coarse match each came from
-    scales: np.ndarray  # (F,) int64
-    correct: np.ndarray  # (F,) bool ground truth: an IR inlier (viz.correctness)
-
-
-@dataclass
-class PoseTrace:
-    inliers: np.ndarray  # (F,) bool RANSAC inliers among the fine matches
-    success: bool
-    transform: np.ndarray | None = None  # (4, 4) float64 estimated cloud -> camera; None: failed / not run
+    image: np.ndarray  # (H, W, 3) uint8
+    points: np.ndarray  # (N0, 3) uint8
 
 
 @dataclass
 class Trace:
     info: TraceInfo
-    inputs: PairInputs
-    patches: PointPatchesTrace
-    backbone: BackboneTrace
-    uhmm: UHMMTrace
-    features: FeaturesTrace
-    coarse: CoarseTrace
-    fine: FineTrace
-    pose: PoseTrace
+    sample: PairSample  # the model's input, tensors as arrays
+    output: B23DOutput  # the model's output, tensors as arrays
+    truth: GroundTruth
+    colors: FeatureColors
     # b23d.metrics.PairMetrics as a dict: inlier_ratio, rmse, registered, rre, rte, patch_inlier_ratio, ...
     metrics: dict[str, Any] = field(default_factory=dict)
 
+    # Shortcuts the viewers share (derived, not stored).
     @property
     def layout(self) -> ImagePatchLayout:
-        height, width = self.inputs.image.shape
-        return ImagePatchLayout(height, width, self.info.patch_size, self.info.num_scales)
+        return self.output.layout
+
+    @property
+    def points(self) -> np.ndarray:
+        """(N0, 3) float32 the points the network saw, cloud frame."""
+        return self.output.points
+
+    @property
+    def nodes(self) -> np.ndarray:
+        """(M, 3) float32 point nodes (last pyramid level)."""
+        return self.output.point_pyramid.points[-1]
+
+    @property
+    def node_masks(self) -> np.ndarray:
+        """(M,) bool nodes with enough points to be matched."""
+        return self.output.point_patches.node_masks
+
+    @cached_property
+    def point_to_node(self) -> np.ndarray:
+        """(N0,) int64 node of each point's patch, -1 for points in no patch (beyond a patch's cap)."""
+        patches = self.output.point_patches
+        result = np.full(len(self.points), -1, dtype=np.int64)
+        slots = np.broadcast_to(np.arange(len(patches.knn_indices))[:, None], patches.knn_indices.shape)
+        result[patches.knn_indices[patches.knn_masks]] = slots[patches.knn_masks]
+        return result
+
+    @property
+    def ransac_inliers(self) -> np.ndarray:
+        """(F,) bool RANSAC inliers among the fine matches (none when the pose step did not run)."""
+        estimate = self.output.pose_estimate
+        if estimate is None:
+            return np.zeros(len(self.output.fine.pixels), dtype=bool)
+        return np.asarray(estimate.inliers, dtype=bool)
+
+    def node_variance(self) -> np.ndarray:
+        """(M,) per-scale normalised variance in [0, 1] of the image patch each node's best coarse match
+        points to; NaN for nodes without a match (or whose patch's scale has no uncertainty layer)."""
+        layout, coarse = self.layout, self.output.coarse
+        normalised = [
+            None if v is None else colors.normalize(v).ravel() for v in self.output.uhmm.variance_maps
+        ]
+        values = np.full(len(self.nodes), np.nan)
+        # Matches are sorted by decreasing score: walking them backwards leaves each node's best one.
+        best_first = zip(coarse.image_indices, coarse.node_indices, coarse.scales, strict=True)
+        for token, node, scale in reversed(list(best_first)):
+            if normalised[scale] is not None:
+                values[node] = normalised[scale][token - layout.offsets[scale]]
+        return values
+
+    def point_variance_colors(self) -> np.ndarray:
+        """(N0, 3) uint8: the Figure 1a colour of :meth:`node_variance` of each point's node (grey: none)."""
+        values = np.append(self.node_variance(), np.nan)  # index -1 (no patch) -> NaN -> neutral
+        return colors.uncertainty_colors(values[self.point_to_node])
+
+    @property
+    def picture(self) -> np.ndarray:
+        """(H, W, 3) uint8 colour picture, or the network's grayscale input stretched to 0-255."""
+        if self.sample.rgb is not None:
+            return self.sample.rgb
+        gray = np.rint(colors.normalize(self.sample.image) * 255.0).astype(np.uint8)
+        return np.repeat(gray[..., None], 3, axis=2)
 
     def save(self, path: str | Path) -> Path:
         """Write the trace to ``path`` (``.npz``) atomically."""
         arrays: dict[str, np.ndarray] = {}
-        header: dict[str, Any] = {"format": FORMAT, "version": FORMAT_VERSION}
-        _flatten(self, "", arrays, header)
+        nodes: dict[str, Any] = {}
+        _flatten(self, "", arrays, nodes)
+        header = {"format": FORMAT, "version": FORMAT_VERSION, "nodes": nodes}
         arrays[_HEADER] = np.array(json.dumps(header))
 
         def write(tmp: Path) -> None:
-            with open(tmp, "wb") as handle:
-                np.savez_compressed(handle, **arrays)
+            # Float features barely compress (deflating them tripled the save time for a quarter of the
+            # size); indices, masks and the header do, by an order of magnitude.
+            with zipfile.ZipFile(tmp, "w") as archive:
+                for name, array in arrays.items():
+                    info = zipfile.ZipInfo(f"{name}.npy")
+                    info.compress_type = (
+                        zipfile.ZIP_STORED if array.dtype.kind in "fc" else zipfile.ZIP_DEFLATED
+                    )
+                    with archive.open(info, "w", force_zip64=True) as handle:
+                        np.lib.format.write_array(handle, np.asanyarray(array), allow_pickle=False)
 
         atomic_write(Path(path), write)
         return Path(path)
@@ -158,81 +173,146 @@ class Trace:
             raise FileNotFoundError(f"{path}: trace not found")
         try:
             with np.load(path, allow_pickle=False) as archive:
-                arrays = {name: archive[name] for name in archive.files}
+                arrays = {name.removesuffix(".npy"): archive[name] for name in archive.files}
         except (ValueError, OSError, zipfile.BadZipFile, EOFError) as error:
             raise ValueError(f"{path}: not a readable trace ({error})") from None
         try:
             header = json.loads(str(arrays.pop(_HEADER)))
         except (KeyError, json.JSONDecodeError):
             raise ValueError(f"{path}: not a b23d trace (no header)") from None
-        if header.get("format") != FORMAT or header.get("version") != FORMAT_VERSION:
+        if not isinstance(header, dict) or header.get("format") != FORMAT:
+            raise ValueError(f"{path}: not a b23d trace (format {_get(header, 'format')!r})")
+        if header.get("version") != FORMAT_VERSION:
             raise ValueError(
-                f"{path}: trace format {header.get('format')!r} v{header.get('version')}, "
-                f"expected {FORMAT!r} v{FORMAT_VERSION}"
+                f"{path}: trace format version {header.get('version')}, this version reads {FORMAT_VERSION} "
+                "(record it again)"
             )
         try:
-            return _unflatten(cls, "", arrays, header)
-        except KeyError as error:
-            raise ValueError(f"{path}: trace is missing {error.args[0]!r}") from None
+            trace = _unflatten("", arrays, header["nodes"])
+        except _FormatError as error:
+            raise ValueError(f"{path}: {error}") from None
+        if not isinstance(trace, cls):
+            raise ValueError(f"{path}: holds a {type(trace).__name__}, not a trace")
+        return trace
+
+
+def to_numpy(obj: Any) -> Any:
+    """A copy of nested dataclasses / lists / tuples / dicts with every tensor as a NumPy array.
+
+    Half-precision tensors become float32 (NumPy has no bfloat16); other dtypes are kept.
+    """
+
+    def convert(tensor: torch.Tensor) -> np.ndarray:
+        tensor = tensor.detach().cpu()
+        if tensor.dtype in (torch.float16, torch.bfloat16):
+            tensor = tensor.float()
+        return tensor.numpy()
+
+    return map_tensors(obj, convert)
 
 
 # ----------------------------------------------------------------------------- (de)serialisation
-# Arrays go into the archive under dotted field paths ("coarse.scores", "uhmm.means.0"); everything else
-# (strings, numbers, dicts) into the JSON header. A None array is simply absent.
+# Every node of the object tree gets a dotted key ("output.coarse.scores", "output.uhmm.means.0") and a
+# descriptor in the header: {"kind": "dataclass", "type": ..., "fields": [...]}, {"kind": "list" / "tuple",
+# "length": n}, {"kind": "array"} (the array is in the archive under the key), {"kind": "value", "value":
+# JSON} or {"kind": "none"}. Dicts are JSON values (the metrics); NaN and inf survive json.
 
 
-def _flatten(obj: Any, prefix: str, arrays: dict[str, np.ndarray], header: dict[str, Any]) -> None:
-    for f in dataclasses.fields(obj):
-        key, value = prefix + f.name, getattr(obj, f.name)
-        if dataclasses.is_dataclass(value):
-            _flatten(value, key + ".", arrays, header)
-        elif isinstance(value, np.ndarray):
-            arrays[key] = value
-        elif isinstance(value, list):
-            header[key] = len(value)
-            for i, item in enumerate(value):
-                if item is not None:
-                    arrays[f"{key}.{i}"] = np.asarray(item)
-        elif value is not None:
-            header[key] = value
+class _FormatError(Exception):
+    """A trace file whose tree does not fit this version's classes (turned into one ValueError line)."""
 
 
-def _unflatten(cls: type, prefix: str, arrays: dict[str, np.ndarray], header: dict[str, Any]) -> Any:
-    hints = typing.get_type_hints(cls)
-    kwargs = {}
-    for f in dataclasses.fields(cls):
-        key, hint = prefix + f.name, hints[f.name]
-        if dataclasses.is_dataclass(hint):
-            kwargs[f.name] = _unflatten(hint, key + ".", arrays, header)
-        elif typing.get_origin(hint) is list:
-            kwargs[f.name] = [arrays.get(f"{key}.{i}") for i in range(header[key])]
-        elif _is_array(hint):
-            if key in arrays:
-                kwargs[f.name] = arrays[key]
-            elif type(None) in typing.get_args(hint):
-                kwargs[f.name] = None
-            else:
-                raise KeyError(key)
-        elif key in header:
-            kwargs[f.name] = header[key]
-        elif f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING:
-            raise KeyError(key)
-    return cls(**kwargs)
+def _flatten(obj: Any, key: str, arrays: dict[str, np.ndarray], nodes: dict[str, Any]) -> None:
+    if obj is None:
+        nodes[key] = {"kind": "none"}
+    elif isinstance(obj, np.ndarray):
+        if obj.dtype == object:
+            raise TypeError(f"trace field {key!r}: object arrays cannot be saved")
+        nodes[key] = {"kind": "array"}
+        arrays[key] = obj
+    elif dataclasses.is_dataclass(obj) and not isinstance(obj, type):
+        names = [f.name for f in dataclasses.fields(obj) if f.init]
+        nodes[key] = {"kind": "dataclass", "type": f"{type(obj).__module__}:{type(obj).__qualname__}"}
+        nodes[key]["fields"] = names
+        for name in names:
+            _flatten(getattr(obj, name), _join(key, name), arrays, nodes)
+    elif isinstance(obj, list | tuple):
+        nodes[key] = {"kind": "list" if isinstance(obj, list) else "tuple", "length": len(obj)}
+        for i, item in enumerate(obj):
+            _flatten(item, _join(key, str(i)), arrays, nodes)
+    elif isinstance(obj, np.generic):
+        nodes[key] = {"kind": "value", "value": obj.item()}
+    elif isinstance(obj, bool | int | float | str | dict):
+        nodes[key] = {"kind": "value", "value": obj}
+    else:
+        raise TypeError(f"trace field {key!r}: cannot save a {type(obj).__name__}")
 
 
-def _is_array(hint: Any) -> bool:
-    return hint is np.ndarray or np.ndarray in typing.get_args(hint)
+def _unflatten(key: str, arrays: dict[str, np.ndarray], nodes: dict[str, Any]) -> Any:
+    node = nodes.get(key)
+    if not isinstance(node, dict):
+        raise _FormatError(f"trace is missing {key or 'its root'!r}")
+    kind = node.get("kind")
+    if kind == "none":
+        return None
+    if kind == "array":
+        if key not in arrays:
+            raise _FormatError(f"trace is missing {key!r}")
+        return arrays[key]
+    if kind == "value":
+        return node.get("value")
+    if kind in ("list", "tuple"):
+        items = [_unflatten(_join(key, str(i)), arrays, nodes) for i in range(int(node.get("length", 0)))]
+        return items if kind == "list" else tuple(items)
+    if kind == "dataclass":
+        cls = _trusted_class(str(node.get("type")))
+        expected = [f.name for f in dataclasses.fields(cls) if f.init]
+        stored = list(node.get("fields", []))
+        if set(stored) != set(expected):
+            missing, extra = sorted(set(expected) - set(stored)), sorted(set(stored) - set(expected))
+            raise _FormatError(
+                f"{key or 'trace'} ({cls.__name__}) does not match this version: "
+                + "; ".join(p for p in (_names("lacks", missing), _names("has unknown", extra)) if p)
+                + " (record it again)"
+            )
+        kwargs = {name: _unflatten(_join(key, name), arrays, nodes) for name in expected}
+        try:
+            return cls(**kwargs)
+        except (TypeError, ValueError) as error:
+            raise _FormatError(f"{key or 'trace'} ({cls.__name__}) is not valid: {error}") from None
+    raise _FormatError(f"{key or 'trace'}: unknown node kind {kind!r}")
+
+
+def _trusted_class(name: str) -> type:
+    module, _, qualname = name.partition(":")
+    if not (module.startswith("b23d.") or module == "viz.trace"):
+        raise _FormatError(f"refused class {name!r} (only b23d's and viz.trace's dataclasses)")
+    try:
+        cls = getattr(importlib.import_module(module), qualname)
+    except (ImportError, AttributeError):
+        raise _FormatError(f"class {name!r} does not exist in this version") from None
+    if not (isinstance(cls, type) and dataclasses.is_dataclass(cls)):
+        raise _FormatError(f"refused {name!r}: not a dataclass")
+    return cls
+
+
+def _join(key: str, name: str) -> str:
+    return f"{key}.{name}" if key else name
+
+
+def _names(what: str, names: list[str]) -> str:
+    return f"{what} {', '.join(names)}" if names else ""
+
+
+def _get(header: Any, name: str) -> Any:
+    return header.get(name) if isinstance(header, dict) else None
 
 
 __all__ = [
-    "BackboneTrace",
-    "CoarseTrace",
-    "FeaturesTrace",
-    "FineTrace",
-    "PairInputs",
-    "PointPatchesTrace",
-    "PoseTrace",
+    "FORMAT_VERSION",
+    "FeatureColors",
+    "GroundTruth",
     "Trace",
     "TraceInfo",
-    "UHMMTrace",
+    "to_numpy",
 ]

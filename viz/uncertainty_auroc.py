@@ -43,14 +43,14 @@ def _auroc(score: np.ndarray, positive: np.ndarray) -> float | None:
 
 def match_variances(trace) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(K,) variance of each coarse match's image patch, (K,) its scale, (K,) bool wrong."""
-    layout, coarse = trace.layout, trace.coarse
+    layout, coarse = trace.layout, trace.output.coarse
     variance = np.full(len(coarse.image_indices), np.nan)
-    for scale, maps in enumerate(trace.uhmm.variance_maps):
+    for scale, maps in enumerate(trace.output.uhmm.variance_maps):
         if maps is None:
             continue
         at = coarse.scales == scale
         variance[at] = maps.ravel()[coarse.image_indices[at] - layout.offsets[scale]]
-    return variance, coarse.scales, ~coarse.correct
+    return variance, coarse.scales, ~trace.truth.coarse_correct
 
 
 def measure(

@@ -2,8 +2,10 @@
 
 Everything here calls the ``viz`` package: :class:`viz.probe.Probe` for a trace, :func:`viz.gap.
 analyse_checkpoint` for the t-SNE and MMD (cached by checkpoint content hash under the app's cache),
-:func:`viz.record.record_trace` for a recording. Models stay loaded for the last few checkpoints used, so
-stepping through pairs of one checkpoint loads it once. Methods are meant for one thread (the worker's).
+:func:`viz.record.record_trace` for a recording. Models stay loaded for the last few checkpoint contents
+used, keyed by the digest of the bytes they were built from (a file replaced on disk is loaded again),
+so stepping through pairs of one checkpoint loads it once. Methods are meant for one thread (the
+worker's).
 """
 
 from __future__ import annotations
@@ -64,7 +66,7 @@ class Jobs:
         self.threads = threads
         self.gap_pairs = gap_pairs
         self.gap_points = gap_points
-        self._models: OrderedDict[Path, tuple[Any, Any]] = OrderedDict()
+        self._models: OrderedDict[str, tuple[Any, Any, str]] = OrderedDict()  # by content digest
         self._datasets: dict[tuple, Any] = {}
         self._configured = False
 
@@ -83,11 +85,6 @@ class Jobs:
 
     # --------------------------------------------------------------------------------------- traces
 
-    def cached_trace(self, checkpoint: int, pair: int):
-        """The trace from the disk cache, or None (no model is loaded)."""
-        source = self.sources.checkpoints[checkpoint]
-        return self.cache.load(self._key(source, pair))
-
     def trace(self, checkpoint: int, pair: int, progress: Progress | None = None):
         """The :class:`viz.trace.Trace` of ``pair`` under ``checkpoint``: from the cache, else computed.
 
@@ -95,28 +92,45 @@ class Jobs:
         """
         progress = progress or _no_progress
         source = self.sources.checkpoints[checkpoint]
-        key = self._key(source, pair)
-        cached = self.cache.load(key)
+        cached = self.cache.load(self._key(self._digest(source), pair))
         if cached is not None:
             progress(1.0, "from the cache")
             return cached
+        trace, key = self._run(source, pair, progress)
+        self.cache.save(key, trace)
+        progress(1.0, "done")
+        return trace
+
+    def metrics(self, checkpoint: int, pair: int, progress: Progress | None = None) -> tuple[str, dict]:
+        """(scene name, metrics) of ``pair`` under ``checkpoint`` for the demo-set table: from the cache,
+        else computed (then only the metrics are kept, not the trace)."""
+        progress = progress or _no_progress
+        source = self.sources.checkpoints[checkpoint]
+        cached = self.cache.load_metrics(self._key(self._digest(source), pair))
+        if cached is not None:
+            return cached
+        trace, key = self._run(source, pair, progress)
+        self.cache.save_metrics(key, trace.sample.scene_name, trace.metrics)
+        return trace.sample.scene_name, dict(trace.metrics)
+
+    def _run(self, source: CheckpointSource, pair: int, progress: Progress):
+        """Probe ``pair`` under ``source``; returns the trace and the key of the bytes it came from."""
         self._configure()
-        from viz.probe import STAGES, Probe
+        from viz.probe import Probe
+        from viz.stages import MODEL_STAGES
 
         progress(0.05, f"loading {source.name}")
-        model, loaded = self._model(source)
+        model, loaded, digest = self._model(source)
         progress(0.15, f"reading pair {pair}")
         dataset = self._dataset(model.config)
         if not 0 <= pair < len(dataset):
             raise ValueError(f"pair {pair}: the {self.sources.split} split has {len(dataset)} pairs")
         sample = dataset[pair]
-        with Probe(model) as probe, _stage_progress(model, STAGES, progress, 0.2, 0.85):
+        with Probe(model) as probe, _stage_progress(model, MODEL_STAGES, progress, 0.2, 0.85):
             probe.run(sample)
             progress(0.9, "ground-truth correctness and metrics")
             trace = probe.trace(checkpoint=source.name, step=loaded.step)
-        self.cache.save(key, trace)
-        progress(1.0, "done")
-        return trace
+        return trace, self._key(digest, pair)
 
     # ------------------------------------------------------------------------------ modality gap
 
@@ -124,7 +138,7 @@ class Jobs:
         """:func:`viz.gap.analyse_checkpoint` of one checkpoint on the split (cached by content hash)."""
         progress = progress or _no_progress
         self._configure()
-        from viz.checkpoints import pick_device
+        from b23d.device import pick_device
         from viz.gap import GapSettings, analyse_checkpoint
 
         source = self.sources.checkpoints[checkpoint]
@@ -138,7 +152,7 @@ class Jobs:
             source.path,
             self.sources.data,
             settings,
-            cache_dir=self.cache.folder / "gap",
+            cache_dir=None if self.cache.in_memory else self.cache.folder / "gap",
             device=pick_device(self.device_name),
         )
 
@@ -154,10 +168,13 @@ class Jobs:
 
     # --------------------------------------------------------------------------------- internals
 
-    def _key(self, source: CheckpointSource, pair: int) -> str:
+    def _digest(self, source: CheckpointSource) -> str:
         if not source.path.is_file():
             raise FileNotFoundError(f"{source.path}: checkpoint not found")
-        return self.cache.key(source.path, self.sources.data, self.sources.split, pair)
+        return self.cache.file_digest(source.path)
+
+    def _key(self, digest: str, pair: int) -> str:
+        return self.cache.key(digest, self.sources.data, self.sources.split, pair)
 
     def _configure(self) -> None:
         if not self._configured and self.threads > 0:
@@ -167,17 +184,20 @@ class Jobs:
         self._configured = True
 
     def _model(self, source: CheckpointSource):
-        from viz.checkpoints import load_model, pick_device
+        """(model, checkpoint, digest of the bytes it was built from), kept by that digest: a file
+        replaced on disk has another digest, so its old model is never reused for it."""
+        from b23d.device import pick_device
+        from viz.checkpoints import load_model_snapshot
 
-        path = source.path
-        if path in self._models:
-            self._models.move_to_end(path)
-            return self._models[path]
-        model, checkpoint = load_model(path, pick_device(self.device_name))
-        self._models[path] = (model, checkpoint)
+        digest = self._digest(source)
+        if digest in self._models:
+            self._models.move_to_end(digest)
+            return self._models[digest]
+        model, checkpoint, digest = load_model_snapshot(source.path, pick_device(self.device_name))
+        self._models[digest] = (model, checkpoint, digest)
         while len(self._models) > MODELS_KEPT:
             self._models.popitem(last=False)
-        return model, checkpoint
+        return model, checkpoint, digest
 
     def _dataset(self, config):
         from b23d.data import PairDataset

@@ -14,7 +14,8 @@ import cv2
 import numpy as np
 
 from viz import colors
-from viz.app.state import STAGES, PatchMatches
+from viz.app.state import PatchMatches
+from viz.stages import VIEW_STAGES, VIEW_TEXT
 
 if TYPE_CHECKING:
     import viser
@@ -72,7 +73,7 @@ class ScorePanel:
         self._geometry: TraceGeometry | None = None
 
     def show(self, geometry: TraceGeometry) -> None:
-        uhmm, layout = geometry.trace.uhmm, geometry.trace.layout
+        uhmm, layout = geometry.trace.output.uhmm, geometry.trace.layout
         maps = [*uhmm.initial_scores, uhmm.scores]
         self._images = [score_map_image(m, layout.offsets) for m in maps]
         self._geometry = geometry
@@ -196,7 +197,7 @@ def variance_strip(geometry: TraceGeometry, gap: int = 6) -> tuple[np.ndarray, l
     """The per-scale variance textures side by side at a third of their width, and each one's range."""
     textures, ranges = [], []
     for s, texture in enumerate(geometry.variance_textures):
-        variance = geometry.trace.uhmm.variance_maps[s]
+        variance = geometry.trace.output.uhmm.variance_maps[s]
         if texture is None:
             texture = np.full_like(geometry.stage_textures[0], 255)
             ranges.append(f"scale {s}: no uncertainty layer")
@@ -249,7 +250,7 @@ def patch_markdown(trace, matches: PatchMatches, name: str) -> str:
     s = matches.scale
     local = matches.token - layout.offsets[s]
     cols = layout.grid_shapes[s][1]
-    variance = trace.uhmm.variance_maps[s]
+    variance = trace.output.uhmm.variance_maps[s]
     var_text = "no uncertainty layer" if variance is None else f"variance {variance.ravel()[local]:.4g}"
     lines = [
         f"**{name}: patch {matches.token}** (scale {s}, row {local // cols}, column {local % cols}; "
@@ -260,7 +261,7 @@ def patch_markdown(trace, matches: PatchMatches, name: str) -> str:
     ]
     ranked = enumerate(zip(matches.nodes, matches.scores, strict=True))
     lines += [f"| {i + 1} | {n} | {c:.3f} |" for i, (n, c) in ranked]
-    correct = int(trace.fine.correct[matches.fine].sum()) if len(matches.fine) else 0
+    correct = int(trace.truth.fine_correct[matches.fine].sum()) if len(matches.fine) else 0
     lines += [
         "",
         f"{len(matches.coarse)} coarse match(es), {len(matches.fine)} fine match(es) ({correct} correct).",
@@ -269,21 +270,7 @@ def patch_markdown(trace, matches: PatchMatches, name: str) -> str:
 
 
 def stage_markdown(stage: int) -> str:
-    return f"**{stage}. {STAGES[stage]}**  \n" + _STAGE_TEXT[stage]
-
-
-_STAGE_TEXT = (
-    "The picture on the ground-truth frustum (green) and the fragment.",
-    "Fine backbone features as colours: one PCA of image and point features together.",
-    "Per-patch variance at the chosen scale over the picture, with the patch grid; points take the "
-    "variance of the image patch their node is best matched to.",
-    "Each finest patch's best final similarity over the picture; points: their node's best similarity.",
-    "Coarse patch matches: boxes on the picture, lines from the patch to the node; green = overlapping "
-    "under the ground truth, red = not.",
-    "Fine pixel-point matches; green = within 5 cm under the ground truth (IR inliers).",
-    "RANSAC inliers among the fine matches.",
-    "The estimated camera (magenta) beside the ground truth (green); metrics in the Metrics tab.",
-)
+    return f"**{stage}. {VIEW_STAGES[stage]}**  \n" + VIEW_TEXT[stage]
 
 
 def _empty_figure(title: str):

@@ -23,16 +23,17 @@ import numpy as np
 
 from b23d.geometry import apply_transform, backproject, invert_transform
 from viz import colors
+from viz.app import textures
 from viz.app.state import (
     BEST_NODES,
     COLOR_BY_HEIGHT,
     COLOR_BY_SCORE,
     COLOR_BY_STAGE,
     COLOR_BY_UNCERTAINTY,
-    STAGES,
     PatchMatches,
     ray_to_pixel,
 )
+from viz.stages import COARSE, FEATURES, FINE, INLIERS, POSE, SCORES, VARIANCE, VIEW_STAGES
 
 if TYPE_CHECKING:
     import viser
@@ -41,12 +42,8 @@ if TYPE_CHECKING:
 
 PLANE_FRACTION = 0.25  # image plane at this fraction of the fragment's median depth (as viz.record)
 TEXTURE_WIDTH = 640  # textures are upscaled by an integer factor to at least this width
-OVERLAY_ALPHA = 0.6  # of the variance and score overlays over the picture
-SELECTED = np.array([255, 220, 0], dtype=np.uint8)  # the clicked patch and its best point patches
-GRID = np.array([255, 255, 255], dtype=np.uint8)
+SELECTED = textures.SELECTED  # the clicked patch and its best point patches
 SIDE_GAP = 0.3  # side-by-side comparison: gap between the two scenes, in scene widths
-STAGE_COARSE, STAGE_FINE, STAGE_INLIERS, STAGE_POSE = 4, 5, 6, 7
-SCORE_STAGE, VARIANCE_STAGE, FEATURE_STAGE = 3, 2, 1
 
 
 @dataclass(frozen=True)
@@ -56,9 +53,10 @@ class CameraPose:
     cloud_to_camera: np.ndarray  # (4, 4)
     wxyz: np.ndarray  # (4,) camera -> cloud rotation
     position: np.ndarray  # (3,) camera centre in the cloud frame
+    intrinsics: np.ndarray  # (3, 3) float64 the pair's pinhole (both cameras share it)
 
     @classmethod
-    def from_transform(cls, cloud_to_camera: np.ndarray) -> CameraPose:
+    def from_transform(cls, cloud_to_camera: np.ndarray, intrinsics: np.ndarray) -> CameraPose:
         import viser.transforms as vtf
 
         camera_to_cloud = invert_transform(cloud_to_camera)
@@ -66,6 +64,7 @@ class CameraPose:
             np.asarray(cloud_to_camera, dtype=np.float64),
             vtf.SO3.from_matrix(camera_to_cloud[:3, :3]).wxyz,
             camera_to_cloud[:3, 3].copy(),
+            np.asarray(intrinsics, dtype=np.float64),
         )
 
 
@@ -93,10 +92,13 @@ class TraceGeometry:
 
     @classmethod
     def from_trace(cls, trace: Trace) -> TraceGeometry:
-        layout, inputs = trace.layout, trace.inputs
-        gt = CameraPose.from_transform(inputs.gt_pose)
-        est = None if trace.pose.transform is None else CameraPose.from_transform(trace.pose.transform)
-        camera_points = apply_transform(inputs.gt_pose, inputs.points.astype(np.float64))
+        layout, output = trace.layout, trace.output
+        gt_pose = np.asarray(trace.sample.cloud_to_image, dtype=np.float64)
+        intrinsics = np.asarray(trace.sample.intrinsics, dtype=np.float64)
+        gt = CameraPose.from_transform(gt_pose, intrinsics)
+        est = None if output.pose is None else CameraPose.from_transform(output.pose, intrinsics)
+        points = trace.points
+        camera_points = apply_transform(gt_pose, points.astype(np.float64))
         in_front = camera_points[:, 2] > 0
         median = float(np.median(camera_points[in_front, 2])) if in_front.any() else 1.0
         plane = max(PLANE_FRACTION * median, 0.05)
@@ -104,48 +106,51 @@ class TraceGeometry:
 
         def lift(uv: np.ndarray) -> np.ndarray:
             uv = np.asarray(uv, dtype=np.float64).reshape(-1, 2)
-            on_plane = backproject(uv, np.full(len(uv), plane), inputs.intrinsics)
-            return apply_transform(invert_transform(inputs.gt_pose), on_plane).astype(np.float32)
+            on_plane = backproject(uv, np.full(len(uv), plane), intrinsics)
+            return apply_transform(invert_transform(gt_pose), on_plane).astype(np.float32)
 
-        coarse, fine = trace.coarse, trace.fine
+        coarse, fine, truth = output.coarse, output.fine, trace.truth
+        inliers = trace.ransac_inliers
         coarse_segments = np.stack(
-            [lift(layout.token_centers[coarse.image_indices]), trace.patches.nodes[coarse.node_indices]], 1
+            [lift(layout.token_centers[coarse.image_indices]), trace.nodes[coarse.node_indices]], 1
         ).astype(np.float32)  # (K, 2, 3)
         fine_segments = np.stack([lift(fine.pixels), fine.points.astype(np.float32)], 1)  # (F, 2, 3)
 
-        picture = _upscale(_picture(trace), scale, smooth=True)
-        grids = [_draw_grid(picture, layout, s, scale) for s in range(layout.num_scales)]
+        picture = textures.upscale(trace.picture, scale, smooth=True)
+        grids = [textures.draw_grid(picture, layout, s, scale) for s in range(layout.num_scales)]
         variance = [
-            None if v is None else _blend(grids[s], _patch_colors(v, layout, s, scale)) for s, v in
-            enumerate(trace.uhmm.variance_maps)
-        ]  # fmt: skip
+            None if v is None else textures.blend(grids[s], textures.patch_colors(v, layout, s, scale))
+            for s, v in enumerate(output.uhmm.variance_maps)
+        ]
         stage_textures = [
             picture,
-            _upscale(trace.backbone.image_colors, scale, smooth=False),
+            textures.upscale(trace.colors.image, scale, smooth=False),
             variance[0] if variance[0] is not None else grids[0],
-            _blend(grids[0], _best_score_colors(trace, scale)),
-            _draw_boxes(picture, layout.token_boxes[coarse.image_indices], coarse.correct, scale),
-            _draw_dots(picture, fine.pixels, fine.correct, scale),
-            _draw_dots(picture, fine.pixels[trace.pose.inliers], fine.correct[trace.pose.inliers], scale),
+            textures.blend(grids[0], textures.best_score_colors(trace, scale)),
+            textures.draw_boxes(
+                picture, layout.token_boxes[coarse.image_indices], truth.coarse_correct, scale
+            ),
+            textures.draw_dots(picture, fine.pixels, truth.fine_correct, scale),
+            textures.draw_dots(picture, fine.pixels[inliers], truth.fine_correct[inliers], scale),
         ]
-        stage_textures.append(stage_textures[STAGE_INLIERS])
+        stage_textures.append(stage_textures[INLIERS])
 
         node_scores = _node_best_scores(trace)
-        neutral = np.broadcast_to(colors.NEUTRAL, inputs.points.shape).copy()
+        neutral = np.broadcast_to(colors.NEUTRAL, points.shape).copy()
         point_colors = {
-            COLOR_BY_HEIGHT: _height_colors(inputs.points),
+            COLOR_BY_HEIGHT: _height_colors(points),
             COLOR_BY_SCORE: _node_colors(trace, colors.similarity_colors(colors.normalize(node_scores))),
-            COLOR_BY_UNCERTAINTY: _uncertainty_colors(trace),
+            COLOR_BY_UNCERTAINTY: trace.point_variance_colors(),
             "neutral": neutral,
-            "features": trace.backbone.point_colors,
+            "features": trace.colors.points,
         }
         # Framing: the fragment and the ground-truth camera. Not the estimate: a wrong one can be far off.
-        low, high = np.percentile(inputs.points, 1, axis=0), np.percentile(inputs.points, 99, axis=0)
+        low, high = np.percentile(points, 1, axis=0), np.percentile(points, 99, axis=0)
         low, high = np.minimum(low, gt.position), np.maximum(high, gt.position)
         extent = np.maximum(high - low, 1e-3)
         return cls(
             trace=trace,
-            points=inputs.points.astype(np.float32),
+            points=points.astype(np.float32),
             point_colors=point_colors,
             stage_textures=stage_textures,
             variance_textures=variance,
@@ -154,9 +159,9 @@ class TraceGeometry:
             gt_camera=gt,
             est_camera=est,
             coarse_segments=coarse_segments,
-            coarse_colors=_segment_colors(coarse.correct),
+            coarse_colors=_segment_colors(truth.coarse_correct),
             fine_segments=fine_segments,
-            fine_colors=_segment_colors(fine.correct),
+            fine_colors=_segment_colors(truth.fine_correct),
             centre=(low + high) / 2.0,
             extent=extent,
             point_size=float(np.linalg.norm(extent) / 400.0),
@@ -168,34 +173,34 @@ class TraceGeometry:
         if mode != COLOR_BY_STAGE:
             return self.point_colors[mode]
         by_stage = {
-            FEATURE_STAGE: "features",
-            VARIANCE_STAGE: COLOR_BY_UNCERTAINTY,
-            SCORE_STAGE: COLOR_BY_SCORE,
+            FEATURES: "features",
+            VARIANCE: COLOR_BY_UNCERTAINTY,
+            SCORES: COLOR_BY_SCORE,
         }
         return self.point_colors[by_stage.get(stage, "neutral")]
 
     def texture(self, stage: int, scale: int) -> np.ndarray:
         """(Hs, Ws, 3) uint8 picture with the overlays of ``stage`` (the variance stage at ``scale``)."""
-        if stage == VARIANCE_STAGE and self.variance_textures[scale] is not None:
+        if stage == VARIANCE and self.variance_textures[scale] is not None:
             return self.variance_textures[scale]
         return self.stage_textures[stage]
 
     def with_patch(self, texture: np.ndarray, token: int) -> np.ndarray:
         """A copy of ``texture`` with a box around image ``token``."""
         box = self.trace.layout.token_boxes[token : token + 1]
-        return _draw_boxes(texture, box, None, self.texture_scale, color=SELECTED, thickness=2)
+        return textures.draw_boxes(texture, box, None, self.texture_scale, color=SELECTED, thickness=2)
 
     def selection_colors(self, token: int) -> np.ndarray:
         """(N, 3) uint8 fragment coloured by each point's node similarity to image ``token``."""
-        scores = self.trace.uhmm.scores[token].astype(np.float64)  # (M,)
-        scores[~self.trace.patches.node_masks] = np.nan
+        scores = self.trace.output.uhmm.scores[token].astype(np.float64)  # (M,)
+        scores[~self.trace.node_masks] = np.nan
         return _node_colors(self.trace, colors.similarity_colors(colors.normalize(scores)))
 
     def lift_tokens(self, tokens: np.ndarray) -> np.ndarray:
         """(n, 3) cloud-frame points of the token centres on the ground-truth image plane."""
         uv = self.trace.layout.token_centers[np.asarray(tokens, dtype=np.int64)]
-        on_plane = backproject(uv, np.full(len(uv), self.plane_distance), self.trace.inputs.intrinsics)
-        return apply_transform(invert_transform(self.trace.inputs.gt_pose), on_plane).astype(np.float32)
+        on_plane = backproject(uv, np.full(len(uv), self.plane_distance), self.gt_camera.intrinsics)
+        return apply_transform(invert_transform(self.gt_camera.cloud_to_camera), on_plane).astype(np.float32)
 
 
 class CheckpointScene:
@@ -265,7 +270,7 @@ class CheckpointScene:
         self.geometry = geometry
         trace = geometry.trace
         height, width = trace.layout.height, trace.layout.width
-        k = trace.inputs.intrinsics
+        k = geometry.gt_camera.intrinsics
         d = geometry.plane_distance
         self.fragment.points = geometry.points
         self.fragment.colors = geometry.point_colors["neutral"]
@@ -289,7 +294,7 @@ class CheckpointScene:
         self.image_plane.render_height = height / k[1, 1] * d
         _set_segments(self.coarse, geometry.coarse_segments, geometry.coarse_colors)
         _set_segments(self.fine, geometry.fine_segments, geometry.fine_colors)
-        inliers = trace.pose.inliers
+        inliers = trace.ransac_inliers
         _set_segments(self.inliers, geometry.fine_segments[inliers], geometry.fine_colors[inliers])
         self.title.position = tuple(geometry.centre - np.array([0.0, 0.6, 0.0]) * geometry.extent)
         self.frame.visible = True
@@ -304,12 +309,12 @@ class CheckpointScene:
         geometry = self.geometry
         if geometry is None:
             return
-        if not 0 <= stage < len(STAGES):
-            raise ValueError(f"stage must be in 0..{len(STAGES) - 1}, got {stage}")
-        self.coarse.visible = stage == STAGE_COARSE and len(geometry.coarse_segments) > 0
-        self.fine.visible = stage == STAGE_FINE and len(geometry.fine_segments) > 0
-        self.inliers.visible = stage >= STAGE_INLIERS and bool(geometry.trace.pose.inliers.any())
-        self.est_frame.visible = stage == STAGE_POSE and geometry.est_camera is not None
+        if not 0 <= stage < len(VIEW_STAGES):
+            raise ValueError(f"stage must be in 0..{len(VIEW_STAGES) - 1}, got {stage}")
+        self.coarse.visible = stage == COARSE and len(geometry.coarse_segments) > 0
+        self.fine.visible = stage == FINE and len(geometry.fine_segments) > 0
+        self.inliers.visible = stage >= INLIERS and bool(geometry.trace.ransac_inliers.any())
+        self.est_frame.visible = stage == POSE and geometry.est_camera is not None
         self.select(matches, stage=stage, color_mode=color_mode, scale=scale)
 
     def select(self, matches: PatchMatches | None, *, stage: int, color_mode: str, scale: int) -> None:
@@ -330,11 +335,11 @@ class CheckpointScene:
         self.texture = geometry.with_patch(texture, matches.token)
         self.image_plane.image = self.texture
         self.fragment.colors = geometry.selection_colors(matches.token)
-        best = np.isin(trace.patches.point_to_node, matches.nodes)
+        best = np.isin(trace.point_to_node, matches.nodes)
         self.highlight.points = geometry.points[best] if best.any() else geometry.points[:1]
         self.highlight.visible = bool(best.any())
         start = geometry.lift_tokens(np.array([matches.token]))[0]
-        nodes = trace.patches.nodes[matches.nodes]
+        nodes = trace.nodes[matches.nodes]
         to_nodes = np.stack([np.broadcast_to(start, nodes.shape), nodes], 1)  # (k, 2, 3)
         node_colors = np.broadcast_to(SELECTED, to_nodes.shape)
         segments = np.concatenate([to_nodes, geometry.fine_segments[matches.fine]])
@@ -367,9 +372,7 @@ class CheckpointScene:
         if pose is None:
             return None
         origin = np.asarray(origin, dtype=np.float64) - self.offset  # world -> this scene's cloud frame
-        uv = ray_to_pixel(
-            origin, direction, pose.cloud_to_camera, geometry.trace.inputs.intrinsics, geometry.plane_distance
-        )
+        uv = ray_to_pixel(origin, direction, pose.cloud_to_camera, pose.intrinsics, geometry.plane_distance)
         layout = geometry.trace.layout
         if uv is None or not (-0.5 <= uv[0] < layout.width - 0.5 and -0.5 <= uv[1] < layout.height - 0.5):
             return None
@@ -397,110 +400,18 @@ def _segment_colors(correct: np.ndarray) -> np.ndarray:
     return np.repeat(per_match[:, None], 2, axis=1)  # (n, 2, 3): both ends
 
 
-def _picture(trace: Trace) -> np.ndarray:
-    """(H, W, 3) uint8 colour picture, or the network's grayscale input stretched to 0-255."""
-    if trace.inputs.rgb is not None:
-        return trace.inputs.rgb
-    gray = np.rint(colors.normalize(trace.inputs.image) * 255.0).astype(np.uint8)
-    return np.repeat(gray[..., None], 3, axis=2)
-
-
-def _upscale(image: np.ndarray, scale: int, *, smooth: bool) -> np.ndarray:
-    if scale == 1:
-        return np.ascontiguousarray(image)
-    height, width = image.shape[:2]
-    interpolation = cv2.INTER_LINEAR if smooth else cv2.INTER_NEAREST
-    return cv2.resize(image, (width * scale, height * scale), interpolation=interpolation)
-
-
-def _patch_colors(values: np.ndarray, layout, s: int, scale: int) -> np.ndarray:
-    """(Hs, Ws, 3) uint8 Figure 1a colours of a (h_s, w_s) per-patch map, normalised per scale."""
-    size = layout.patch_pixels(s) * scale
-    rgb = colors.uncertainty_colors(colors.normalize(values))
-    return np.repeat(np.repeat(rgb, size, axis=0), size, axis=1)
-
-
-def _best_score_colors(trace: Trace, scale: int) -> np.ndarray:
-    """(Hs, Ws, 3) uint8: each finest patch's best final similarity over the valid nodes."""
-    layout, scores = trace.layout, trace.uhmm.scores
-    valid = trace.patches.node_masks
-    finest = scores[: layout.offsets[1], valid] if valid.any() else np.zeros((layout.offsets[1], 1))
-    best = finest.max(axis=1).reshape(layout.grid_shapes[0])  # (h0, w0)
-    size = layout.patch_pixels(0) * scale
-    rgb = colors.similarity_colors(colors.normalize(best))
-    return np.repeat(np.repeat(rgb, size, axis=0), size, axis=1)
-
-
-def _blend(base: np.ndarray, overlay: np.ndarray, alpha: float = OVERLAY_ALPHA) -> np.ndarray:
-    return cv2.addWeighted(overlay, alpha, base, 1.0 - alpha, 0.0)
-
-
-def _draw_grid(texture: np.ndarray, layout, s: int, scale: int) -> np.ndarray:
-    """A copy with the patch grid of scale ``s``: lines on the first texel row / column of each patch."""
-    out = texture.copy()
-    size = layout.patch_pixels(s) * scale
-    out[::size] = (out[::size] // 2 + GRID // 2).astype(np.uint8)
-    out[:, ::size] = (out[:, ::size] // 2 + GRID // 2).astype(np.uint8)
-    return out
-
-
-def _draw_boxes(
-    texture: np.ndarray,
-    boxes: np.ndarray,
-    correct: np.ndarray | None,
-    scale: int,
-    *,
-    color: np.ndarray | None = None,
-    thickness: int = 1,
-) -> np.ndarray:
-    """A copy with rectangle outlines around (n, 4) ``[u0, v0, u1, v1)`` pixel-centre boxes."""
-    out = texture.copy()
-    box_colors = colors.correctness_colors(correct) if correct is not None else None
-    for i, (u0, v0, u1, v1) in enumerate(np.asarray(boxes, dtype=np.int64)):
-        rgb = color if box_colors is None else box_colors[i]
-        top_left = (int(u0 * scale), int(v0 * scale))
-        bottom_right = (int(u1 * scale) - 1, int(v1 * scale) - 1)
-        cv2.rectangle(out, top_left, bottom_right, tuple(int(c) for c in rgb), thickness)
-    return out
-
-
-def _draw_dots(texture: np.ndarray, pixels: np.ndarray, correct: np.ndarray, scale: int) -> np.ndarray:
-    """A copy with a square dot per (n, 2) pixel, green where ``correct`` else red (vectorised)."""
-    out = texture.copy()
-    if len(pixels) == 0:
-        return out
-    height, width = out.shape[:2]
-    centres = np.rint((np.asarray(pixels, dtype=np.float64) + 0.5) * scale - 0.5).astype(np.int64)
-    radius = max(1, scale // 2 + 1)
-    offsets = np.arange(-radius, radius + 1)
-    du, dv = np.meshgrid(offsets, offsets)
-    u = np.clip(centres[:, 0, None] + du.ravel(), 0, width - 1)  # (n, (2r+1)^2)
-    v = np.clip(centres[:, 1, None] + dv.ravel(), 0, height - 1)
-    dot_colors = colors.correctness_colors(correct)
-    out[v, u] = dot_colors[:, None]
-    return out
-
-
 def _node_best_scores(trace: Trace) -> np.ndarray:
     """(M,) each valid node's best final similarity over all image tokens; NaN for invalid nodes."""
-    scores = trace.uhmm.scores
+    scores = trace.output.uhmm.scores
     best = scores.max(axis=0).astype(np.float64) if scores.size else np.zeros(scores.shape[1])
-    best[~trace.patches.node_masks] = np.nan
+    best[~trace.node_masks] = np.nan
     return best
 
 
 def _node_colors(trace: Trace, node_colors: np.ndarray) -> np.ndarray:
     """(N, 3) uint8: each point takes its node's colour; points in no patch are neutral."""
     table = np.concatenate([node_colors, colors.NEUTRAL[None]])  # index -1 -> neutral
-    return table[trace.patches.point_to_node]
-
-
-def _uncertainty_colors(trace: Trace) -> np.ndarray:
-    """(N, 3) uint8: the Figure 1a colour of the image patch each point's node is best matched to."""
-    from viz.record import node_variance
-
-    values = np.append(node_variance(trace), np.nan)  # index -1 (no patch) -> NaN -> neutral
-    return colors.uncertainty_colors(values[trace.patches.point_to_node])
+    return table[trace.point_to_node]
 
 
 def _height_colors(points: np.ndarray) -> np.ndarray:

@@ -1,4 +1,4 @@
-"""The app's state and the logic that needs no browser: stages, clicks to patches, a patch's matches.
+"""One view's choices and the logic that needs no browser: clicks to patches, a patch's matches.
 
 Frames: the 3D scene is the fragment's (cloud) frame, which is a camera frame (x right, y down,
 z forward); cameras sit at the inverse of their cloud -> camera transforms. A click on the image plane
@@ -15,13 +15,9 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from b23d.geometry import apply_transform, project
-from viz.record import STAGES
 
 if TYPE_CHECKING:
     from viz.trace import Trace
-
-# The Rerun recording's stages, with the short names the stage slider shows.
-STAGE_MARKS = ("in", "feat", "var", "score", "coarse", "fine", "inl", "pose")
 
 # How the fragment's points are coloured.
 COLOR_BY_STAGE = "by stage"
@@ -38,8 +34,8 @@ BEST_NODES = 5  # point patches highlighted for a clicked image patch
 
 
 @dataclass
-class AppState:
-    """What the user has chosen. Indices refer to the pair list and the checkpoint list."""
+class ViewState:
+    """What one browser tab has chosen. Indices refer to the pair list and the checkpoint list."""
 
     pair: int = 0
     checkpoint: int = 0
@@ -95,17 +91,18 @@ class PatchMatches:
     scale: int
     nodes: np.ndarray  # (k,) int64 best valid point nodes, best first
     scores: np.ndarray  # (k,) float32 their final-score-map similarity
-    coarse: np.ndarray  # (c,) int64 the token's coarse matches (indices into trace.coarse)
-    fine: np.ndarray  # (f,) int64 fine matches found inside them (indices into trace.fine)
+    coarse: np.ndarray  # (c,) int64 the token's coarse matches (indices into trace.output.coarse)
+    fine: np.ndarray  # (f,) int64 fine matches found inside them (indices into trace.output.fine)
 
 
 def patch_matches(trace: Trace, token: int, k: int = BEST_NODES) -> PatchMatches:
     """The ``k`` point nodes the final score map ranks highest for image ``token``, and its matches."""
-    scores = trace.uhmm.scores[token]  # (M,)
-    valid = np.flatnonzero(trace.patches.node_masks)
+    output = trace.output
+    scores = output.uhmm.scores[token]  # (M,)
+    valid = np.flatnonzero(trace.node_masks)
     order = valid[np.argsort(-scores[valid], kind="stable")][:k]
-    coarse = np.flatnonzero(trace.coarse.image_indices == token)
-    fine = np.flatnonzero(np.isin(trace.fine.coarse_indices, coarse))
+    coarse = np.flatnonzero(output.coarse.image_indices == token)
+    fine = np.flatnonzero(np.isin(output.fine.coarse_indices, coarse))
     return PatchMatches(
         token=int(token),
         scale=int(trace.layout.token_scales[token]),
@@ -132,10 +129,8 @@ __all__ = [
     "COLOR_MODES",
     "COMPARE_LAYOUTS",
     "SIDE_BY_SIDE",
-    "STAGES",
-    "STAGE_MARKS",
     "TOGGLE",
-    "AppState",
+    "ViewState",
     "PatchMatches",
     "demo_summary",
     "patch_matches",

@@ -1,6 +1,6 @@
 """Fixtures shared by the viz tests: small checkpoints and one probed trace on the tiny dataset.
 
-Test modules load them with ``pytest_plugins = ["tests.viz_support"]``. They build on
+Test modules load them with ``pytest_plugins = ["tests.support.viz"]``. They build on
 ``tiny_prepared`` / ``tiny_model_overrides`` from ``tests/conftest.py``, with widths cut
 further so one probed forward pass takes well under a second.
 """
@@ -98,6 +98,14 @@ def viz_trace(viz_checkpoints, tiny_prepared):
             )
     finally:
         torch.set_num_threads(before)
+
+
+@pytest.fixture(scope="session")
+def demo_assets(tiny_prepared, tiny_model_overrides, tmp_path_factory) -> Path:
+    """:func:`tests.support.app.write_demo_assets` on the tiny dataset, once per session."""
+    from tests.support.app import write_demo_assets
+
+    return write_demo_assets(tmp_path_factory.mktemp("app_assets"), tiny_prepared, tiny_model_overrides)
 
 
 def read_rows(path: Path) -> dict[str, list[dict]]:

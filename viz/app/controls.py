@@ -1,0 +1,108 @@
+"""The GUI of one view: the control folders on the right and the inspector window on the left.
+
+:func:`build_gui` creates every handle once, in the GUI API it is given (one browser tab's own, or the
+server's); the session then wires the callbacks and only assigns properties afterwards.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any
+
+from viz.app.panels import GapPanel, ImagePanel, MetricsPanel, ScorePanel, stage_markdown
+from viz.app.state import COLOR_MODES, COMPARE_LAYOUTS
+from viz.stages import VIEW_MARKS, VIEW_STAGES
+
+if TYPE_CHECKING:
+    import viser
+
+NO_COMPARISON = "none"
+PREVIOUS, NEXT = "◀ previous", "next ▶"
+INSPECTOR_WIDTH = 440  # px, the left window with the image, score maps, gap and metrics
+
+
+@dataclass
+class Controls:
+    """The GUI handles the user (or a test) drives."""
+
+    status: Any
+    progress: Any
+    progress_text: Any
+    pair: Any
+    checkpoint: Any
+    checkpoint_info: Any
+    stage: Any
+    stage_step: Any
+    stage_text: Any
+    color: Any
+    scale: Any
+    look_through: Any
+    reset_view: Any
+    clear_selection: Any
+    compare: Any
+    compare_layout: Any
+    compare_show: Any
+    record: Any
+    record_text: Any
+
+
+@dataclass
+class Panels:
+    """The inspector's tabs."""
+
+    image: ImagePanel
+    scores: ScorePanel
+    gap: GapPanel
+    metrics: MetricsPanel
+
+
+def build_gui(gui: viser.GuiApi, names: list[str], checkpoint_text: str) -> tuple[Controls, Panels]:
+    """Controls for checkpoints ``names`` (``checkpoint_text`` describes the first) and the panels."""
+    gui.configure_theme(control_width="large", show_share_button=False)
+    gui.add_markdown("**B2-3Dnet debugger**: one image / point-cloud pair, per checkpoint and stage.")
+    status = gui.add_markdown("Starting...")
+    progress = gui.add_progress_bar(0.0, visible=False, animated=True)
+    progress_text = gui.add_markdown("", visible=False)
+    with gui.add_folder("Pair and checkpoint"):
+        pair = gui.add_dropdown("Pair", ["(reading the pair list)"], disabled=True)
+        checkpoint = gui.add_dropdown("Checkpoint", names)
+        checkpoint_info = gui.add_markdown(checkpoint_text)
+    with gui.add_folder("Stage"):
+        stage = gui.add_slider("Stage", 0, len(VIEW_STAGES) - 1, 1, 0, marks=tuple(enumerate(VIEW_MARKS)))
+        stage_step = gui.add_button_group("Step", (PREVIOUS, NEXT))
+        stage_text = gui.add_markdown(stage_markdown(0))
+    with gui.add_folder("View"):
+        color = gui.add_dropdown("Colour points by", COLOR_MODES)
+        scale = gui.add_dropdown("Patch scale", ("0 (finest)", "1", "2 (coarsest)"))
+        look_through = gui.add_button("Look through the ground-truth camera")
+        reset_view = gui.add_button("Reset view")
+        clear_selection = gui.add_button("Clear patch selection")
+    with gui.add_folder("Compare checkpoints"):
+        compare = gui.add_dropdown("Compare with", (NO_COMPARISON, *names))
+        compare_layout = gui.add_dropdown("Layout", COMPARE_LAYOUTS)
+        compare_show = gui.add_button_group("Show", ("A", "B"), visible=False)
+    with gui.add_folder("Rerun"):
+        record = gui.add_button("Write Rerun recording of this pair")
+        record_text = gui.add_markdown("")
+    # The views beside the 3D scene, in their own window docked on the left.
+    inspector = gui.add_panel()
+    with inspector.add_tab("Image"):
+        image = ImagePanel(gui)
+    with inspector.add_tab("Scores"):
+        scores = ScorePanel(gui)
+    with inspector.add_tab("Gap"):
+        gap = GapPanel(gui)
+    with inspector.add_tab("Metrics"):
+        metrics = MetricsPanel(gui)
+    inspector.dock_left()
+    inspector.set_width(INSPECTOR_WIDTH)
+    gui.main_panel.dock_right()
+    controls = Controls(
+        status, progress, progress_text, pair, checkpoint, checkpoint_info, stage, stage_step,
+        stage_text, color, scale, look_through, reset_view, clear_selection, compare, compare_layout,
+        compare_show, record, record_text,
+    )  # fmt: skip
+    return controls, Panels(image, scores, gap, metrics)
+
+
+__all__ = ["INSPECTOR_WIDTH", "NEXT", "NO_COMPARISON", "PREVIOUS", "Controls", "Panels", "build_gui"]

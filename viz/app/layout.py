@@ -1,0 +1,94 @@
+"""Where one view puts its checkpoint scenes and its camera: comparison layouts and camera poses.
+
+Side by side, scene B sits to the right of A as the ground-truth camera sees them, one scene width
+apart; toggled, both sit at the origin and only one is visible, so the camera stays exactly where it
+was. The overview looks over the ground-truth camera's shoulder; "look through" puts the camera at the
+ground-truth camera with the whole picture in view.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from viz.app.scene import PLANE_FRACTION, SIDE_GAP
+
+if TYPE_CHECKING:
+    from viz.app.scene import CheckpointScene, TraceGeometry
+
+
+@dataclass(frozen=True)
+class CameraView:
+    position: np.ndarray  # (3,) world
+    look_at: np.ndarray  # (3,) world
+    up: np.ndarray  # (3,) world
+    fov: float | None = None  # vertical, radians; None: leave the viewer's
+
+
+def rotation(wxyz: np.ndarray) -> np.ndarray:
+    """(3, 3) rotation matrix of a (4,) wxyz quaternion."""
+    import viser.transforms as vtf
+
+    return vtf.SO3(np.asarray(wxyz, dtype=np.float64)).as_matrix()
+
+
+def place_scenes(
+    scenes: list[CheckpointScene],
+    geometries: list[TraceGeometry | None],
+    *,
+    comparing: bool,
+    side_by_side: bool,
+    show_second: bool,
+) -> None:
+    """Offset and show / hide the two scenes for the comparison layout."""
+    ready = [g is not None for g in geometries]
+    first = geometries[0]
+    if not comparing or first is None:
+        scenes[0].place(np.zeros(3), ready[0])
+        scenes[1].hide()
+        return
+    if side_by_side:
+        second = geometries[1] or first
+        right = rotation(first.gt_camera.wxyz)[:, 0]
+        width = float(max(first.extent.max(), second.extent.max()))
+        scenes[0].place(np.zeros(3), ready[0])
+        scenes[1].place(first.centre - second.centre + right * width * (1.0 + SIDE_GAP), ready[1])
+    else:
+        scenes[0].place(np.zeros(3), ready[0] and not show_second)
+        scenes[1].place(np.zeros(3), ready[1] and show_second)
+
+
+def overview(first: TraceGeometry, second_offset: np.ndarray | None = None) -> CameraView:
+    """Over the ground-truth camera's shoulder at the fragment's depth; with ``second_offset`` (side by
+    side, scene B drawn) far enough back to see both scenes."""
+    rot = rotation(first.gt_camera.wxyz)
+    forward, up = rot[:, 2], -rot[:, 1]
+    depth = first.plane_distance / PLANE_FRACTION  # the fragment's median depth
+    look_at = first.gt_camera.position + forward * depth
+    back = 1.8 * depth  # from the look-at point: 0.8 depth behind the camera
+    if second_offset is not None:
+        look_at = look_at + second_offset / 2.0
+        span = float(np.linalg.norm(second_offset) + first.extent.max())  # both scenes, side to side
+        back = max(back, 1.1 * span)
+    return CameraView(look_at - forward * back + up * 0.3 * depth, look_at, up)
+
+
+def through_gt_camera(geometry: TraceGeometry, offset: np.ndarray, aspect: float) -> CameraView:
+    """At ``geometry``'s ground-truth camera (moved by its scene's ``offset``), the whole picture in view
+    on a canvas of ``aspect`` (width / height), with a little margin."""
+    pose = geometry.gt_camera
+    rot = rotation(pose.wxyz)
+    position = pose.position + offset
+    k, layout = pose.intrinsics, geometry.trace.layout
+    half_height = layout.height / (2.0 * k[1, 1])  # tan of the half field of view
+    half_width = layout.width / (2.0 * k[0, 0])
+    fit = max(half_height, half_width / max(aspect, 1e-3)) * 1.08
+    return CameraView(
+        position, position + rot[:, 2] * geometry.plane_distance * 2.0, -rot[:, 1], 2.0 * math.atan(fit)
+    )
+
+
+__all__ = ["CameraView", "overview", "place_scenes", "rotation", "through_gt_camera"]

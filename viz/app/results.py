@@ -1,0 +1,234 @@
+"""What every browser tab shares, computed once: the pair list, drawn-ready traces, demo-set metrics and
+modality-gap results, and the background jobs that fill them in.
+
+A session asks for a (checkpoint, pair) trace; the first request submits one job to the worker and later
+ones (from any tab) wait on the same job. When a result arrives every session is told and draws it if it
+still shows that pair; errors are remembered so a pair that cannot run is not retried. All methods run
+under the app's lock (callbacks come from viser's thread pool and from the worker's thread).
+"""
+
+from __future__ import annotations
+
+import threading
+from collections import OrderedDict
+from collections.abc import Callable
+from typing import TYPE_CHECKING, Any, Protocol
+
+from viz.app.jobs import Jobs, PairEntry
+from viz.app.scene import TraceGeometry
+from viz.app.worker import BACKGROUND, INTERACTIVE, Worker
+
+if TYPE_CHECKING:
+    from concurrent.futures import Future
+
+GEOMETRIES_KEPT = 12  # traces kept drawn-ready in memory, over all sessions
+
+
+class Listener(Protocol):
+    """What a session implements to hear about shared results."""
+
+    def pairs_loaded(self) -> None: ...
+    def trace_arrived(self, checkpoint: int, pair: int) -> None: ...
+    def metrics_changed(self) -> None: ...
+    def gap_changed(self) -> None: ...
+    def wanted(self) -> set[tuple[int, int]]: ...
+
+
+class SharedResults:
+    """Results shared by the sessions of one app.
+
+    Args:
+        jobs: what computes them; worker: the thread that runs the jobs; names: the checkpoint labels;
+        lock: the app's lock; demo_pairs: pairs of the demo-set metrics (spread over the split);
+        background: fill in the demo-set metrics and the modality gap behind the current pair.
+    """
+
+    def __init__(
+        self,
+        jobs: Jobs,
+        worker: Worker,
+        names: list[str],
+        lock: threading.RLock,
+        *,
+        demo_pairs: int,
+        background: bool,
+    ) -> None:
+        self.jobs, self.worker, self.names, self.lock = jobs, worker, names, lock
+        self.background = background
+        self.listeners: list[Listener] = []
+        self.pairs: list[PairEntry] = []
+        self.pairs_error: str | None = None
+        self.demo_pairs: list[int] = []  # the pairs the demo-set metrics cover
+        self.geometries: OrderedDict[tuple[int, int], TraceGeometry] = OrderedDict()
+        self.errors: dict[tuple[int, int], str] = {}
+        self.demo: dict[int, dict[int, tuple[str, dict]]] = {}  # checkpoint -> pair -> (scene, metrics)
+        self.gap: dict[int, Any] = {}
+        self.gap_errors: dict[int, str] = {}
+        self._requests: dict[tuple, Future] = {}
+        self.first_ready = threading.Event()  # set once a trace is ready to draw
+        self._demo_pairs_wanted = demo_pairs
+
+    # ------------------------------------------------------------------------------------ pairs
+
+    def load_pairs(self) -> None:
+        self.worker.submit("reading the pair list", self.jobs.pairs, key=("pairs",)).add_done_callback(
+            self._pairs_done
+        )
+
+    def _pairs_done(self, future: Future) -> None:
+        from viz.gap import pair_indices
+
+        with self.lock:
+            try:
+                self.pairs = future.result()
+                self.demo_pairs = pair_indices(len(self.pairs), self._demo_pairs_wanted)
+            except Exception as error:  # noqa: BLE001 - shown in every session
+                where = f"{self.jobs.sources.data} ({self.jobs.sources.split})"
+                self.pairs_error = f"cannot read the pairs of {where}: {one_line(error)}"
+            for listener in list(self.listeners):
+                listener.pairs_loaded()
+            if self.pairs:
+                # The first view every tab opens on, prepared before the first tab connects.
+                self.request_trace(0, 0)
+                self.queue_background(0, gap_all=True)
+
+    # ----------------------------------------------------------------------------------- traces
+
+    def geometry(self, checkpoint: int, pair: int) -> TraceGeometry | None:
+        geometry = self.geometries.get((checkpoint, pair))
+        if geometry is not None:
+            self.geometries.move_to_end((checkpoint, pair))
+        return geometry
+
+    def request_trace(self, checkpoint: int, pair: int) -> None:
+        """Compute (or read from the cache) the trace of (checkpoint, pair) for whoever shows it."""
+        self._submit_once(
+            ("trace", checkpoint, pair),
+            f"{self.names[checkpoint]}, pair {pair}",
+            lambda progress: self.jobs.trace(checkpoint, pair, progress),
+            INTERACTIVE,
+            lambda future: self._trace_done(checkpoint, pair, future),
+        )
+        self.reprioritize()
+
+    def reprioritize(self) -> None:
+        """Waiting traces no session shows any more fall behind the ones on screen."""
+        wanted = set().union(*(listener.wanted() for listener in self.listeners))
+        keys = {("trace", c, p) for c, p in wanted}
+        self.worker.reprioritize(lambda k: k is not None and k[0] == "trace" and k not in keys, BACKGROUND)
+        self.worker.reprioritize(lambda k: k is not None and k in keys, INTERACTIVE)
+
+    def _trace_done(self, checkpoint: int, pair: int, future: Future) -> None:
+        if future.cancelled():
+            return
+        geometry = error = None
+        try:
+            # Drawing-ready geometry is built before taking the lock: the GUI stays responsive meanwhile.
+            geometry = TraceGeometry.from_trace(future.result())
+        except Exception as caught:  # noqa: BLE001 - shown in the GUI
+            error = caught
+        with self.lock:
+            self._requests.pop(("trace", checkpoint, pair), None)
+            if error is not None:
+                self.errors[(checkpoint, pair)] = f"{self.names[checkpoint]}, pair {pair}: {one_line(error)}"
+            else:
+                trace = geometry.trace
+                self.demo.setdefault(checkpoint, {})[pair] = (trace.sample.scene_name, dict(trace.metrics))
+                self.geometries[(checkpoint, pair)] = geometry
+                while len(self.geometries) > GEOMETRIES_KEPT:
+                    self.geometries.popitem(last=False)
+                self.first_ready.set()
+            for listener in list(self.listeners):
+                listener.trace_arrived(checkpoint, pair)
+                listener.metrics_changed()
+
+    # ------------------------------------------------------------------------------- background
+
+    def queue_background(self, checkpoint: int, gap_all: bool = False) -> None:
+        """Fill in behind the current pair: this checkpoint's gap, its demo-set metrics, the others' gaps."""
+        if not self.background or not self.pairs:
+            return
+        self.request_gap(checkpoint)
+        self.request_demo(checkpoint)
+        if gap_all:
+            for other in range(len(self.names)):
+                self.request_gap(other)
+
+    def request_demo(self, checkpoint: int) -> None:
+        """Run ``checkpoint`` on the demo pairs in the background, for the demo-set metrics."""
+        done = self.demo.get(checkpoint, {})
+        for pair in self.demo_pairs:
+            if pair not in done and (checkpoint, pair) not in self.errors:
+                self._submit_once(
+                    ("metrics", checkpoint, pair),
+                    f"{self.names[checkpoint]}, pair {pair} (demo set)",
+                    lambda progress, pair=pair: self.jobs.metrics(checkpoint, pair, progress),
+                    BACKGROUND,
+                    lambda future, pair=pair: self._metrics_done(checkpoint, pair, future),
+                )
+
+    def _metrics_done(self, checkpoint: int, pair: int, future: Future) -> None:
+        if future.cancelled():
+            return
+        with self.lock:
+            self._requests.pop(("metrics", checkpoint, pair), None)
+            error = future.exception()
+            if error is not None:
+                self.errors[(checkpoint, pair)] = f"{self.names[checkpoint]}, pair {pair}: {one_line(error)}"
+            else:
+                self.demo.setdefault(checkpoint, {})[pair] = future.result()
+            for listener in list(self.listeners):
+                listener.metrics_changed()
+
+    def request_gap(self, checkpoint: int) -> None:
+        """Compute (or read from the cache) the modality gap of ``checkpoint`` in the background."""
+        if checkpoint in self.gap or checkpoint in self.gap_errors:
+            return
+        self._submit_once(
+            ("gap", checkpoint),
+            f"modality gap of {self.names[checkpoint]}",
+            lambda progress: self.jobs.gap(checkpoint, progress),
+            BACKGROUND,
+            lambda future: self._gap_done(checkpoint, future),
+        )
+
+    def _gap_done(self, checkpoint: int, future: Future) -> None:
+        if future.cancelled():
+            return
+        with self.lock:
+            self._requests.pop(("gap", checkpoint), None)
+            error = future.exception()
+            if error is not None:
+                self.gap_errors[checkpoint] = one_line(error)
+            else:
+                self.gap[checkpoint] = future.result()
+            for listener in list(self.listeners):
+                listener.gap_changed()
+
+    def demo_summaries(self) -> list[tuple[str, Any, int, int, int]]:
+        """Per checkpoint: (name, :class:`b23d.metrics.MetricsSummary` or None, pairs done, failed, total)."""
+        from viz.app.state import demo_summary
+
+        demo = set(self.demo_pairs)
+        summaries = []
+        for checkpoint, name in enumerate(self.names):
+            done = {p: m for p, m in self.demo.get(checkpoint, {}).items() if p in demo}
+            failed = sum(1 for c, p in self.errors if c == checkpoint and p in demo)
+            summary = demo_summary(done.values()) if done else None
+            summaries.append((name, summary, len(done), failed, len(demo)))
+        return summaries
+
+    def _submit_once(self, key: tuple, label: str, fn: Callable, priority: int, on_done: Callable) -> None:
+        """Submit a keyed job with one done callback, however often it is requested while it waits."""
+        future = self.worker.submit(label, fn, priority=priority, key=key)
+        if self._requests.get(key) is not future:
+            self._requests[key] = future
+            future.add_done_callback(on_done)
+
+
+def one_line(error: BaseException) -> str:
+    text = str(error).strip().splitlines()
+    return text[0] if text else type(error).__name__
+
+
+__all__ = ["GEOMETRIES_KEPT", "Listener", "SharedResults", "one_line"]

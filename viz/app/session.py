@@ -1,0 +1,444 @@
+"""One view of the app: a browser tab's own pair, checkpoints, stage, selection, camera, GUI and scenes.
+
+A :class:`Session` builds its controls (:mod:`viz.app.controls`) and two checkpoint scenes
+(:class:`viz.app.scene.CheckpointScene`) in the GUI and scene APIs it is given: a viser client's own
+(``client.gui``, ``client.scene``), so that tabs never see each other's choices, or the server's (what
+tests and benchmarks drive without a browser). A control's callback changes the session's
+:class:`viz.app.state.ViewState` and redraws; traces come from :class:`viz.app.results.SharedResults`,
+computed once for every session. Setting a control's ``.value`` from Python runs the same callback a
+browser does.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+from viz.app import layout
+from viz.app.controls import NEXT, NO_COMPARISON, PREVIOUS, build_gui
+from viz.app.panels import stage_markdown
+from viz.app.results import SharedResults, one_line
+from viz.app.scene import CheckpointScene, TraceGeometry
+from viz.app.selection import Selection
+from viz.app.state import SIDE_BY_SIDE, PatchMatches, ViewState
+from viz.stages import VIEW_STAGES
+
+if TYPE_CHECKING:
+    import viser
+
+    from viz.app.assets import Sources
+    from viz.app.worker import Worker, WorkerStatus
+
+
+@dataclass
+class Shown:
+    """What one checkpoint scene of a session currently holds."""
+
+    checkpoint: int | None = None
+    pair: int | None = None
+    geometry: TraceGeometry | None = None
+    matches: PatchMatches | None = None
+
+
+class Session:
+    """One view.
+
+    Args:
+        host: where its handles live: a ``viser.ClientHandle`` (one tab) or the ``viser.ViserServer``.
+        cameras: the clients whose cameras "look through" / "reset view" move (the tab's own).
+        sources, results, worker: the app's, shared by every session.
+        lock: the app's lock, held by every callback.
+        recordings: where "Write Rerun recording" puts its files.
+    """
+
+    def __init__(
+        self,
+        host: viser.ClientHandle | viser.ViserServer,
+        cameras: Callable[[], list[viser.ClientHandle]],
+        sources: Sources,
+        results: SharedResults,
+        worker: Worker,
+        lock: threading.RLock,
+        recordings,
+    ) -> None:
+        self.host, self._cameras = host, cameras
+        self.sources, self.results, self.worker, self.lock = sources, results, worker, lock
+        self.recordings = recordings
+        self.names = results.names
+        self.state = ViewState()
+        self.selection = Selection()
+        self.messages: list[str] = []  # every status message shown, newest last (for tests and logs)
+        self.timings: dict[str, float] = {}  # seconds the latest stage change / patch click took
+        self.shown = [Shown(), Shown()]
+        self.first_drawn = threading.Event()  # set once the first pair is on screen
+        self.recording = None  # the latest recording written
+        self._framed: tuple | None = None  # what the view was last framed for (see _frame)
+        self._closed = False
+        host.scene.set_up_direction("-y")  # the cloud frame is a camera frame: y points down
+        self.scenes = [CheckpointScene(host.scene, root, self._on_scene_click) for root in ("/a", "/b")]
+        self.controls, self.panels = build_gui(host.gui, self.names, self._checkpoint_markdown(0))
+        self._wire()
+
+    # ================================================================================= wiring
+
+    def _wire(self) -> None:
+        c = self.controls
+        c.pair.on_update(lambda _: self._guarded(self._on_pair))
+        c.checkpoint.on_update(lambda _: self._guarded(self._on_checkpoint))
+        c.stage.on_update(lambda _: self._guarded(self._on_stage))
+        c.stage_step.on_click(lambda event: self._guarded(self._on_step, event.target.value))
+        c.color.on_update(lambda _: self._guarded(self._on_view))
+        c.scale.on_update(lambda _: self._guarded(self._on_view))
+        c.look_through.on_click(lambda _: self._guarded(self.look_through))
+        c.reset_view.on_click(lambda _: self._guarded(self.reset_view))
+        c.clear_selection.on_click(lambda _: self._guarded(self.select_pixel, None))
+        c.compare.on_update(lambda _: self._guarded(self._on_compare))
+        c.compare_layout.on_update(lambda _: self._guarded(self._on_compare))
+        c.compare_show.on_click(lambda event: self._guarded(self._on_compare_show, event.target.value))
+        c.record.on_click(lambda _: self._guarded(self.write_recording))
+
+    def _guarded(self, action: Callable, *args: Any) -> None:
+        """Run a GUI action under the lock; an unexpected error becomes a message, not a dead app."""
+        try:
+            with self.lock:
+                if not self._closed:
+                    action(*args)
+        except Exception as error:  # noqa: BLE001 - the app must keep running
+            self._message(f"error: {one_line(error)}", error=True)
+
+    def close(self) -> None:
+        """Stop reacting (the tab is gone); its handles went with its connection."""
+        self._closed = True
+
+    # ============================================================================== callbacks
+
+    def _on_pair(self) -> None:
+        index = self._pair_index(self.controls.pair.value)
+        if index is None or index == self.state.pair:
+            return
+        self.state.pair = index
+        self.state.selected_token = None
+        self.selection.select(None, None)
+        self._refresh()
+
+    def _on_checkpoint(self) -> None:
+        index = self.names.index(self.controls.checkpoint.value)
+        self.controls.checkpoint_info.content = self._checkpoint_markdown(index)
+        if index == self.state.checkpoint:
+            return
+        self.state.checkpoint = index
+        self._refresh()
+        self.results.queue_background(index)
+        self.gap_changed()
+
+    def _on_stage(self) -> None:
+        start = time.perf_counter()
+        stage = int(np.clip(int(self.controls.stage.value), 0, len(VIEW_STAGES) - 1))
+        if stage != self.controls.stage.value:
+            self.controls.stage.value = stage  # runs this again with the clamped value
+            return
+        self.state.stage = stage
+        self.controls.stage_text.content = stage_markdown(stage)
+        self._redraw_stage()
+        self.timings["stage"] = time.perf_counter() - start
+
+    def _on_step(self, which: str) -> None:
+        self.set_stage(self.state.stage + (1 if which == NEXT else -1 if which == PREVIOUS else 0))
+
+    def _on_view(self) -> None:
+        self.state.color_mode = self.controls.color.value
+        self.state.scale = int(self.controls.scale.value[0])
+        self._redraw_stage()
+
+    def _on_compare(self) -> None:
+        value = self.controls.compare.value
+        self.state.compare = None if value == NO_COMPARISON else self.names.index(value)
+        self.state.compare_layout = self.controls.compare_layout.value
+        self.controls.compare_show.visible = self.state.compare is not None and not self._side_by_side
+        self._refresh()
+        self._frame()
+
+    def _on_compare_show(self, which: str) -> None:
+        self.state.show_second = which == "B"
+        self._place_scenes()
+
+    def _on_scene_click(self, scene: CheckpointScene, camera: str, origin, direction) -> None:
+        self._guarded(self.click_ray, self.scenes.index(scene), camera, origin, direction)
+
+    # ================================================================================ actions
+    # Public so that tests and benchmarks drive exactly what the callbacks do.
+
+    def set_stage(self, stage: int) -> None:
+        """Show ``stage`` (0-7, clamped) in every scene on screen, as the stage slider does."""
+        with self.lock:
+            stage = int(np.clip(stage, 0, len(VIEW_STAGES) - 1))
+            if self.controls.stage.value != stage:
+                self.controls.stage.value = stage  # runs _on_stage
+            else:
+                self._on_stage()
+
+    def select_pixel(self, uv: np.ndarray | None, slot: int = 0) -> None:
+        """Select the image patch under pixel ``uv`` of ``slot``'s image (None clears the selection)."""
+        start = time.perf_counter()
+        geometry = self.shown[slot].geometry
+        if uv is not None and geometry is None:
+            return
+        self.selection.select(uv, geometry)
+        self._redraw_stage()
+        self.timings["click"] = time.perf_counter() - start
+
+    def click_ray(self, slot: int, camera: str, origin, direction) -> None:
+        """A click on ``slot``'s image plane or frustum (``camera`` "gt" / "est") as a world-space ray."""
+        uv = self.scenes[slot].pixel_from_ray(camera, origin, direction)
+        if uv is not None:
+            self.select_pixel(uv, slot)
+
+    def look_through(self) -> None:
+        """Put this view's camera at the ground-truth camera: the image plane fills the view."""
+        slot = (
+            1 if self.state.compare is not None and not self._side_by_side and self.state.show_second else 0
+        )
+        geometry = self.shown[slot].geometry
+        if geometry is None:
+            return
+        for client in self._cameras():
+            view = layout.through_gt_camera(geometry, self.scenes[slot].offset, client.camera.aspect)
+            with client.atomic():
+                client.camera.position = view.position
+                client.camera.look_at = view.look_at
+                client.camera.up_direction = view.up
+                client.camera.fov = view.fov
+
+    def reset_view(self) -> None:
+        """A view from behind and above the ground-truth camera, on everything on screen."""
+        first = self.shown[0].geometry
+        if first is None:
+            return
+        both = self._side_by_side and self.shown[1].geometry is not None
+        view = layout.overview(first, self.scenes[1].offset if both else None)
+        for client in self._cameras():
+            with client.atomic():
+                client.camera.position = view.position
+                client.camera.look_at = view.look_at
+                client.camera.up_direction = view.up
+
+    def write_recording(self) -> None:
+        """Write the current pair's Rerun recording (checkpoint A) in the background; say how to open it."""
+        geometry = self.shown[0].geometry
+        if geometry is None:
+            self.controls.record_text.content = "Nothing to record yet."
+            return
+        trace, folder = geometry.trace, self.recordings
+        self.controls.record_text.content = "Writing the recording..."
+        future = self.worker.submit(
+            "Rerun recording", lambda progress: self.results.jobs.record(trace, folder, progress), key=None
+        )
+        future.add_done_callback(self._recording_written)
+
+    def _recording_written(self, future) -> None:
+        with self.lock:
+            try:
+                path = future.result()
+            except Exception as error:  # noqa: BLE001
+                self.controls.record_text.content = f"Could not write the recording: {one_line(error)}"
+                return
+            self.recording = path
+            self.controls.record_text.content = (
+                f"Wrote `{path}`. Open it with `rerun {path}` (native viewer) or "
+                f"`python -m viz serve {path}` (browser viewer on 127.0.0.1); scrub the `stage` timeline."
+            )
+
+    # ====================================================================== shared results in
+
+    def pairs_loaded(self) -> None:
+        results = self.results
+        if results.pairs_error is not None:
+            self._message(results.pairs_error, error=True)
+            self.controls.pair.options = ["(no pairs)"]
+            return
+        labels = [p.label for p in results.pairs]
+        self.controls.pair.options = labels
+        self.controls.pair.value = labels[self.state.pair]
+        self.controls.pair.disabled = False
+        self._message(f"{len(labels)} pairs in {self.sources.data} ({self.sources.split}).")
+        self._refresh()
+
+    def trace_arrived(self, checkpoint: int, pair: int) -> None:
+        if self._closed or pair != self.state.pair or checkpoint not in self.state.slots:
+            return
+        key = (checkpoint, pair)
+        if key in self.results.errors:
+            self._message(self.results.errors[key], error=True)
+            return
+        geometry = self.results.geometry(checkpoint, pair)
+        for slot, shown in enumerate(self.shown):
+            if shown.checkpoint == checkpoint and shown.pair == pair and shown.geometry is None:
+                self._draw(slot, geometry)
+        self._place_scenes()
+
+    def metrics_changed(self) -> None:
+        if self._closed:
+            return
+        rows = [
+            (self._slot_name(slot), s.geometry.trace.metrics, int(s.geometry.trace.ransac_inliers.sum()))
+            for slot, s in enumerate(self.shown)
+            if s.geometry is not None
+        ]
+        self.panels.metrics.show_pair(rows)
+        self.panels.metrics.show_demo(self.results.demo_summaries())
+
+    def gap_changed(self) -> None:
+        if not self._closed:
+            r = self.results
+            self.panels.gap.show(r.gap, self.names, self.state.checkpoint, r.gap_errors)
+
+    def worker_status(self, status: WorkerStatus) -> None:
+        if self._closed:
+            return
+        bar, text = self.controls.progress, self.controls.progress_text
+        bar.visible = text.visible = status.busy
+        if status.busy:
+            bar.value = round(100.0 * status.fraction, 1)
+            queued = f" ({status.queued} more queued)" if status.queued else ""
+            text.content = f"{status.label}: {status.message}{queued}"
+
+    def wanted(self) -> set[tuple[int, int]]:
+        """The (checkpoint, pair) traces this view shows."""
+        return {(checkpoint, self.state.pair) for checkpoint in self.state.slots}
+
+    # ================================================================================ drawing
+
+    def _refresh(self) -> None:
+        """Bring each scene to (its checkpoint, the pair); request the traces that are not in memory."""
+        if not self.results.pairs:
+            return
+        slots = self.state.slots
+        for slot in range(2):
+            if slot >= len(slots):
+                self.shown[slot] = Shown()
+                self.scenes[slot].hide()
+                self.panels.image.hide(slot)
+                continue
+            checkpoint, pair = slots[slot], self.state.pair
+            shown = self.shown[slot]
+            if shown.checkpoint == checkpoint and shown.pair == pair and shown.geometry is not None:
+                continue
+            geometry = self.results.geometry(checkpoint, pair)
+            if geometry is not None:
+                self._draw(slot, geometry)
+                continue
+            self.shown[slot] = Shown(checkpoint, pair)
+            self.scenes[slot].hide()
+            self.panels.image.hide(slot)
+            if (checkpoint, pair) in self.results.errors:
+                self._message(self.results.errors[(checkpoint, pair)], error=True)
+                continue
+            self.results.request_trace(checkpoint, pair)
+        self.results.reprioritize()
+        self._place_scenes()
+        self.metrics_changed()
+
+    def _draw(self, slot: int, geometry: TraceGeometry) -> None:
+        """Put ``geometry`` on ``slot``'s scene and panels at the current stage."""
+        self.shown[slot] = Shown(self.state.slots[slot], self.state.pair, geometry)
+        name = self._slot_name(slot)
+        with self.host.atomic():
+            self.scenes[slot].show(geometry)
+            self.panels.image.show_variances(slot, geometry, name)
+            if slot == 0:
+                self.panels.scores.show(geometry)
+            self._draw_stage(slot)
+        self.first_drawn.set()
+        self._frame()
+        metrics = geometry.trace.metrics
+        if not metrics.get("pose_success"):
+            self._message(
+                f"{name}: registration failed on pair {self.state.pair} "
+                f"({metrics.get('num_correspondences', 0)} fine matches, no pose).",
+                error=True,
+            )
+        elif not metrics.get("registered"):
+            self._message(f"{name}: pose estimated but not registered (RMSE {metrics.get('rmse', 0):.3f} m).")
+        else:
+            self._message(f"{name}: registered (RMSE {metrics.get('rmse', 0):.3f} m).")
+        self.metrics_changed()
+
+    def _redraw_stage(self) -> None:
+        with self.host.atomic():
+            for slot, shown in enumerate(self.shown):
+                if shown.geometry is not None:
+                    self._draw_stage(slot)
+
+    def _draw_stage(self, slot: int) -> None:
+        shown, state = self.shown[slot], self.state
+        shown.matches = self.selection.matches(shown.geometry, state.scale)
+        if slot == 0:
+            state.selected_token = None if shown.matches is None else shown.matches.token
+        scene = self.scenes[slot]
+        scene.set_stage(state.stage, state.color_mode, state.scale, shown.matches)
+        name = self._slot_name(slot)
+        self.panels.image.show_texture(slot, scene.texture, f"{name}: {VIEW_STAGES[state.stage]}")
+        if slot == 0:
+            self.panels.scores.select(shown.matches, name)
+
+    def _frame(self) -> None:
+        """Reset the view once per pair and per side-by-side layout, when all its scenes are drawn;
+        otherwise leave the user's camera alone (toggling A / B keeps it identical)."""
+        key = (self.state.pair, self.state.compare if self._side_by_side else None)
+        ready = all(shown.geometry is not None for shown in self.shown[: len(self.state.slots)])
+        if key != self._framed and ready:
+            self._framed = key
+            self._place_scenes()
+            self.reset_view()
+
+    def _place_scenes(self) -> None:
+        geometries = [shown.geometry for shown in self.shown]
+        for slot, scene in enumerate(self.scenes):
+            if geometries[slot] is not None:
+                scene.set_title(self._slot_name(slot) if self.state.compare is not None else "")
+        layout.place_scenes(
+            self.scenes,
+            geometries,
+            comparing=self.state.compare is not None,
+            side_by_side=self._side_by_side,
+            show_second=self.state.show_second,
+        )
+
+    # ================================================================================ helpers
+
+    @property
+    def _side_by_side(self) -> bool:
+        return self.state.compare is not None and self.state.compare_layout == SIDE_BY_SIDE
+
+    def _message(self, text: str, error: bool = False) -> None:
+        self.messages.append(text)
+        self.controls.status.content = f"**Error:** {text}" if error else text
+
+    def _slot_name(self, slot: int) -> str:
+        checkpoint = self.state.slots[slot] if slot < len(self.state.slots) else self.state.checkpoint
+        prefix = "" if self.state.compare is None else f"{'AB'[slot]}: "
+        return prefix + self.names[checkpoint]
+
+    def _pair_index(self, label: str) -> int | None:
+        for entry in self.results.pairs:
+            if entry.label == label:
+                return entry.index
+        return None
+
+    def _checkpoint_markdown(self, index: int) -> str:
+        source = self.sources.checkpoints[index]
+        parts = [f"`{source.path}`"]
+        if source.ablation:
+            parts.append(f"ablation {source.ablation}")
+        if source.step is not None:
+            parts.append(f"step {source.step}")
+        text = ", ".join(parts)
+        return text + (f"  \nmade by `{source.command}`" if source.command else "")
+
+
+__all__ = ["Session", "Shown"]
