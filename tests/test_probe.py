@@ -1,5 +1,5 @@
-"""The probe: hooks capture every stage, leave results bit-identical and leave the model untouched;
-ground-truth correctness of the matches."""
+"""The probe: hooks capture every stage, leave results bit-identical and leave the model untouched; the
+trace is the model's own output as NumPy; ground-truth correctness of the matches."""
 
 from __future__ import annotations
 
@@ -13,7 +13,8 @@ from b23d.data import PairDataset
 from b23d.losses.targets import build_fine_targets, build_patch_targets
 from b23d.model.outputs import map_tensors
 from viz.correctness import evaluate_matches, fine_correctness
-from viz.probe import STAGES, Probe
+from viz.probe import Probe
+from viz.stages import MODEL_STAGES
 
 pytestmark = pytest.mark.usefixtures("single_thread")
 
@@ -65,7 +66,7 @@ def _hook_counts(model) -> list[tuple[str, int, int]]:
 
 def test_probe_captures_every_stage_that_ran(probed):
     _, output, captured, _ = probed
-    assert set(captured) == {"sample", "output", *STAGES} - {"amam"}  # AMAM runs in training only
+    assert set(captured) == {"sample", "output", *MODEL_STAGES} - {"amam"}  # AMAM runs in training only
     # Each hook saw the very object the model put into its output.
     assert captured["uhmm"] is output.uhmm
     assert captured["coarse_matching"] is output.coarse
@@ -109,59 +110,73 @@ def test_probe_in_training_mode_captures_amam(model, sample):
     finally:
         model.eval()
     assert trace.info.training
-    tokens = len(trace.features.image) + len(trace.features.points)
-    assert trace.features.domain_logits.shape == (tokens, 2)
-    assert trace.pose.transform is None and not trace.pose.success  # no PnP in training
+    tokens = len(trace.output.transformer.image) + len(trace.output.transformer.points)
+    assert trace.output.amam.logits.shape == (tokens, 2)
+    assert trace.output.pose is None and trace.output.pose_estimate is None  # no PnP in training
+    assert not trace.ransac_inliers.any()
 
 
 def test_stop_after_ends_the_forward_pass(model, sample):
     with Probe(model, stop_after="transformer") as probe:
         assert probe.run(sample) is None
         assert "transformer" in probe.captured and "uhmm" not in probe.captured
-        with pytest.raises(ValueError, match="did not reach"):
+        with pytest.raises(ValueError, match="did not finish"):
             probe.trace()
 
 
 # ------------------------------------------------------------------------------------------ shapes
 
 
-def test_trace_shapes(probed, model):
+def _walk(a, b, where: str, seen: list[str]) -> None:
+    """``b`` mirrors ``a`` with every tensor as an equal NumPy array (same classes, same fields)."""
+    if isinstance(a, torch.Tensor):
+        assert isinstance(b, np.ndarray), where
+        expected = a.detach().cpu()
+        expected = expected.float() if expected.dtype in (torch.float16, torch.bfloat16) else expected
+        assert b.dtype == expected.numpy().dtype and b.shape == tuple(a.shape), where
+        np.testing.assert_array_equal(b, expected.numpy(), err_msg=where)
+        seen.append(where)
+    elif dataclasses.is_dataclass(a):
+        assert type(a) is type(b), where
+        for f in dataclasses.fields(a):
+            _walk(getattr(a, f.name), getattr(b, f.name), f"{where}.{f.name}", seen)
+    elif isinstance(a, list | tuple):
+        assert type(a) is type(b) and len(a) == len(b), where
+        for i, (x, y) in enumerate(zip(a, b, strict=True)):
+            _walk(x, y, f"{where}.{i}", seen)
+    else:
+        assert a == b or (a != a and b != b), where  # NaN-aware
+
+
+def test_the_trace_is_the_models_own_output_as_numpy(probed, sample):
+    """Every field of every output dataclass, at its own path: no mirror class, no field left out."""
     _, output, _, trace = probed
-    layout = model.config.layout
+    seen: list[str] = []
+    _walk(output, trace.output, "output", seen)
+    _walk(sample, trace.sample, "sample", seen)
+    assert len(seen) > 30
+    assert {"output.uhmm.scores", "output.coarse.node_indices", "output.fine.pixels"} <= set(seen)
+    assert "output.pose_estimate.inliers" in seen and "output.backbone.image_fine" in seen
+    assert trace.metrics["num_correspondences"] == len(output.fine)
+
+
+def test_what_the_viewers_add(probed, model):
+    _, output, _, trace = probed
     height, width = model.config.image_size
     num_points, num_nodes = len(output.points), len(output.point_pyramid.points[-1])
-    assert trace.inputs.image.shape == trace.inputs.depth.shape == (height, width)
-    assert trace.inputs.rgb.shape == (height, width, 3) and trace.inputs.rgb.dtype == np.uint8
-    assert trace.inputs.points.shape == (num_points, 3)
-    assert trace.backbone.image_colors.shape == (height, width, 3)
-    assert trace.backbone.point_colors.shape == (num_points, 3)
-    assert trace.patches.nodes.shape == (num_nodes, 3)
-    assert trace.patches.point_to_node.shape == (num_points,)
-    assert trace.patches.point_to_node.max() < num_nodes
-    dim = model.config.transformer.hidden
-    for s, (rows, cols) in enumerate(layout.grid_shapes):
-        assert trace.uhmm.variance_maps[s].shape == (rows, cols)
-        assert trace.uhmm.variances[s].shape == trace.uhmm.means[s].shape == (dim, rows, cols)
-    assert trace.uhmm.initial_scores.shape == (3, layout.num_tokens, num_nodes)
-    assert trace.uhmm.scores.shape == (layout.num_tokens, num_nodes)
-    assert trace.features.image.shape == (layout.offsets[1], dim)
-    assert trace.features.points.shape == (num_nodes, dim)
-    k, f = len(output.coarse), len(output.fine)
-    assert all(len(getattr(trace.coarse, x.name)) == k for x in dataclasses.fields(trace.coarse))
-    assert all(len(getattr(trace.fine, x.name)) == f for x in dataclasses.fields(trace.fine))
-    assert trace.pose.inliers.shape == (f,)
+    assert trace.colors.image.shape == (height, width, 3) and trace.colors.image.dtype == np.uint8
+    assert trace.colors.points.shape == (num_points, 3)
+    assert trace.truth.coarse_correct.shape == trace.truth.coarse_overlaps.shape == (len(output.coarse),)
+    assert trace.truth.fine_correct.shape == (len(output.fine),)
+    # Derived shortcuts: each point's patch node (-1 beyond a patch's cap), the RANSAC inliers.
+    assert trace.point_to_node.shape == (num_points,) and trace.point_to_node.max() < num_nodes
+    patches = output.point_patches
+    node, slot = 3, 0
+    assert trace.point_to_node[patches.knn_indices[node, slot]] == node
+    np.testing.assert_array_equal(trace.ransac_inliers, output.pose_estimate.inliers.numpy())
+    assert trace.picture.shape == (height, width, 3)
     assert trace.info.checkpoint == "test" and trace.info.step == 7
     assert trace.info.name.startswith("pair 000 (synth-")
-
-
-def test_trace_values_equal_the_stage_outputs(probed):
-    _, output, _, trace = probed
-    np.testing.assert_array_equal(trace.uhmm.scores, output.scores.numpy())
-    np.testing.assert_array_equal(trace.uhmm.variance_maps[1], output.variance_maps[1].numpy())
-    np.testing.assert_array_equal(trace.coarse.node_indices, output.coarse.node_indices.numpy())
-    np.testing.assert_array_equal(trace.fine.pixels, output.fine.pixels.numpy())
-    np.testing.assert_array_equal(trace.pose.inliers, output.pose_estimate.inliers.numpy())
-    assert trace.metrics["num_correspondences"] == len(output.fine)
 
 
 # ------------------------------------------------------------------------------------------ correctness
@@ -170,11 +185,12 @@ def test_trace_values_equal_the_stage_outputs(probed):
 def test_correctness_agrees_with_the_metrics(probed):
     """Per-match correctness and the evaluation's IR / PIR come from separate code paths."""
     _, _, _, trace = probed
-    assert len(trace.coarse.correct) > 0
-    assert trace.coarse.correct.mean() == pytest.approx(trace.metrics["patch_inlier_ratio"])
-    fine_share = trace.fine.correct.mean() if len(trace.fine.correct) else 0.0  # IR of no matches is 0
+    truth = trace.truth
+    assert len(truth.coarse_correct) > 0
+    assert truth.coarse_correct.mean() == pytest.approx(trace.metrics["patch_inlier_ratio"])
+    fine_share = truth.fine_correct.mean() if len(truth.fine_correct) else 0.0  # IR of no matches is 0
     assert fine_share == pytest.approx(trace.metrics["inlier_ratio"])
-    np.testing.assert_array_equal(trace.coarse.correct, trace.coarse.overlaps > 0)
+    np.testing.assert_array_equal(truth.coarse_correct, truth.coarse_overlaps > 0)
 
 
 def test_coarse_correctness_follows_the_ground_truth_pairs(probed, model, sample):

@@ -58,10 +58,11 @@ def trace(viz_trace) -> Trace:
     """The probed trace with a known mix of correct / wrong matches and RANSAC inliers, so that every
     colour and subset has both kinds to check (the untrained model gets almost nothing right)."""
     trace = copy.deepcopy(viz_trace)
-    assert len(trace.coarse.correct) > 3 and len(trace.fine.correct) > 3
-    trace.coarse.correct = np.arange(len(trace.coarse.correct)) % 3 == 0
-    trace.fine.correct = np.arange(len(trace.fine.correct)) % 2 == 0
-    trace.pose.inliers = np.arange(len(trace.fine.correct)) % 4 != 1
+    truth = trace.truth
+    assert len(truth.coarse_correct) > 3 and len(truth.fine_correct) > 3
+    truth.coarse_correct = np.arange(len(truth.coarse_correct)) % 3 == 0
+    truth.fine_correct = np.arange(len(truth.fine_correct)) % 2 == 0
+    trace.output.pose_estimate.inliers = np.arange(len(truth.fine_correct)) % 4 != 1
     return trace
 
 
@@ -130,7 +131,7 @@ def test_every_stage_is_present(rows):
 
 def test_variance_maps_equal_the_trace(rows, trace):
     layout = trace.layout
-    for s, variance in enumerate(trace.uhmm.variance_maps):
+    for s, variance in enumerate(trace.output.uhmm.variance_maps):
         (tensor,) = at_stage(rows[f"/variance/s{s}"], 2)["Tensor:data"]
         logged = np.asarray(tensor["buffer"], dtype=np.float32).reshape(tensor["shape"])
         np.testing.assert_array_equal(logged, variance)
@@ -152,23 +153,23 @@ def test_variance_maps_equal_the_trace(rows, trace):
 
 
 def test_score_maps_equal_the_trace(rows, trace):
-    for k, initial in enumerate(trace.uhmm.initial_scores):
+    for k, initial in enumerate(trace.output.uhmm.initial_scores):
         (tensor,) = at_stage(rows[f"/scores/initial/{k + 1}"], 3)["Tensor:data"]
         np.testing.assert_array_equal(
             np.asarray(tensor["buffer"], np.float32).reshape(tensor["shape"]), initial
         )
     (tensor,) = at_stage(rows["/scores/final"], 3)["Tensor:data"]
     np.testing.assert_array_equal(
-        np.asarray(tensor["buffer"], np.float32).reshape(tensor["shape"]), trace.uhmm.scores
+        np.asarray(tensor["buffer"], np.float32).reshape(tensor["shape"]), trace.output.uhmm.scores
     )
 
 
 def test_match_colours_follow_ground_truth_correctness(rows, trace):
-    inliers = trace.pose.inliers
+    inliers = trace.ransac_inliers
     cases = {
-        4: trace.coarse.correct,
-        5: trace.fine.correct,
-        6: trace.fine.correct[inliers],
+        4: trace.truth.coarse_correct,
+        5: trace.truth.fine_correct,
+        6: trace.truth.fine_correct[inliers],
     }
     for stage, correct in cases.items():
         expected = colors.correctness_colors(correct)
@@ -179,13 +180,17 @@ def test_match_colours_follow_ground_truth_correctness(rows, trace):
             np.testing.assert_array_equal(rgb(logged[component]), expected, err_msg=f"{entity} @ {stage}")
     boxes = at_stage(rows["/image/matches/boxes"], 4)
     np.testing.assert_array_equal(
-        rgb(boxes["Boxes2D:colors"]), colors.correctness_colors(trace.coarse.correct)
+        rgb(boxes["Boxes2D:colors"]), colors.correctness_colors(trace.truth.coarse_correct)
     )
     assert at_stage(rows["/image/matches/boxes"], 5) == {"stage": 5, "Clear:is_recursive": [False]}
 
 
 def test_each_match_set_is_one_batch(rows, trace):
-    counts = {4: len(trace.coarse.correct), 5: len(trace.fine.correct), 6: int(trace.pose.inliers.sum())}
+    counts = {
+        4: len(trace.truth.coarse_correct),
+        5: len(trace.truth.fine_correct),
+        6: int(trace.ransac_inliers.sum()),
+    }
     for entity in ("/image/matches/pixels", "/world/matches/lines"):
         logged = [row for row in rows[entity]]
         assert sorted(row["stage"] for row in logged) == [4, 5, 6]
@@ -196,45 +201,47 @@ def test_each_match_set_is_one_batch(rows, trace):
 
 def test_2d_matches_use_the_viewer_pixel_convention(rows, trace):
     """Rerun puts pixel centres at +0.5; the lines end where the ground truth projects the point."""
-    fine = trace.fine
+    fine = trace.output.fine
     pixels = at_stage(rows["/image/matches/pixels"], 5)["Points2D:positions"]
     np.testing.assert_allclose(pixels, fine.pixels + 0.5, atol=1e-5)
     uv, z = project(
-        apply_transform(trace.inputs.gt_pose, fine.points.astype(np.float64)), trace.inputs.intrinsics
+        apply_transform(trace.sample.cloud_to_image, fine.points.astype(np.float64)), trace.sample.intrinsics
     )
     strips = np.asarray(at_stage(rows["/image/matches/lines"], 5)["LineStrips2D:strips"])  # (F', 2, 2)
     np.testing.assert_allclose(strips[:, 0], (fine.pixels + 0.5)[z > 0], atol=1e-4)
     np.testing.assert_allclose(strips[:, 1], (uv + 0.5)[z > 0], rtol=1e-5, atol=1e-3)
     camera = at_stage(rows["/world/camera_gt"], 0)
     k = np.asarray(camera["Pinhole:image_from_camera"][0]).reshape(3, 3).T  # column-major
-    np.testing.assert_allclose(k[:2, 2], trace.inputs.intrinsics[:2, 2] + 0.5, atol=1e-4)
+    np.testing.assert_allclose(k[:2, 2], trace.sample.intrinsics[:2, 2] + 0.5, atol=1e-4)
 
 
 def test_3d_lines_start_on_the_frustum_image_plane(rows, trace):
     camera = at_stage(rows["/world/camera_gt"], 0)
     distance = camera["Pinhole:image_plane_distance"][0]
     np.testing.assert_allclose(
-        camera["Transform3D:translation"][0], invert_transform(trace.inputs.gt_pose)[:3, 3], atol=1e-5
+        camera["Transform3D:translation"][0], invert_transform(trace.sample.cloud_to_image)[:3, 3], atol=1e-5
     )
     strips = np.asarray(at_stage(rows["/world/matches/lines"], 5)["LineStrips3D:strips"])  # (F, 2, 3)
-    start = apply_transform(trace.inputs.gt_pose, strips[:, 0].astype(np.float64))  # into the camera frame
+    start = apply_transform(
+        trace.sample.cloud_to_image, strips[:, 0].astype(np.float64)
+    )  # into the camera frame
     np.testing.assert_allclose(start[:, 2], distance, rtol=1e-4)
-    uv, _ = project(start, trace.inputs.intrinsics)
-    np.testing.assert_allclose(uv, trace.fine.pixels, atol=1e-2)
-    np.testing.assert_allclose(strips[:, 1], trace.fine.points, atol=1e-6)
+    uv, _ = project(start, trace.sample.intrinsics)
+    np.testing.assert_allclose(uv, trace.output.fine.pixels, atol=1e-2)
+    np.testing.assert_allclose(strips[:, 1], trace.output.fine.points, atol=1e-6)
 
 
 def test_fragment_coloured_by_the_variance_of_its_matched_patch(rows, trace):
     logged = rgb(at_stage(rows["/world/fragment"], 2)["Points3D:colors"])
-    coarse, layout = trace.coarse, trace.layout
+    coarse, layout = trace.output.coarse, trace.layout
     token, node, scale = coarse.image_indices[0], coarse.node_indices[0], coarse.scales[0]  # the best match
-    t = colors.normalize(trace.uhmm.variance_maps[scale]).ravel()[token - layout.offsets[scale]]
-    members = trace.patches.point_to_node == node
+    t = colors.normalize(trace.output.uhmm.variance_maps[scale]).ravel()[token - layout.offsets[scale]]
+    members = trace.point_to_node == node
     assert members.any()
     np.testing.assert_array_equal(
         logged[members], np.broadcast_to(colors.uncertainty_colors(t), (members.sum(), 3))
     )
-    unmatched = ~np.isin(trace.patches.point_to_node, coarse.node_indices)
+    unmatched = ~np.isin(trace.point_to_node, coarse.node_indices)
     assert (logged[unmatched] == colors.NEUTRAL).all()
 
 
@@ -242,12 +249,12 @@ def test_stage_7_cameras_and_metrics(rows, trace):
     text = at_stage(rows["/metrics"], 7)["TextDocument:text"][0]
     assert f"| IR (inlier ratio) | {trace.metrics['inlier_ratio']:.4g} |" in text
     assert recording_name(trace) in text
-    if trace.pose.transform is None:
+    if trace.output.pose is None:
         assert "/world/camera_est" not in rows
     else:
         est = at_stage(rows["/world/camera_est"], 7)
         np.testing.assert_allclose(
-            est["Transform3D:translation"][0], invert_transform(trace.pose.transform)[:3, 3], atol=1e-4
+            est["Transform3D:translation"][0], invert_transform(trace.output.pose)[:3, 3], atol=1e-4
         )
 
 
@@ -330,15 +337,21 @@ def test_serve_rejects_missing_files(tmp_path):
 def test_records_a_trace_without_matches_pose_uncertainty_or_colour(viz_trace, tmp_path, read_rrd):
     """The baseline ablation (no uncertainty layer), a pair with no matches and a failed pose."""
     trace = copy.deepcopy(viz_trace)
-    for part in (trace.coarse, trace.fine):
+    output = trace.output
+    for part in (output.coarse, output.fine):
         for f in dataclasses.fields(part):
             setattr(part, f.name, getattr(part, f.name)[:0])
-    trace.pose.inliers = trace.pose.inliers[:0]
-    trace.pose.transform, trace.pose.success = None, False
-    trace.uhmm.means = [None] * 3
-    trace.uhmm.variances = [None] * 3
-    trace.uhmm.variance_maps = [None] * 3
-    trace.inputs.rgb = None
+    trace.truth = dataclasses.replace(
+        trace.truth,
+        coarse_correct=np.zeros(0, bool),
+        coarse_overlaps=np.zeros(0),
+        fine_correct=np.zeros(0, bool),
+    )
+    output.pose_estimate, output.pose = None, None
+    output.uhmm.means = [None] * 3
+    output.uhmm.variances = [None] * 3
+    output.uhmm.variance_maps = [None] * 3
+    trace.sample.rgb = None
     trace.metrics.update(rmse=float("inf"), rre=float("nan"), patch_inlier_ratio=None)
     rows = read_rrd(record_trace(trace, tmp_path / "empty.rrd"))
     stages = {row["stage"] for entity in rows.values() for row in entity if "stage" in row}

@@ -1,11 +1,14 @@
-"""Traces round-trip through their .npz file; bad files fail with one clear error and run no code."""
+"""Traces round-trip through their .npz file; old, foreign and bad files fail with one clear error and
+run no code."""
 
 from __future__ import annotations
 
 import copy
 import dataclasses
+import json
 import math
 import zipfile
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -24,8 +27,8 @@ def _assert_same(a, b, where: str = "trace") -> None:
     elif isinstance(a, np.ndarray):
         assert isinstance(b, np.ndarray) and a.dtype == b.dtype and a.shape == b.shape, where
         np.testing.assert_array_equal(a, b, err_msg=where)
-    elif isinstance(a, list):
-        assert len(a) == len(b), where
+    elif isinstance(a, list | tuple):
+        assert type(a) is type(b) and len(a) == len(b), where
         for i, (x, y) in enumerate(zip(a, b, strict=True)):
             _assert_same(x, y, f"{where}[{i}]")
     elif isinstance(a, dict):
@@ -47,17 +50,20 @@ def test_round_trip(viz_trace, tmp_path):
 
 
 def test_round_trip_keeps_missing_parts_missing(viz_trace, tmp_path):
-    """None arrays (no uncertainty at a scale, no colour picture, failed pose) stay None."""
+    """None parts (no uncertainty at a scale, no colour picture, failed pose) stay None."""
     trace = copy.deepcopy(viz_trace)
-    trace.uhmm.variance_maps[2] = trace.uhmm.variances[2] = trace.uhmm.means[2] = None
-    trace.inputs.rgb = None
-    trace.pose.transform = None
+    uhmm = trace.output.uhmm
+    uhmm.variance_maps[2] = uhmm.variances[2] = uhmm.means[2] = None
+    trace.sample.rgb = None
+    trace.output.pose = trace.output.pose_estimate = None
     trace.metrics["rmse"] = math.inf
     trace.metrics["rre"] = math.nan
     loaded = Trace.load(trace.save(tmp_path / "partial.npz"))
     _assert_same(trace, loaded)
-    assert loaded.uhmm.variance_maps[2] is None and loaded.uhmm.variance_maps[1] is not None
+    maps = loaded.output.uhmm.variance_maps
+    assert maps[2] is None and maps[1] is not None
     assert loaded.metrics["rmse"] == math.inf
+    assert not loaded.ransac_inliers.any() and len(loaded.ransac_inliers) == len(loaded.output.fine.pixels)
 
 
 def test_save_replaces_an_existing_file(viz_trace, tmp_path):
@@ -69,12 +75,12 @@ def test_save_replaces_an_existing_file(viz_trace, tmp_path):
 
 def test_empty_match_sets_round_trip(viz_trace, tmp_path):
     trace = copy.deepcopy(viz_trace)
-    for part in (trace.coarse, trace.fine):
+    for part in (trace.output.coarse, trace.output.fine):
         for f in dataclasses.fields(part):
             setattr(part, f.name, getattr(part, f.name)[:0])
-    trace.pose.inliers = trace.pose.inliers[:0]
+    trace.output.pose_estimate.inliers = trace.output.pose_estimate.inliers[:0]
     loaded = Trace.load(trace.save(tmp_path / "empty.npz"))
-    assert loaded.fine.pixels.shape == (0, 2) and loaded.coarse.scores.shape == (0,)
+    assert loaded.output.fine.pixels.shape == (0, 2) and loaded.output.coarse.scores.shape == (0,)
 
 
 def test_load_errors_name_the_file(viz_trace, tmp_path):
@@ -88,15 +94,59 @@ def test_load_errors_name_the_file(viz_trace, tmp_path):
     np.savez(plain, x=np.zeros(3))
     with pytest.raises(ValueError, match="plain.npz: not a b23d trace"):
         Trace.load(plain)
-    # A field removed from a valid trace.
+    # An array removed from a valid trace.
     path = viz_trace.save(tmp_path / "ok.npz")
-    cut = tmp_path / "cut.npz"
-    with zipfile.ZipFile(path) as source, zipfile.ZipFile(cut, "w") as target:
-        for item in source.infolist():
-            if item.filename != "uhmm.scores.npy":
-                target.writestr(item, source.read(item.filename))
-    with pytest.raises(ValueError, match="cut.npz: trace is missing 'uhmm.scores'"):
+    cut = _rewrite(path, tmp_path / "cut.npz", drop="output.uhmm.scores.npy")
+    with pytest.raises(ValueError, match="cut.npz: trace is missing 'output.uhmm.scores'"):
         Trace.load(cut)
+
+
+def _rewrite(source: Path, target: Path, *, drop: str = "", header=None) -> Path:
+    """A copy of a trace file without the member ``drop`` and with the header changed by ``header``."""
+    with zipfile.ZipFile(source) as old, zipfile.ZipFile(target, "w") as new:
+        for item in old.infolist():
+            if item.filename == drop:
+                continue
+            data = old.read(item.filename)
+            if header is not None and item.filename == "__header__.npy":
+                with old.open(item) as handle:
+                    text = json.loads(str(np.lib.format.read_array(handle)))
+                header(text)
+                with new.open("__header__.npy", "w") as handle:
+                    np.lib.format.write_array(handle, np.array(json.dumps(text)))
+                continue
+            new.writestr(item, data)
+    return target
+
+
+def test_old_and_foreign_files_are_refused_in_one_line(viz_trace, tmp_path):
+    path = viz_trace.save(tmp_path / "ok.npz")
+
+    def old_version(header):
+        header["version"] = 1
+
+    def foreign(header):
+        header["format"] = "someone-else"
+
+    def renamed_field(header):
+        node = header["nodes"]["output.coarse"]
+        node["fields"] = [name if name != "scores" else "similarity" for name in node["fields"]]
+
+    def untrusted_class(header):
+        header["nodes"]["output.coarse"]["type"] = "os:PathLike"
+
+    cases = (
+        (old_version, "trace format version 1, this version reads 2"),
+        (foreign, "not a b23d trace"),
+        (renamed_field, "CoarseMatches) does not match this version: lacks scores; has unknown similarity"),
+        (untrusted_class, "refused class 'os:PathLike'"),
+    )
+    for change, says in cases:
+        bad = _rewrite(path, tmp_path / f"{change.__name__}.npz", header=change)
+        with pytest.raises(ValueError) as error:
+            Trace.load(bad)
+        message = str(error.value)
+        assert message.startswith(str(bad)) and says in message and "\n" not in message, message
 
 
 class _Boom:
@@ -110,9 +160,9 @@ def test_load_never_unpickles(viz_trace, tmp_path):
     evil = tmp_path / "evil.npz"
     with zipfile.ZipFile(path) as source, zipfile.ZipFile(evil, "w") as target:
         for item in source.infolist():
-            if item.filename != "coarse.scores.npy":
+            if item.filename != "output.coarse.scores.npy":
                 target.writestr(item, source.read(item.filename))
-        with target.open("coarse.scores.npy", "w") as handle:
+        with target.open("output.coarse.scores.npy", "w") as handle:
             np.lib.format.write_array(handle, np.array([_Boom()], dtype=object), allow_pickle=True)
     assert b"pickle ran code" in evil.read_bytes()  # the payload is in the file, stored uncompressed
     with pytest.raises(ValueError, match="evil.npz"):
