@@ -19,8 +19,10 @@ import numpy as np
 
 from b23d.checkpoint import CheckpointError, file_digest, model_from_checkpoint
 from b23d.config import parse_overrides
+from b23d.device import pick_device
 from b23d.fileio import atomic_write
 from b23d.metrics import MetricsSummary, PairMetrics, aggregate, evaluate_output, format_table
+from b23d.options import add_device_argument, add_override_argument
 
 
 @dataclass
@@ -71,7 +73,7 @@ def evaluate(
     from tqdm import tqdm
 
     from b23d.data import PairDataset
-    from b23d.losses.targets import build_patch_targets
+    from b23d.losses.targets import output_patch_targets
 
     model, ckpt = model_from_checkpoint(checkpoint, device, overrides)
     config = ckpt.config
@@ -87,14 +89,7 @@ def evaluate(
     for index in tqdm(range(count), desc=f"eval {split}", disable=not progress, dynamic_ncols=True):
         sample = dataset[index]
         output = model.predict(sample)
-        patch_targets = build_patch_targets(
-            sample.to(output.points.device),
-            output.points,
-            output.point_patches,
-            output.layout,
-            radius_3d=config.loss.overlap_radius_3d,
-            radius_2d=config.loss.overlap_radius_2d,
-        )
+        patch_targets = output_patch_targets(sample, output, config.loss)
         metrics = evaluate_output(sample, output.cpu(), patch_targets=patch_targets.cpu())
         per_pair.append((sample.scene_name, metrics))
         if cache_dir is not None:
@@ -123,15 +118,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--split", default="test", choices=["train", "val", "test"])
     parser.add_argument("--json", type=Path, default=None, metavar="OUT", help="write the results as JSON")
     parser.add_argument("--cache", type=Path, default=None, metavar="DIR", help="keep one npz per pair")
-    parser.add_argument("--device", default="cpu")
+    add_device_argument(parser, default="cpu")
     parser.add_argument("--limit", type=int, default=None, help="evaluate only the first N pairs")
-    parser.add_argument(
-        "--override",
-        action="append",
-        default=[],
-        metavar="SECTION__FIELD=VALUE",
-        help="change an inference setting, e.g. matching__fine_min_similarity=0.5 (JSON values)",
-    )
+    add_override_argument(parser, "change an inference setting, e.g. matching__fine_min_similarity=0.5")
     parser.add_argument("--no-progress", action="store_true")
 
 
@@ -143,7 +132,7 @@ def main(args: argparse.Namespace) -> int:
             args.checkpoint,
             args.data,
             args.split,
-            device=args.device,
+            device=pick_device(args.device),
             cache=args.cache,
             limit=args.limit,
             progress=not args.no_progress,

@@ -31,6 +31,8 @@ from torch.utils.data import DistributedSampler
 
 from b23d.checkpoint import Checkpoint, CheckpointError, check_compatible, load_checkpoint, save_checkpoint
 from b23d.config import ModelConfig, config_diff, get_config, parse_overrides
+from b23d.device import pick_device
+from b23d.options import add_device_argument, add_override_argument
 
 CHECKPOINT_GLOB = "step-*.pt"
 
@@ -99,14 +101,6 @@ def _distributed_env() -> tuple[int, int, int]:
     )
 
 
-def _pick_device(name: str, local_rank: int) -> torch.device:
-    if name != "auto":
-        return torch.device(name)
-    if torch.cuda.is_available():
-        return torch.device("cuda", local_rank)
-    return torch.device("cpu")
-
-
 def _rng_state() -> dict[str, Any]:
     state = {"torch": torch.get_rng_state(), "python": list(random.getstate()[1]), "numpy": None}
     np_state = np.random.get_state()  # noqa: NPY002 - libraries may draw from the global stream
@@ -158,7 +152,7 @@ class Trainer:
         self.config = config
         self.rank, self.world_size, local_rank = _distributed_env()
         self.distributed = self.world_size > 1
-        self.device = _pick_device(config.device, local_rank)
+        self.device = pick_device(config.device, local_rank)
         if self.distributed and not dist.is_initialized():
             dist.init_process_group("nccl" if self.device.type == "cuda" else "gloo")
         self.is_main = self.rank == 0
@@ -436,7 +430,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--checkpoint-every", type=int, default=500, metavar="N")
-    parser.add_argument("--device", default="auto", help="auto | cpu | cuda | cuda:N")
+    add_device_argument(parser)
     parser.add_argument(
         "--callback",
         action="append",
@@ -444,13 +438,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         metavar="MODULE:FACTORY",
         help="observer called during training, e.g. viz.train_log:RerunTrainLogger",
     )
-    parser.add_argument(
-        "--override",
-        action="append",
-        default=[],
-        metavar="SECTION__FIELD=VALUE",
-        help="change one model config field, e.g. loss__overlap_radius_2d=4 (JSON values)",
-    )
+    add_override_argument(parser, "change one model config field, e.g. loss__overlap_radius_2d=4")
     parser.add_argument("--no-progress", action="store_true")
 
 

@@ -4,12 +4,14 @@
     .venv/bin/python benchmarks/bench_app.py --assets DIR --threads 1
 
 1. Launch: ``python app.py`` as a subprocess, timed from the launch to the printed URL (the page
-   answers) and to "first pair drawn" (the scene is on screen), with an empty trace cache (the model
-   runs) and again with the cache it filled (a second visit). Headless Chromium, when installed, is
+   answers) and to "first pair ready" (the first view's trace is computed and drawing-ready, before
+   any tab connects), with an empty trace cache (the model runs) and again with the cache it filled (a
+   second visit). Headless Chromium, when installed, is
    started beforehand (as a user's browser would be) and opens the page as soon as the URL is printed:
    time until its controls show and until its 3D view shows the pair.
 2. Latency, server-side, traces in memory: a stage change (every stage, in turn) and a patch click
-   (random pixels), with one checkpoint on screen and with two side by side. Targets: < 100 ms each.
+   (random pixels) in one session, with one checkpoint on screen and with two side by side. Targets:
+   < 100 ms each.
 
 Without ``assets/manifest.json`` a stand-in is built first (not timed): two generated scenes at the
 ``synth-small`` preset's 320x240 and two randomly initialised ``synth-small`` checkpoints, exported
@@ -86,7 +88,7 @@ def time_launch(assets: Path, cache: Path, threads: int, page=None) -> dict[str,
                 times["url"] = time.perf_counter() - start
                 times["address"] = line.split()[2]
                 url_seen.set()
-            if "first pair drawn" in line:
+            if "first pair ready" in line:
                 times["drawn"] = time.perf_counter() - start
                 drawn.set()
 
@@ -95,13 +97,13 @@ def time_launch(assets: Path, cache: Path, threads: int, page=None) -> dict[str,
         if url_seen.wait(120) and page is not None:
             import numpy as np
 
-            from tests.test_app_browser import _decode
+            from tests.support.browser import decode
 
             page.goto(times["address"])
             page.get_by_text("Connected").wait_for(timeout=120_000)
             times["controls"] = time.perf_counter() - start
             canvas = page.locator("canvas").first
-            while np.std(_decode(canvas.screenshot())) <= 10:
+            while np.std(decode(canvas.screenshot())) <= 10:
                 time.sleep(0.1)
             times["page"] = time.perf_counter() - start
         drawn.wait(600)
@@ -119,7 +121,7 @@ def open_browser():
     """A headless Chromium page, started before the app (not timed)."""
     from playwright.sync_api import sync_playwright
 
-    from tests.test_app_browser import CHROMIUM, CHROMIUM_ARGS, VIEWPORT
+    from tests.support.browser import CHROMIUM, CHROMIUM_ARGS, VIEWPORT
 
     with sync_playwright() as playwright:
         browser = playwright.chromium.launch(executable_path=str(CHROMIUM), args=CHROMIUM_ARGS, headless=True)
@@ -137,21 +139,22 @@ def latency(assets: Path, cache: Path, threads: int, repeats: int) -> None:
 
     app = App(read_manifest(assets), AppOptions(port=0, cache=cache, threads=threads, background=False))
     try:
+        view = app.local_session()
         app.wait_idle(600)
         for compare in (False, True):
             if compare:
-                app.controls.compare.value = app.names[1]
+                view.controls.compare.value = app.names[1]
                 app.wait_idle(600)
             stage_ms, click_ms = [], []
             rng = np.random.default_rng(0)
-            layout = app._shown[0].geometry.trace.layout
+            layout = view.shown[0].geometry.trace.layout
             for _ in range(repeats):
                 for stage in (*range(1, 8), 0):
-                    app.set_stage(stage)
-                    stage_ms.append(1000 * app.timings["stage"])
+                    view.set_stage(stage)
+                    stage_ms.append(1000 * view.timings["stage"])
                 uv = rng.uniform([0, 0], [layout.width - 1, layout.height - 1])
-                app.select_pixel(uv)
-                click_ms.append(1000 * app.timings["click"])
+                view.select_pixel(uv)
+                click_ms.append(1000 * view.timings["click"])
             label = "two checkpoints side by side" if compare else "one checkpoint"
             for name, values in (("stage change", stage_ms), ("patch click", click_ms)):
                 print(
@@ -190,7 +193,7 @@ def main() -> None:
                 parts = [f"URL printed {t.get('url', math.nan):.1f} s"]
                 if page is not None:
                     parts.append(f"controls in Chromium {t.get('controls', math.nan):.1f} s")
-                parts.append(f"first pair drawn {t.get('drawn', math.nan):.1f} s")
+                parts.append(f"first pair ready {t.get('drawn', math.nan):.1f} s")
                 if page is not None:
                     parts.append(f"3D view drawn in Chromium {t.get('page', math.nan):.1f} s")
                 print(f"launch, {visit}: " + ", ".join(parts) + " (target < 10 s)")

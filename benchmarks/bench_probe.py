@@ -6,22 +6,25 @@ Each round times ``model.predict`` three ways, in rotating order so that drift i
 three alike: on the model with no probe ever attached ("plain"), inside ``with Probe(model)``
 ("attached"), and after a probe was attached and removed ("detached"). Medians are reported; the target
 is attached <= 5 % over plain and detached indistinguishable from plain. Building the trace from the
-captures (``probe.trace()``: numpy copies, ground-truth correctness, metrics, PCA colours) happens after
-the forward pass and is reported on its own. The pair is a synthetic room corner (three textured planes);
-PnP runs with ``--pose-iterations`` (default 1000) so that RANSAC's random stopping point does not drown
-the comparison.
+captures (``probe.trace()``: the output as NumPy, ground-truth correctness, metrics, PCA colours) happens
+after the forward pass and is reported on its own, and so is saving it (``Trace.save``). The pair is a
+synthetic room corner (three textured planes); PnP runs with ``--pose-iterations`` (default 1000) so
+that RANSAC's random stopping point does not drown the comparison.
 """
 
 from __future__ import annotations
 
 import argparse
 import statistics
+import tempfile
 import time
+from pathlib import Path
 
 import numpy as np
 import torch
 
 from b23d.data.sample import PairSample
+from b23d.device import pick_device
 from b23d.geometry import (
     apply_transform,
     backproject,
@@ -31,6 +34,7 @@ from b23d.geometry import (
     pixel_grid,
 )
 from b23d.model.b23dnet import build_model
+from b23d.options import add_device_argument
 from viz.probe import Probe
 
 
@@ -85,13 +89,13 @@ def main() -> None:
     parser.add_argument("--preset", default="synth-small")
     parser.add_argument("--rounds", type=int, default=10)
     parser.add_argument("--warmup", type=int, default=2)
-    parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
+    add_device_argument(parser)
     parser.add_argument("--threads", type=int, default=None, help="torch intra-op threads (default: torch's)")
     parser.add_argument("--pose-iterations", type=int, default=1000)
     args = parser.parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)
-    device = torch.device(args.device)
+    device = pick_device(args.device)
     clock = _timer(device)
 
     torch.manual_seed(0)
@@ -125,6 +129,11 @@ def main() -> None:
     with probe:
         probe.run(sample)
         trace_seconds = [_timed(lambda: probe.trace(), clock) for _ in range(3)]
+        trace = probe.trace()
+    with tempfile.TemporaryDirectory() as folder:
+        path = Path(folder) / "trace.npz"
+        save_seconds = [_timed(lambda: trace.save(path), time.perf_counter) for _ in range(3)]
+        size = path.stat().st_size
 
     clock_name = "CPU" if device.type != "cuda" else "wall-clock"
     print(
@@ -142,6 +151,7 @@ def main() -> None:
     print(
         f"  trace building after the pass: {statistics.median(trace_seconds):.4f} s (not part of the forward)"
     )
+    print(f"  saving the trace: {statistics.median(save_seconds):.4f} s wall-clock, {size / 1e6:.1f} MB")
 
 
 if __name__ == "__main__":

@@ -21,9 +21,10 @@ import cv2
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from tests.test_app_browser import CHROMIUM, CHROMIUM_ARGS, _decode, _settled_shot  # noqa: E402
+from tests.support.browser import CHROMIUM, CHROMIUM_ARGS, decode, settled_shot, wait  # noqa: E402
 from viz.app.assets import DEFAULT_ASSETS, read_manifest  # noqa: E402
-from viz.app.server import NO_COMPARISON, App, AppOptions  # noqa: E402
+from viz.app.controls import NO_COMPARISON  # noqa: E402
+from viz.app.server import App, AppOptions  # noqa: E402
 
 VIEWPORT = {"width": 1600, "height": 1000}  # the size docs/img has always used
 STAGE = {"variance": 2, "coarse": 4, "fine": 5}
@@ -75,15 +76,19 @@ def main(argv: list[str] | None = None) -> int:
                 page = browser.new_page(viewport=VIEWPORT)
                 page.goto(app.url)
                 page.get_by_text("Connected").wait_for(timeout=60_000)
-                controls = app.controls
-                if not app.first_drawn.wait(600):
-                    raise SystemExit("take_app_screenshots: no pair was drawn in 10 minutes")
-                if not 0 <= args.pair < len(app.pairs):
-                    parser.error(f"--pair {args.pair}: the split has {len(app.pairs)} pairs")
+                wait(lambda: app.sessions, 60, "the page's session")
+                view = next(iter(app.sessions.values()))  # the page's own view, driven from here
+                controls = view.controls
+                if not app.first_ready.wait(600):
+                    raise SystemExit("take_app_screenshots: no pair was ready in 10 minutes")
+                pairs = app.results.pairs
+                if not 0 <= args.pair < len(pairs):
+                    parser.error(f"--pair {args.pair}: the split has {len(pairs)} pairs")
                 controls.checkpoint.value = args.checkpoint
-                controls.pair.value = app.pairs[args.pair].label
-                for index in range(len(names)):  # the Metrics tab's demo-set table, every checkpoint
-                    app.request_demo_metrics(index)
+                controls.pair.value = pairs[args.pair].label
+                with app.lock:
+                    for index in range(len(names)):  # the Metrics tab's demo-set table, every checkpoint
+                        app.results.request_demo(index)
                 # The background jobs (demo-set metrics, every checkpoint's modality gap) fill the Gap and
                 # Metrics tabs; wait for them so those shots are complete.
                 if not app.wait_idle(1800):
@@ -91,25 +96,25 @@ def main(argv: list[str] | None = None) -> int:
                 for file, stage, tab, compare, click in SHOTS:
                     controls.compare.value = args.compare if compare else NO_COMPARISON
                     app.wait_idle(600)
-                    app.select_pixel(None)
-                    app.set_stage(stage)
+                    view.select_pixel(None)
+                    view.set_stage(stage)
                     if click:
-                        app.look_through()
-                        principal = app._shown[0].geometry.trace.inputs.intrinsics[:2, 2]
-                        app.select_pixel(principal)
+                        view.look_through()
+                        principal = view.shown[0].geometry.trace.sample.intrinsics[:2, 2]
+                        view.select_pixel(principal)
                     else:
-                        app.reset_view()
+                        view.reset_view()
                     page.get_by_role("tab", name=tab).click()
                     _dismiss_notifications(page)
-                    _settled_shot(page.locator("canvas").first, None)  # the 3D view has drawn
-                    shot = _decode(page.screenshot())
+                    settled_shot(page.locator("canvas").first, None)  # the 3D view has drawn
+                    shot = decode(page.screenshot())
                     target = args.out / file
                     cv2.imwrite(str(target), shot, [cv2.IMWRITE_JPEG_QUALITY, args.quality])
                     print(f"wrote {target}")
+                errors = [m for m in view.messages if m.startswith("error")]
                 browser.close()
         finally:
             app.close()
-    errors = [m for m in app.messages if m.startswith("error")]
     if errors:
         print("take_app_screenshots: the app reported: " + "; ".join(errors), file=sys.stderr)
         return 1

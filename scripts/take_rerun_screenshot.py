@@ -23,7 +23,7 @@ import cv2
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from tests.test_app_browser import CHROMIUM, CHROMIUM_ARGS, _decode, _settled_shot  # noqa: E402
+from tests.support.browser import CHROMIUM, CHROMIUM_ARGS, decode, settled_shot  # noqa: E402
 from viz.app.assets import DEFAULT_ASSETS, read_manifest  # noqa: E402
 from viz.serve import LOOPBACK, serve  # noqa: E402
 
@@ -74,9 +74,9 @@ def main(argv: list[str] | None = None) -> int:
             page.goto(server.url)
             canvas = page.locator("canvas").first
             canvas.wait_for(timeout=120_000)
-            _settled_shot(canvas, None, timeout=180.0)  # the recording has streamed in and drawn
+            settled_shot(canvas, None, timeout=180.0)  # the recording has streamed in and drawn
             args.out.parent.mkdir(parents=True, exist_ok=True)
-            cv2.imwrite(str(args.out), _decode(page.screenshot()), [cv2.IMWRITE_JPEG_QUALITY, args.quality])
+            cv2.imwrite(str(args.out), decode(page.screenshot()), [cv2.IMWRITE_JPEG_QUALITY, args.quality])
             browser.close()
     print(f"wrote {args.out} ({args.checkpoint}, pair {args.pair})")
     return 0

@@ -10,7 +10,6 @@ from pathlib import Path
 import torch
 
 from b23d.checkpoint import Checkpoint, CheckpointError, file_digest, model_from_checkpoint
-from b23d.device import pick_device
 from b23d.model.b23dnet import B23DNet
 
 
@@ -56,4 +55,4 @@ def file_sha256(path: str | Path) -> str:
     return file_digest(path)
 
 
-__all__ = ["checkpoint_label", "file_sha256", "load_model", "load_model_snapshot", "pick_device"]
+__all__ = ["checkpoint_label", "file_sha256", "load_model", "load_model_snapshot"]

@@ -5,7 +5,7 @@ the model's own scores:
 
 - a coarse match (image token, point node) is correct when the two patches overlap under the ground
   truth by more than ``thresholds.patch_overlap`` (0: any overlap, the PIR of 2D3D-MATR's evaluation);
-  the overlap is :func:`b23d.losses.targets.build_patch_targets`' with the loss's radii;
+  the overlap is :func:`b23d.losses.targets.output_patch_targets`' (the loss's radii);
 - a fine match (pixel, point) is correct when it is an inlier of :func:`b23d.metrics.inlier_ratio`: the
   pixel back-projected with its depth lies within 5 cm of the ground-truth-moved point.
 """
@@ -21,7 +21,7 @@ import torch
 
 from b23d.config import ModelConfig
 from b23d.data.sample import PairSample
-from b23d.losses.targets import PatchTargets, build_patch_targets
+from b23d.losses.targets import PatchTargets, output_patch_targets
 from b23d.metrics import MetricThresholds, PairMetrics, evaluate_output, inlier_ratio
 from b23d.model.outputs import B23DOutput
 
@@ -79,14 +79,7 @@ def evaluate_matches(
         thresholds: the evaluation's thresholds (default :class:`b23d.metrics.MetricThresholds`).
     """
     thresholds = thresholds or MetricThresholds()
-    targets = build_patch_targets(
-        sample,
-        output.points,
-        output.point_patches,
-        output.layout,
-        radius_3d=config.loss.overlap_radius_3d,
-        radius_2d=config.loss.overlap_radius_2d,
-    )
+    targets = output_patch_targets(sample, output, config.loss)
     coarse = output.coarse
     overlaps = targets.dense()[coarse.image_indices, coarse.node_indices].cpu().numpy()  # (K,)
     fine = output.fine

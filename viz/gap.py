@@ -308,6 +308,8 @@ def default_cache_dir() -> Path:
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
+    from b23d.options import add_device_argument
+
     parser.add_argument("--checkpoints", nargs="+", type=Path, required=True, metavar="CK")
     parser.add_argument("--data", type=Path, required=True, help="prepared data root (metadata/, data/)")
     parser.add_argument("--split", default="test")
@@ -323,19 +325,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--cache", type=Path, default=None, help=f"cache folder (default {default_cache_dir()})"
     )
     parser.add_argument("--no-cache", action="store_true")
-    parser.add_argument("--device", default="auto", help="auto | cpu | cuda | cuda:N")
+    add_device_argument(parser)
 
 
 def main(args: argparse.Namespace) -> int:
     from b23d.device import pick_device
+    from b23d.options import from_args
 
-    settings = GapSettings(
-        split=args.split,
-        pairs=args.pairs,
-        max_per_modality=args.max_per_modality,
-        perplexity=args.perplexity,
-        seed=args.seed,
-    )
+    settings = from_args(GapSettings, args)
     cache_dir = None if args.no_cache else (args.cache or default_cache_dir())
     results = analyse(
         args.checkpoints, args.data, settings, cache_dir=cache_dir, device=pick_device(args.device)

@@ -25,7 +25,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Protocol
+from typing import TYPE_CHECKING, Protocol
 
 import numpy as np
 import torch
@@ -34,6 +34,10 @@ from b23d.data.sample import PairSample
 from b23d.geometry import apply_transform, backproject, project
 from b23d.model.image_patches import ImagePatchLayout
 from b23d.model.outputs import TensorContainer
+
+if TYPE_CHECKING:
+    from b23d.config import LossConfig
+    from b23d.model.outputs import B23DOutput
 
 
 class PointPatchesLike(Protocol):
@@ -317,6 +321,22 @@ def build_patch_targets(
         point_ratios=as_float(point_ratio),
         num_tokens=layout.num_tokens,
         num_nodes=num_nodes,
+    )
+
+
+def output_patch_targets(
+    sample: PairSample, output: B23DOutput, loss: LossConfig, *, pixel_stride: int = 2
+) -> PatchTargets:
+    """:func:`build_patch_targets` of the points and patches the network saw (``output``) with the loss's
+    overlap radii: the one call the loss, the evaluation and the viewers share."""
+    return build_patch_targets(
+        sample.to(output.points.device),
+        output.points,
+        output.point_patches,
+        output.layout,
+        radius_3d=loss.overlap_radius_3d,
+        radius_2d=loss.overlap_radius_2d,
+        pixel_stride=pixel_stride,
     )
 
 

@@ -26,7 +26,7 @@ from b23d.losses.targets import (
     PatchTargets,
     build_fine_targets,
     build_patch_candidates,
-    build_patch_targets,
+    output_patch_targets,
 )
 from b23d.model.amam import domain_loss
 from b23d.model.outputs import B23DOutput
@@ -101,15 +101,7 @@ class B23DLoss(nn.Module):
     @torch.no_grad()
     def targets(self, output: B23DOutput, sample: PairSample) -> tuple[PatchTargets, FineTargets]:
         """Ground truth of the points the network saw (``output.points``) and its patches."""
-        patch = build_patch_targets(
-            sample,
-            output.points,
-            output.point_patches,
-            output.layout,
-            radius_3d=self.config.overlap_radius_3d,
-            radius_2d=self.config.overlap_radius_2d,
-            pixel_stride=self.pixel_stride,
-        )
+        patch = output_patch_targets(sample, output, self.config, pixel_stride=self.pixel_stride)
         fine = build_fine_targets(sample, output.points, radius_3d=self.config.fine_positive_radius_3d)
         return patch, fine
 
