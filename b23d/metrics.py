@@ -1,4 +1,4 @@
-"""The paper's evaluation metrics, as 2D3D-MATR's evaluation computes them (DESIGN.md section 5).
+"""The paper's evaluation metrics, as 2D3D-MATR's evaluation computes them (docs/DESIGN.md section 5).
 
 Per pair:
 

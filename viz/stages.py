@@ -1,15 +1,11 @@
 """Stage names, defined once: the network's stages the probe hooks, and the stages the viewers show.
 
-:data:`MODEL_STAGES` are B2-3Dnet's named submodules in the order they run (what a forward hook or
-``Probe(stop_after=...)`` names). :data:`VIEW_STAGES` are the eight steps the Rerun recording's ``stage``
-timeline and the app's stage slider walk through, one per index constant below.
+:data:`MODEL_STAGES` are B2-3Dnet's named submodules in the order they run (the model's own list, what a
+forward hook or ``Probe(stop_after=...)`` names). :data:`VIEW_STAGES` are the eight steps the Rerun
+recording's ``stage`` timeline and the app's stage slider walk through, one per index constant below.
 """
 
 from __future__ import annotations
-
-from b23d.model.b23dnet import STAGE_MODULES
-
-MODEL_STAGES: tuple[str, ...] = STAGE_MODULES
 
 VIEW_STAGES = (
     "inputs",
@@ -40,13 +36,24 @@ VIEW_TEXT = (
     "The estimated camera (magenta) beside the ground truth (green); metrics in the Metrics tab.",
 )
 
+
+def __getattr__(name: str):
+    # MODEL_STAGES is the model's own list; read lazily, so that the app imports this module (and prints
+    # its URL) without importing torch.
+    if name == "MODEL_STAGES":
+        from b23d.model.b23dnet import STAGE_MODULES
+
+        return STAGE_MODULES
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+
 __all__ = [
     "COARSE",
     "FEATURES",
     "FINE",
     "INLIERS",
     "INPUTS",
-    "MODEL_STAGES",
+    "MODEL_STAGES",  # noqa: F822 - provided by __getattr__
     "POSE",
     "SCORES",
     "VARIANCE",
