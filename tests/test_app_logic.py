@@ -535,3 +535,25 @@ def test_app_py_without_a_manifest_says_so_in_one_line(tmp_path):
 def test_bad_options_name_the_argument(changes, says):
     with pytest.raises(ValueError, match=says):
         AppOptions(**changes)
+
+
+# ------------------------------------------------------------------------------------- structure
+
+
+def test_the_app_imports_without_torch():
+    """The URL is printed before the model code loads: the server and its modules do not import torch."""
+    code = "import sys, app, viz.app.server; print('torch' in sys.modules)"
+    result = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, timeout=60, cwd=REPO
+    )
+    assert result.returncode == 0, result.stderr
+    assert result.stdout.strip() == "False"
+
+
+def test_no_viz_module_is_over_500_lines():
+    long = {
+        str(path.relative_to(REPO)): n
+        for path in (REPO / "viz").rglob("*.py")
+        if (n := len(path.read_text(encoding="utf-8").splitlines())) > 500
+    }
+    assert not long
