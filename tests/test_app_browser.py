@@ -146,6 +146,8 @@ def test_a_token_gates_every_tab(demo_assets, browser, tmp_path):
     try:
         assert app.wait_idle(120)
         assert "token=s3cret-Token" in app.url
+        with pytest.raises(RuntimeError, match="not with a token"):
+            app.local_session()
         plain = f"http://{app.server.get_host()}:{app.server.get_port()}/"
         page = browser.new_page(viewport=VIEWPORT)
         page.goto(plain)

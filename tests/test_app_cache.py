@@ -147,3 +147,13 @@ def test_a_non_loopback_host_warns():
     assert "only URLs with the token" in host_warning("192.168.1.5", "abc")
     with pytest.raises(ValueError, match="--token"):
         AppOptions(token="has space")
+
+
+def test_closing_the_app_still_writes_the_traces_it_computed(demo_assets, tmp_path):
+    """The cache write runs after the trace is drawn; closing right then must not drop it."""
+    app = App(read_manifest(demo_assets), options(tmp_path))
+    try:
+        assert app.first_ready.wait(120)  # drawn-ready, its write queued behind it
+    finally:
+        app.close()
+    assert len(list((tmp_path / "cache" / "traces").glob("*.npz"))) == 1

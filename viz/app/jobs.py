@@ -11,7 +11,9 @@ worker's).
 from __future__ import annotations
 
 import contextlib
+import functools
 from collections import OrderedDict
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -85,8 +87,15 @@ class Jobs:
 
     # --------------------------------------------------------------------------------------- traces
 
-    def trace(self, checkpoint: int, pair: int, progress: Progress | None = None):
-        """The :class:`viz.trace.Trace` of ``pair`` under ``checkpoint``: from the cache, else computed.
+    def trace(
+        self,
+        checkpoint: int,
+        pair: int,
+        progress: Progress | None = None,
+        defer_save: Callable[[Callable[[], None]], None] | None = None,
+    ):
+        """The :class:`viz.trace.Trace` of ``pair`` under ``checkpoint``: from the cache, else computed and
+        cached; ``defer_save`` is handed the cache write instead, to run it after the trace is drawn.
 
         Raises what reading the checkpoint or the pair raises (one line naming the file).
         """
@@ -97,7 +106,11 @@ class Jobs:
             progress(1.0, "from the cache")
             return cached
         trace, key = self._run(source, pair, progress)
-        self.cache.save(key, trace)
+        save = functools.partial(self.cache.save, key, trace)
+        if defer_save is None:
+            save()
+        else:
+            defer_save(save)
         progress(1.0, "done")
         return trace
 

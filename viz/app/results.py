@@ -9,6 +9,7 @@ under the app's lock (callbacks come from viser's thread pool and from the worke
 
 from __future__ import annotations
 
+import itertools
 import threading
 from collections import OrderedDict
 from collections.abc import Callable
@@ -66,6 +67,7 @@ class SharedResults:
         self.gap_errors: dict[int, str] = {}
         self._requests: dict[tuple, Future] = {}
         self.first_ready = threading.Event()  # set once a trace is ready to draw
+        self._saves = itertools.count()
         self._demo_pairs_wanted = demo_pairs
 
     # ------------------------------------------------------------------------------------ pairs
@@ -105,11 +107,21 @@ class SharedResults:
         self._submit_once(
             ("trace", checkpoint, pair),
             f"{self.names[checkpoint]}, pair {pair}",
-            lambda progress: self.jobs.trace(checkpoint, pair, progress),
+            lambda progress: self.jobs.trace(checkpoint, pair, progress, defer_save=self._save_later),
             INTERACTIVE,
             lambda future: self._trace_done(checkpoint, pair, future),
         )
         self.reprioritize()
+
+    def _save_later(self, save: Callable[[], None]) -> None:
+        """Write a computed trace to the cache as the next job, once it is drawn (not before drawing)."""
+        key = ("save", next(self._saves))
+        self.worker.submit("caching the trace", lambda progress: save(), priority=INTERACTIVE, key=key)
+
+    def flush(self, timeout: float) -> None:
+        """Drop the waiting jobs but the cache writes, and let those finish (before the app closes)."""
+        self.worker.cancel_pending(lambda key: not (isinstance(key, tuple) and key[:1] == ("save",)))
+        self.worker.wait_idle(timeout)
 
     def reprioritize(self) -> None:
         """Waiting traces no session shows any more fall behind the ones on screen."""

@@ -138,7 +138,10 @@ class App:
 
     def local_session(self) -> Session:
         """A session in the server's own GUI and scene (every tab sees it too): for tests and benchmarks
-        that drive the app from Python; it moves the cameras of every connected tab."""
+        that drive the app from Python; it moves the cameras of every connected tab. Refused with a
+        token: the server's handles reach tabs before any token is checked."""
+        if self.token is not None:
+            raise RuntimeError("App.local_session: not with a token (every tab, token or not, would see it)")
         with self.lock:
             if -1 not in self.sessions:
                 self.sessions[-1] = self._session(
@@ -151,6 +154,7 @@ class App:
         return self.worker.wait_idle(timeout)
 
     def close(self) -> None:
+        self.results.flush(timeout=30.0)  # traces computed but not yet written reach the cache
         self.worker.close(wait=True)
         with contextlib.redirect_stdout(io.StringIO()):
             self.server.stop()
