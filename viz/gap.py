@@ -164,7 +164,7 @@ def analyse_checkpoint(
         ).hexdigest()
         return None if cache_dir is None else Path(cache_dir) / f"{key}.npz"
 
-    hit = cache_file(file_sha256(path))
+    hit = None if cache_dir is None else cache_file(file_sha256(path))
     if hit is not None and hit.is_file():
         cached = _read_cache(hit)
         if cached is not None:

@@ -184,13 +184,14 @@ class Session:
 
     def select_pixel(self, uv: np.ndarray | None, slot: int = 0) -> None:
         """Select the image patch under pixel ``uv`` of ``slot``'s image (None clears the selection)."""
-        start = time.perf_counter()
-        geometry = self.shown[slot].geometry
-        if uv is not None and geometry is None:
-            return
-        self.selection.select(uv, geometry)
-        self._redraw_stage()
-        self.timings["click"] = time.perf_counter() - start
+        with self.lock:
+            start = time.perf_counter()
+            geometry = self.shown[slot].geometry
+            if uv is not None and geometry is None:
+                return
+            self.selection.select(uv, geometry)
+            self._redraw_stage()
+            self.timings["click"] = time.perf_counter() - start
 
     def click_ray(self, slot: int, camera: str, origin, direction) -> None:
         """A click on ``slot``'s image plane or frustum (``camera`` "gt" / "est") as a world-space ray."""
@@ -200,45 +201,48 @@ class Session:
 
     def look_through(self) -> None:
         """Put this view's camera at the ground-truth camera: the image plane fills the view."""
-        slot = (
-            1 if self.state.compare is not None and not self._side_by_side and self.state.show_second else 0
-        )
-        geometry = self.shown[slot].geometry
-        if geometry is None:
-            return
-        for client in self._cameras():
-            view = layout.through_gt_camera(geometry, self.scenes[slot].offset, client.camera.aspect)
-            with client.atomic():
-                client.camera.position = view.position
-                client.camera.look_at = view.look_at
-                client.camera.up_direction = view.up
-                client.camera.fov = view.fov
+        with self.lock:
+            slot = 1 if self._toggled_to_second else 0
+            geometry = self.shown[slot].geometry
+            if geometry is None:
+                return
+            for client in self._cameras():
+                view = layout.through_gt_camera(geometry, self.scenes[slot].offset, client.camera.aspect)
+                with client.atomic():
+                    client.camera.position = view.position
+                    client.camera.look_at = view.look_at
+                    client.camera.up_direction = view.up
+                    client.camera.fov = view.fov
 
     def reset_view(self) -> None:
         """A view from behind and above the ground-truth camera, on everything on screen."""
-        first = self.shown[0].geometry
-        if first is None:
-            return
-        both = self._side_by_side and self.shown[1].geometry is not None
-        view = layout.overview(first, self.scenes[1].offset if both else None)
-        for client in self._cameras():
-            with client.atomic():
-                client.camera.position = view.position
-                client.camera.look_at = view.look_at
-                client.camera.up_direction = view.up
+        with self.lock:
+            first = self.shown[0].geometry
+            if first is None:
+                return
+            both = self._side_by_side and self.shown[1].geometry is not None
+            view = layout.overview(first, self.scenes[1].offset if both else None)
+            for client in self._cameras():
+                with client.atomic():
+                    client.camera.position = view.position
+                    client.camera.look_at = view.look_at
+                    client.camera.up_direction = view.up
 
     def write_recording(self) -> None:
         """Write the current pair's Rerun recording (checkpoint A) in the background; say how to open it."""
-        geometry = self.shown[0].geometry
-        if geometry is None:
-            self.controls.record_text.content = "Nothing to record yet."
-            return
-        trace, folder = geometry.trace, self.recordings
-        self.controls.record_text.content = "Writing the recording..."
-        future = self.worker.submit(
-            "Rerun recording", lambda progress: self.results.jobs.record(trace, folder, progress), key=None
-        )
-        future.add_done_callback(self._recording_written)
+        with self.lock:
+            geometry = self.shown[0].geometry
+            if geometry is None:
+                self.controls.record_text.content = "Nothing to record yet."
+                return
+            trace, folder = geometry.trace, self.recordings
+            self.controls.record_text.content = "Writing the recording..."
+            future = self.worker.submit(
+                "Rerun recording",
+                lambda progress: self.results.jobs.record(trace, folder, progress),
+                key=None,
+            )
+            future.add_done_callback(self._recording_written)
 
     def _recording_written(self, future) -> None:
         with self.lock:
@@ -414,6 +418,11 @@ class Session:
     @property
     def _side_by_side(self) -> bool:
         return self.state.compare is not None and self.state.compare_layout == SIDE_BY_SIDE
+
+    @property
+    def _toggled_to_second(self) -> bool:
+        """Comparing in the toggle layout with B on screen."""
+        return self.state.compare is not None and not self._side_by_side and self.state.show_second
 
     def _message(self, text: str, error: bool = False) -> None:
         self.messages.append(text)
