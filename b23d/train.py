@@ -47,6 +47,8 @@ from b23d.checkpoint import (
     save_checkpoint,
 )
 from b23d.config import ModelConfig, config_diff, get_config, parse_overrides
+from b23d.device import pick_device
+from b23d.options import add_device_argument, add_override_argument
 
 CHECKPOINT_GLOB = "step-*.pt"
 CHECKPOINT_NAME = re.compile(r"step-(\d+)\.pt")
@@ -127,14 +129,6 @@ def _distributed_env() -> tuple[int, int, int]:
         int(os.environ.get("WORLD_SIZE", 1)),
         int(os.environ.get("LOCAL_RANK", 0)),
     )
-
-
-def _pick_device(name: str, local_rank: int) -> torch.device:
-    if name != "auto":
-        return torch.device(name)
-    if torch.cuda.is_available():
-        return torch.device("cuda", local_rank)
-    return torch.device("cpu")
 
 
 def _rng_state() -> dict[str, Any]:
@@ -260,7 +254,7 @@ class Trainer:
         self.config = config
         self.rank, self.world_size, local_rank = _distributed_env()
         self.distributed = self.world_size > 1
-        self.device = _pick_device(config.device, local_rank)
+        self.device = pick_device(config.device, local_rank)
         if self.distributed and not dist.is_initialized():
             dist.init_process_group("nccl" if self.device.type == "cuda" else "gloo")
         self.is_main = self.rank == 0
@@ -595,7 +589,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         metavar="K",
         help="with --keep-last, also keep every checkpoint whose step is a multiple of K",
     )
-    parser.add_argument("--device", default="auto", help="auto | cpu | cuda | cuda:N")
+    add_device_argument(parser)
     parser.add_argument(
         "--callback",
         action="append",
@@ -603,13 +597,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         metavar="MODULE:FACTORY",
         help="observer called during training, e.g. viz.train_log:RerunTrainLogger",
     )
-    parser.add_argument(
-        "--override",
-        action="append",
-        default=[],
-        metavar="SECTION__FIELD=VALUE",
-        help="change one model config field, e.g. loss__overlap_radius_2d=4 (JSON values)",
-    )
+    add_override_argument(parser, "change one model config field, e.g. loss__overlap_radius_2d=4")
     parser.add_argument("--no-progress", action="store_true")
 
 
