@@ -2,14 +2,19 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 import torch
 
+from b23d.config import PointBackboneConfig
+from b23d.data.dataset import PairDataset
 from b23d.model.point_pyramid import (
     PointPyramid,
     build_point_pyramid,
     calibrate_neighbor_limits,
+    calibrate_neighbor_limits_on_root,
     grid_subsample,
     radius_neighbors,
 )
@@ -267,6 +272,20 @@ def test_calibration_stops_after_sample_threshold():
 
     calibrate_neighbor_limits(clouds(), 2, 0.1, 0.125, sample_threshold=0)
     assert consumed == [0]
+
+
+DEMO_ROOT = Path(__file__).resolve().parents[1] / "assets" / "demo"
+
+
+def test_calibration_on_a_prepared_root_reads_augmented_subsampled_clouds():
+    config = PointBackboneConfig(max_points=3000)
+    limits = calibrate_neighbor_limits_on_root(DEMO_ROOT, config, split="test", sample_threshold=500, seed=4)
+    dataset = PairDataset(DEMO_ROOT, "test", augment=True, max_points=3000, seed=4)
+    clouds = [dataset[i].points for i in range(2)]  # the coarsest level passes 500 within two clouds
+    assert all(len(c) == 3000 for c in clouds)
+    assert limits == calibrate_neighbor_limits(clouds, 4, 0.05, 0.0625, sample_threshold=500)
+    with pytest.raises(FileNotFoundError, match="train"):
+        calibrate_neighbor_limits_on_root(DEMO_ROOT, config)  # the demo root has a test split only
 
 
 def test_calibration_rejects_bad_arguments():

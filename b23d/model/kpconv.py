@@ -147,18 +147,18 @@ class KPConv(nn.Module):
             neighbor_indices: (M, H) int64 into the support, padded with N.
 
         Returns:
-            (M, K, H) influences; zero for padding neighbours.
+            (M, K, H) influences, contiguous; zero for padding neighbours.
         """
-        offsets = _gather(s_points, neighbor_indices, fill=PADDING_DISTANCE) - q_points.unsqueeze(
-            1
-        )  # (M, H, 3)
+        padded = _pad(s_points, PADDING_DISTANCE)  # (N + 1, 3)
+        offsets = padded[neighbor_indices] - q_points.unsqueeze(1)  # (M, H, 3)
         kernel = self.kernel_points.to(offsets.dtype)  # (K, 3)
         with torch.autocast(offsets.device.type, enabled=False):
-            # Per axis, (dx^2 + dy^2) + dz^2: a contiguous sum, 3x faster than reducing a (M, H, K, 3) tensor.
-            axes = [offsets[..., i, None] - kernel[:, i] for i in range(3)]  # 3 x (M, H, K)
-            sq_distances = (axes[0].square() + axes[1].square()).add_(axes[2].square())  # (M, H, K)
-        weights = torch.clamp(1.0 - sq_distances.sqrt() / self.sigma, min=0.0)  # (M, H, K)
-        return weights.transpose(1, 2)  # (M, K, H)
+            # Per axis, straight into the (M, K, H) layout the matmul wants: (dx^2 + dy^2) + dz^2, as the
+            # reference sums its (M, H, K, 3) differences, but about 3x faster than reducing that tensor.
+            axes = [offsets[:, None, :, i] - kernel[:, i, None] for i in range(3)]  # 3 x (M, K, H)
+            weights = (axes[0].square_() + axes[1].square_()).add_(axes[2].square_())  # squared distances
+        # 1 - d / sigma, clamped at 0, in place and with the reference's operations (bit for bit).
+        return weights.sqrt_().div_(self.sigma).neg_().add_(1.0).clamp_(min=0.0)  # (M, K, H)
 
     def forward(
         self, s_feats: Tensor, q_points: Tensor, s_points: Tensor, neighbor_indices: Tensor
@@ -315,9 +315,13 @@ def knn_interpolate(q_points: Tensor, s_points: Tensor, s_feats: Tensor, neighbo
         )  # (M, H)
         weights = valid.to(sq_distances.dtype) / (sq_distances + INTERPOLATION_EPS)  # (M, H)
         weights = weights / (weights.sum(dim=1, keepdim=True) + INTERPOLATION_EPS)
-        rows = torch.arange(len(q_points), device=q_points.device).unsqueeze(1).expand_as(neighbor_indices)
-    values = weights[valid].to(s_feats.dtype)  # (nnz,)
-    return _WeightedRows.apply(s_feats, rows[valid], neighbor_indices[valid], values, len(q_points))
+        # Padding entries stay in the list with weight 0 (pointing at row 0): no boolean compaction.
+        rows = torch.arange(len(q_points), device=q_points.device).repeat_interleave(
+            neighbor_indices.shape[1]
+        )
+        cols = neighbor_indices.clamp(max=len(s_points) - 1).flatten()
+    values = weights.flatten().to(s_feats.dtype)  # (M * H,)
+    return _WeightedRows.apply(s_feats, rows, cols, values, len(q_points))
 
 
 class KPResidualBlock(nn.Module):

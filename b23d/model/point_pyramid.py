@@ -23,13 +23,18 @@ so :func:`build_point_pyramid` also accepts the level points ready-made. Everyth
 from __future__ import annotations
 
 import math
+import os
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, replace
+from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
 from scipy.spatial import cKDTree
 from torch import Tensor
+
+if TYPE_CHECKING:
+    from b23d.config import PointBackboneConfig
 
 _LEVEL_FIELDS = ("points", "neighbors", "subsampling", "upsampling")
 _RADIUS_SLACK = 1e-6  # relative: the float64 tree search reaches past r; the float32 test then decides
@@ -148,15 +153,11 @@ def radius_neighbors(queries: Tensor, support: Tensor, radius: float, limit: int
     sq_distances = (sq[..., 0] + sq[..., 1]) + sq[..., 2]  # (M, k) float32
     r32 = np.float32(radius)
     inside = (indices < num_support) & (sq_distances < r32 * r32)
-    sq_distances = np.where(inside, sq_distances, np.inf)
-    indices = np.where(inside, indices, num_support)
-    by_index = np.argsort(indices, axis=1, kind="stable")  # ties: lower support index first
-    indices, sq_distances = (
-        np.take_along_axis(indices, by_index, 1),
-        np.take_along_axis(sq_distances, by_index, 1),
-    )
-    order = np.argsort(sq_distances, axis=1, kind="stable")
-    indices = np.take_along_axis(indices, order, 1)
+    # One sort by (distance, index): non-negative float32 bits order like the floats, so the key
+    # (bits << 32) | index sorts by distance, ties by support index; padding (inf) goes last.
+    bits = np.where(inside, sq_distances, np.float32(np.inf)).view(np.int32).astype(np.int64)
+    keys = np.sort((bits << 32) | np.where(inside, indices, num_support), axis=1)
+    indices = keys & 0xFFFFFFFF
     width = max(min(limit, int(inside.sum(axis=1).max())), 1)
     return torch.from_numpy(np.ascontiguousarray(indices[:, :width])).long().to(queries.device)
 
@@ -269,3 +270,36 @@ def calibrate_neighbor_limits(
     cumulative = np.cumsum(hists, axis=1)  # (L, bins)
     limits = (cumulative < keep_ratio * cumulative[:, -1:]).sum(axis=1)
     return [max(int(limit), 1) for limit in limits]
+
+
+def calibrate_neighbor_limits_on_root(
+    root: str | os.PathLike[str],
+    config: PointBackboneConfig,
+    split: str = "train",
+    keep_ratio: float = 0.8,
+    sample_threshold: int = 2000,
+    seed: int = 0,
+) -> list[int]:
+    """:func:`calibrate_neighbor_limits` on a prepared root, on the clouds the reference calibrates on.
+
+    The reference calibrates at start-up on its training set as training sees it: each fragment
+    randomly subsampled to ``max_points`` and augmented, in dataset order, until every level has more
+    than ``sample_threshold`` neighbourhoods (a few fragments).
+
+    Args:
+        root: a prepared root (``metadata/<split>.pkl`` and ``data/``, docs/DATA.md).
+        config: the point backbone whose pyramid is calibrated (stages, voxel, radius, max_points).
+        split: the split to read (the reference: its training split).
+        keep_ratio, sample_threshold: as for :func:`calibrate_neighbor_limits`.
+        seed: seed of the subsampling and augmentation draws.
+
+    Returns:
+        ``config.num_stages`` limits.
+    """
+    from b23d.data.dataset import PairDataset  # the data layer, only for this entry point
+
+    dataset = PairDataset(root, split, augment=True, max_points=config.max_points, seed=seed)
+    clouds = (dataset[index].points for index in range(len(dataset)))
+    return calibrate_neighbor_limits(
+        clouds, config.num_stages, config.voxel_size, config.init_radius, keep_ratio, sample_threshold
+    )
