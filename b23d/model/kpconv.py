@@ -21,6 +21,7 @@ Reference semantics that are easy to miss (docs/REFERENCE.md):
 from __future__ import annotations
 
 import math
+import warnings
 from functools import lru_cache
 
 import numpy as np
@@ -270,27 +271,36 @@ def maxpool(feats: Tensor, neighbor_indices: Tensor) -> Tensor:
 
 
 class _WeightedRows(torch.autograd.Function):
-    """``out[m] = sum_j w_mj x[j]`` over a sparse (M, N) weight list, as a sparse matmul both ways.
+    """``out[m] = sum_h w[m, h] x[cols[m, h]]`` as a sparse (M, N) matrix times ``x``, both ways.
 
     Gathering the (M, H, C) neighbour features first, as the reference does, costs ~10x more on the CPU
-    at the decoder's widths (a (2939, 35, 512) gather at the golden size)."""
+    at the decoder's widths (a (2939, 35, 512) gather at the golden size). Every row has H entries, so
+    the forward matrix is CSR without sorting; the backward uses its transpose in COO form."""
 
     @staticmethod
-    def forward(ctx, x: Tensor, rows: Tensor, cols: Tensor, values: Tensor, num_rows: int) -> Tensor:
-        ctx.save_for_backward(rows, cols, values)
+    def forward(ctx, x: Tensor, cols: Tensor, values: Tensor) -> Tensor:
+        ctx.save_for_backward(cols, values)
         ctx.num_cols = len(x)
-        matrix = torch.sparse_coo_tensor(
-            torch.stack([rows, cols]), values, (num_rows, len(x)), check_invariants=False
-        )
-        return torch.sparse.mm(matrix, x)  # (M, C)
+        num_rows, width = cols.shape
+        crow = torch.arange(0, num_rows * width + 1, width, device=cols.device)
+        with warnings.catch_warnings():  # torch flags sparse CSR as beta; matmul with it is stable
+            warnings.simplefilter("ignore", UserWarning)
+            matrix = torch.sparse_csr_tensor(
+                crow, cols.flatten(), values.flatten(), (num_rows, len(x)), check_invariants=False
+            )
+        return matrix @ x  # (M, C)
 
     @staticmethod
-    def backward(ctx, grad: Tensor) -> tuple[Tensor, None, None, None, None]:
-        rows, cols, values = ctx.saved_tensors
+    def backward(ctx, grad: Tensor) -> tuple[Tensor, None, None]:
+        cols, values = ctx.saved_tensors
+        rows = torch.arange(len(cols), device=cols.device).repeat_interleave(cols.shape[1])
         transposed = torch.sparse_coo_tensor(
-            torch.stack([cols, rows]), values, (ctx.num_cols, len(grad)), check_invariants=False
+            torch.stack([cols.flatten(), rows]),
+            values.flatten(),
+            (ctx.num_cols, len(grad)),
+            check_invariants=False,
         )
-        return torch.sparse.mm(transposed, grad.contiguous()), None, None, None, None
+        return torch.sparse.mm(transposed, grad.contiguous()), None, None
 
 
 def knn_interpolate(q_points: Tensor, s_points: Tensor, s_feats: Tensor, neighbor_indices: Tensor) -> Tensor:
@@ -315,13 +325,8 @@ def knn_interpolate(q_points: Tensor, s_points: Tensor, s_feats: Tensor, neighbo
         )  # (M, H)
         weights = valid.to(sq_distances.dtype) / (sq_distances + INTERPOLATION_EPS)  # (M, H)
         weights = weights / (weights.sum(dim=1, keepdim=True) + INTERPOLATION_EPS)
-        # Padding entries stay in the list with weight 0 (pointing at row 0): no boolean compaction.
-        rows = torch.arange(len(q_points), device=q_points.device).repeat_interleave(
-            neighbor_indices.shape[1]
-        )
-        cols = neighbor_indices.clamp(max=len(s_points) - 1).flatten()
-    values = weights.flatten().to(s_feats.dtype)  # (M * H,)
-    return _WeightedRows.apply(s_feats, rows, cols, values, len(q_points))
+        cols = neighbor_indices.clamp(max=len(s_points) - 1)  # padding: weight 0 on row N - 1, no compaction
+    return _WeightedRows.apply(s_feats, cols, weights.to(s_feats.dtype))
 
 
 class KPResidualBlock(nn.Module):
