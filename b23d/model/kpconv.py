@@ -174,9 +174,8 @@ class KPConv(nn.Module):
         Returns:
             (M, C_out) output features.
         """
-        kernel_weights = self.kernel_weights(q_points, s_points, neighbor_indices).to(
-            s_feats.dtype
-        )  # (M, K, H)
+        kernel_weights = self.kernel_weights(q_points, s_points, neighbor_indices)  # (M, K, H)
+        kernel_weights = kernel_weights.to(s_feats.dtype)
 
         # 1. Gather the neighbours' features; the padding row is zeros.
         neighbor_feats = _gather(s_feats, neighbor_indices)  # (M, H, C_in)

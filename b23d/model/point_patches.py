@@ -70,8 +70,9 @@ def point_to_node_partition(
     point_to_node, distances = [], []
     with torch.autocast(device.type, enabled=False):  # fp16 would reorder near-equal distances
         for chunk in points.split(chunk_size):
-            sq = chunk.square().sum(dim=1, keepdim=True) - 2.0 * (chunk @ nodes.t()) + node_sq  # (n, M)
-            best, index = sq.clamp_(min=0.0).min(dim=1)  # first minimum: lower node index on ties
+            # In place, with the reference's rounding: -2 xy + |x|^2 is x2 - 2 xy exactly, then + |y|^2.
+            sq = (chunk @ nodes.t()).mul_(-2.0).add_(chunk.square().sum(dim=1, keepdim=True)).add_(node_sq)
+            best, index = sq.clamp_(min=0.0).min(dim=1)  # (n,); the first minimum: lower node on ties
             distances.append(best)
             point_to_node.append(index)
     point_to_node, distances = torch.cat(point_to_node), torch.cat(distances)  # (N,), (N,)
