@@ -313,14 +313,19 @@ def _synth_small() -> ModelConfig:
         image_backbone=ImageBackboneConfig(channels=(32, 64, 128), output_channels=32, norm_groups=8),
         point_backbone=PointBackboneConfig(
             max_points=8000,
-            # Twice the reference's voxels and radii, as the image is half its size: nodes of 0.4 m hold
-            # ~40 of the 8k points (0.2 m nodes would hold ~12, a fifth of them too few to match), and a
-            # node stays about twice a scale-0 image patch across, as in the reference.
+            # Twice the reference's voxels and radii, for the point density: with 8k points (the reference
+            # trains on 30k) the reference's 0.2 m nodes hold a median 9 points and a quarter of them 5 or
+            # fewer (too few to match); 0.4 m nodes hold a median 32, 95 % of them more than 5, as the
+            # reference's nodes do at 30k points. It also halves the point branch's step (444 vs 825 ms
+            # CPU at these widths) and gives 243 instead of 855 nodes. Measured on the demo clouds with
+            # benchmarks/bench_point_backbone.py.
             voxel_size=0.1,
             init_radius=0.125,
             init_sigma=0.1,
             neighbor_limits=(38, 38, 37, 34),  # calibrate_neighbor_limits on the benchmark train split
-            init_channels=32,  # the narrowest the reference GroupNorm rule allows (middle width 16)
+            # The reference's width rule at the narrowest init its GroupNorm rule allows (residual middle
+            # widths of 16): the golden fixture's point widths.
+            init_channels=32,
             widths=(64, 128, 256, 512),
             output_channels=32,
         ),
