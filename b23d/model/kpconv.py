@@ -21,6 +21,7 @@ Reference semantics that are easy to miss (docs/REFERENCE.md):
 from __future__ import annotations
 
 import math
+import warnings
 from functools import lru_cache
 
 import numpy as np
@@ -147,18 +148,18 @@ class KPConv(nn.Module):
             neighbor_indices: (M, H) int64 into the support, padded with N.
 
         Returns:
-            (M, K, H) influences; zero for padding neighbours.
+            (M, K, H) influences, contiguous; zero for padding neighbours.
         """
-        offsets = _gather(s_points, neighbor_indices, fill=PADDING_DISTANCE) - q_points.unsqueeze(
-            1
-        )  # (M, H, 3)
+        padded = _pad(s_points, PADDING_DISTANCE)  # (N + 1, 3)
+        offsets = padded[neighbor_indices] - q_points.unsqueeze(1)  # (M, H, 3)
         kernel = self.kernel_points.to(offsets.dtype)  # (K, 3)
         with torch.autocast(offsets.device.type, enabled=False):
-            # Per axis, (dx^2 + dy^2) + dz^2: a contiguous sum, 3x faster than reducing a (M, H, K, 3) tensor.
-            axes = [offsets[..., i, None] - kernel[:, i] for i in range(3)]  # 3 x (M, H, K)
-            sq_distances = (axes[0].square() + axes[1].square()).add_(axes[2].square())  # (M, H, K)
-        weights = torch.clamp(1.0 - sq_distances.sqrt() / self.sigma, min=0.0)  # (M, H, K)
-        return weights.transpose(1, 2)  # (M, K, H)
+            # Per axis, straight into the (M, K, H) layout the matmul wants: (dx^2 + dy^2) + dz^2, as the
+            # reference sums its (M, H, K, 3) differences, but about 3x faster than reducing that tensor.
+            axes = [offsets[:, None, :, i] - kernel[:, i, None] for i in range(3)]  # 3 x (M, K, H)
+            weights = (axes[0].square_() + axes[1].square_()).add_(axes[2].square_())  # squared distances
+        # 1 - d / sigma, clamped at 0, in place and with the reference's operations (bit for bit).
+        return weights.sqrt_().div_(self.sigma).neg_().add_(1.0).clamp_(min=0.0)  # (M, K, H)
 
     def forward(
         self, s_feats: Tensor, q_points: Tensor, s_points: Tensor, neighbor_indices: Tensor
@@ -173,9 +174,8 @@ class KPConv(nn.Module):
         Returns:
             (M, C_out) output features.
         """
-        kernel_weights = self.kernel_weights(q_points, s_points, neighbor_indices).to(
-            s_feats.dtype
-        )  # (M, K, H)
+        kernel_weights = self.kernel_weights(q_points, s_points, neighbor_indices)  # (M, K, H)
+        kernel_weights = kernel_weights.to(s_feats.dtype)
 
         # 1. Gather the neighbours' features; the padding row is zeros.
         neighbor_feats = _gather(s_feats, neighbor_indices)  # (M, H, C_in)
@@ -270,27 +270,36 @@ def maxpool(feats: Tensor, neighbor_indices: Tensor) -> Tensor:
 
 
 class _WeightedRows(torch.autograd.Function):
-    """``out[m] = sum_j w_mj x[j]`` over a sparse (M, N) weight list, as a sparse matmul both ways.
+    """``out[m] = sum_h w[m, h] x[cols[m, h]]`` as a sparse (M, N) matrix times ``x``, both ways.
 
     Gathering the (M, H, C) neighbour features first, as the reference does, costs ~10x more on the CPU
-    at the decoder's widths (a (2939, 35, 512) gather at the golden size)."""
+    at the decoder's widths (a (2939, 35, 512) gather at the golden size). Every row has H entries, so
+    the forward matrix is CSR without sorting; the backward uses its transpose in COO form."""
 
     @staticmethod
-    def forward(ctx, x: Tensor, rows: Tensor, cols: Tensor, values: Tensor, num_rows: int) -> Tensor:
-        ctx.save_for_backward(rows, cols, values)
+    def forward(ctx, x: Tensor, cols: Tensor, values: Tensor) -> Tensor:
+        ctx.save_for_backward(cols, values)
         ctx.num_cols = len(x)
-        matrix = torch.sparse_coo_tensor(
-            torch.stack([rows, cols]), values, (num_rows, len(x)), check_invariants=False
-        )
-        return torch.sparse.mm(matrix, x)  # (M, C)
+        num_rows, width = cols.shape
+        crow = torch.arange(0, num_rows * width + 1, width, device=cols.device)
+        with warnings.catch_warnings():  # torch flags sparse CSR as beta; matmul with it is stable
+            warnings.simplefilter("ignore", UserWarning)
+            matrix = torch.sparse_csr_tensor(
+                crow, cols.flatten(), values.flatten(), (num_rows, len(x)), check_invariants=False
+            )
+        return matrix @ x  # (M, C)
 
     @staticmethod
-    def backward(ctx, grad: Tensor) -> tuple[Tensor, None, None, None, None]:
-        rows, cols, values = ctx.saved_tensors
+    def backward(ctx, grad: Tensor) -> tuple[Tensor, None, None]:
+        cols, values = ctx.saved_tensors
+        rows = torch.arange(len(cols), device=cols.device).repeat_interleave(cols.shape[1])
         transposed = torch.sparse_coo_tensor(
-            torch.stack([cols, rows]), values, (ctx.num_cols, len(grad)), check_invariants=False
+            torch.stack([cols.flatten(), rows]),
+            values.flatten(),
+            (ctx.num_cols, len(grad)),
+            check_invariants=False,
         )
-        return torch.sparse.mm(transposed, grad.contiguous()), None, None, None, None
+        return torch.sparse.mm(transposed, grad.contiguous()), None, None
 
 
 def knn_interpolate(q_points: Tensor, s_points: Tensor, s_feats: Tensor, neighbor_indices: Tensor) -> Tensor:
@@ -315,9 +324,8 @@ def knn_interpolate(q_points: Tensor, s_points: Tensor, s_feats: Tensor, neighbo
         )  # (M, H)
         weights = valid.to(sq_distances.dtype) / (sq_distances + INTERPOLATION_EPS)  # (M, H)
         weights = weights / (weights.sum(dim=1, keepdim=True) + INTERPOLATION_EPS)
-        rows = torch.arange(len(q_points), device=q_points.device).unsqueeze(1).expand_as(neighbor_indices)
-    values = weights[valid].to(s_feats.dtype)  # (nnz,)
-    return _WeightedRows.apply(s_feats, rows[valid], neighbor_indices[valid], values, len(q_points))
+        cols = neighbor_indices.clamp(max=len(s_points) - 1)  # padding: weight 0 on row N - 1, no compaction
+    return _WeightedRows.apply(s_feats, cols, weights.to(s_feats.dtype))
 
 
 class KPResidualBlock(nn.Module):
