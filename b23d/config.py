@@ -327,7 +327,10 @@ def _synth_small() -> ModelConfig:
     return ModelConfig(
         name="synth-small",
         image_size=(240, 320),
-        image_backbone=ImageBackboneConfig(base_channels=32, output_channels=32),
+        # Base 16: the fine map is full resolution now, and base 16 costs less (147 ms forward + backward,
+        # one thread) than the old half-resolution base 32 did (222 ms); base 32 would take 439 ms
+        # (benchmarks/bench_image_backbone.py). Fine features stay 32 wide, as the point side's.
+        image_backbone=ImageBackboneConfig(base_channels=16, output_channels=32),
         point_backbone=PointBackboneConfig(
             max_points=8000,
             # Twice the reference's voxels and radii, for the point density: with 8k points (the reference
@@ -339,7 +342,8 @@ def _synth_small() -> ModelConfig:
             voxel_size=0.1,
             init_radius=0.125,
             init_sigma=0.1,
-            neighbor_limits=(38, 38, 37, 34),  # calibrate_neighbor_limits on the benchmark train split
+            # calibrate_neighbor_limits_on_root on the generated benchmark's train split (reference search)
+            neighbor_limits=(37, 36, 36, 34),
             # The reference's width rule at the narrowest init its GroupNorm rule allows (residual middle
             # widths of 16): the golden fixture's point widths.
             init_channels=32,

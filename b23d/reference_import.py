@@ -20,7 +20,6 @@ import pickle
 import re
 import sys
 import zipfile
-from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -245,33 +244,19 @@ def checkpoint_from_reference(path: str | Path, payload: dict[str, Any]) -> Chec
     return Checkpoint(path, config, state, step, {"metadata": {"source": f"2d3dmatr:{path.name}"}})
 
 
-def calibrate_on(root: str | Path, config: ModelConfig, split: str | None = None) -> tuple[int, ...]:
+def calibrate_on(root: str | Path, config: ModelConfig) -> tuple[int, ...]:
     """Neighbour limits calibrated on a prepared data root, as the reference does on its training set."""
-    from b23d.data.dataset import PairDataset
-    from b23d.model.point_pyramid import calibrate_neighbor_limits
+    from b23d.model.point_pyramid import calibrate_neighbor_limits_on_root
 
     root = Path(root)
-    splits = [split] if split else [s for s in ("train", "trainval", "val", "test") if _has_split(root, s)]
+    splits = [s for s in ("train", "trainval", "val", "test", "test-full") if _has_split(root, s)]
     if not splits:
         raise ValueError(f"--calibrate-on {root}: no metadata/<split>.pkl found")
-    dataset = PairDataset(root, splits[0], image_size=config.image_size)
-    pb = config.point_backbone
-
-    def clouds() -> Iterator[torch.Tensor]:
-        for index in range(len(dataset)):
-            points = dataset[index].points
-            if len(points) > pb.max_points:  # the reference calibrates on clouds of train.max_points
-                points = points[torch.randperm(len(points))[: pb.max_points]]
-            yield points
-
-    limits = calibrate_neighbor_limits(clouds(), pb.num_stages, pb.voxel_size, pb.init_radius)
-    return tuple(int(n) for n in limits)
+    return tuple(int(n) for n in calibrate_neighbor_limits_on_root(root, config.point_backbone, splits[0]))
 
 
 def _has_split(root: Path, split: str) -> bool:
-    return (root / "metadata" / f"{split}.pkl").is_file() or (
-        root / "metadata" / f"{split}-full.pkl"
-    ).is_file()
+    return (root / "metadata" / f"{split}.pkl").is_file()
 
 
 # ----------------------------------------------------------------------------- CLI: b23d import
