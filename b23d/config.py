@@ -168,13 +168,18 @@ class LossConfig:
 
 @dataclass(frozen=True)
 class PoseConfig:
-    """PnP + RANSAC (OpenCV, P3P minimal solver, refined on the inliers)."""
+    """Robust PnP, refined on the inliers (b23d.model.pose).
+
+    ``solver``: ``"opencv-p3p"`` is the reference (cv2.solvePnPRansac with P3P, then LM); ``"poselib"`` is
+    PoseLib's LO-RANSAC with bundle adjustment. Both read the same threshold, cap and confidence.
+    """
 
     reprojection_error: float = 8.0  # pixels
     iterations: int = 50000
     confidence: float = 0.99
     refine: bool = True
     min_correspondences: int = 4
+    solver: str = "opencv-p3p"
 
 
 # (use_interaction, use_uncertainty, amam.enabled) of the paper's Figure 4a.
@@ -283,6 +288,10 @@ def _validate(config: ModelConfig) -> None:
         "pose.reprojection_error and pose.iterations must be positive",
     )
     require(0.0 < config.pose.confidence < 1.0, "pose.confidence must be in (0, 1)")
+    require(
+        config.pose.solver in ("opencv-p3p", "poselib"),
+        f"pose.solver must be 'opencv-p3p' or 'poselib', got {config.pose.solver!r}",
+    )
 
 
 # ----------------------------------------------------------------------------- presets

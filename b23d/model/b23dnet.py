@@ -117,13 +117,7 @@ class B23DNet(nn.Module):
         )
         self.coarse_matching = CoarseMatching(config.matching)
         self.fine_matching = FineMatching(config.matching, layout)
-        self.pose_estimator = PnPRansac(
-            reprojection_error=config.pose.reprojection_error,
-            iterations=config.pose.iterations,
-            confidence=config.pose.confidence,
-            refine=config.pose.refine,
-            min_correspondences=config.pose.min_correspondences,
-        )
+        self.pose_estimator = PnPRansac.from_config(config.pose)
         # Patch-grid constants, as buffers so they follow the model to its device.
         height, width = config.image_size
         centres = torch.from_numpy(layout.token_centers[: layout.offsets[1]]).float()  # (h*w, 2)
