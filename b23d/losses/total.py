@@ -24,12 +24,14 @@ from b23d.losses.fine_patch_loss import fine_patch_loss
 from b23d.losses.targets import (
     FineTargets,
     PatchTargets,
+    PointPatchesLike,
     build_fine_targets,
     build_patch_candidates,
     build_patch_targets,
 )
 from b23d.model.amam import domain_loss
-from b23d.model.outputs import B23DOutput
+from b23d.model.image_patches import ImagePatchLayout
+from b23d.model.outputs import B23DOutput, map_tensors
 from b23d.model.uncertainty import uncertainty_loss
 
 
@@ -98,19 +100,26 @@ class B23DLoss(nn.Module):
         self.negatives_from_min = negatives_from_min
         self.reference_padding = reference_padding
 
-    @torch.no_grad()
     def targets(self, output: B23DOutput, sample: PairSample) -> tuple[PatchTargets, FineTargets]:
         """Ground truth of the points the network saw (``output.points``) and its patches."""
+        return self.targets_for(sample, output.points, output.point_patches, output.layout)
+
+    @torch.no_grad()
+    def targets_for(
+        self, sample: PairSample, points: torch.Tensor, patches: PointPatchesLike, layout: ImagePatchLayout
+    ) -> tuple[PatchTargets, FineTargets]:
+        """Ground truth of (N0, 3) ``points`` and their point-to-node ``patches``, without a forward pass
+        (what a DataLoader worker computes ahead of the step, see :mod:`b23d.train`)."""
         patch = build_patch_targets(
             sample,
-            output.points,
-            output.point_patches,
-            output.layout,
+            points,
+            patches,
+            layout,
             radius_3d=self.config.overlap_radius_3d,
             radius_2d=self.config.overlap_radius_2d,
             pixel_stride=self.pixel_stride,
         )
-        fine = build_fine_targets(sample, output.points, radius_3d=self.config.fine_positive_radius_3d)
+        fine = build_fine_targets(sample, points, radius_3d=self.config.fine_positive_radius_3d)
         return patch, fine
 
     def forward(
@@ -126,6 +135,18 @@ class B23DLoss(nn.Module):
         targets: precomputed :meth:`targets` (built here when None).
         generator: CPU generator for the fine loss's correspondence sampling.
         """
+        # fp32 island: under bf16 autocast the network's features arrive in bf16; distances, circle-loss
+        # log-sum-exps and the entropy hinge are computed in fp32 whatever the forward pass ran in.
+        with torch.autocast(output.scores.device.type, enabled=False):
+            return self._terms(map_tensors(output, _to_fp32), sample, targets, generator)
+
+    def _terms(
+        self,
+        output: B23DOutput,
+        sample: PairSample,
+        targets: tuple[PatchTargets, FineTargets] | None,
+        generator: torch.Generator | None,
+    ) -> LossTerms:
         config = self.config
         patch_targets, fine_targets = self.targets(output, sample) if targets is None else targets
         zero = output.scores.new_zeros(())
@@ -192,6 +213,11 @@ class B23DLoss(nn.Module):
             domain_accuracy=accuracy,
             score_map_shares=_winner_shares(output.uhmm.initial_scores),
         )
+
+
+def _to_fp32(tensor: torch.Tensor) -> torch.Tensor:
+    """Reduced-precision floats -> float32 (differentiably); everything else as it is."""
+    return tensor.float() if tensor.dtype in (torch.bfloat16, torch.float16) else tensor
 
 
 def _winner_shares(initial_scores: torch.Tensor) -> tuple[float, ...]:
