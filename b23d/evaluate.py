@@ -11,16 +11,19 @@ from __future__ import annotations
 import argparse
 import json
 import math
-from dataclasses import asdict, dataclass
+import time
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+import torch
 
 from b23d.checkpoint import CheckpointError, file_digest, model_from_checkpoint
 from b23d.config import parse_overrides
 from b23d.fileio import atomic_write
 from b23d.metrics import MetricsSummary, PairMetrics, aggregate, evaluate_output, format_table
+from b23d.precision import add_precision_argument
 
 
 @dataclass
@@ -29,11 +32,24 @@ class EvaluationResult:
     pairs: list[tuple[str, PairMetrics]]
     checkpoint: str
     split: str
+    pose_failures: list[str] = field(default_factory=list)  # per pair: why its pose failed ("" if not)
+    seconds: list[float] = field(default_factory=list)  # per pair: inference + pose + metrics
+    precision: str = "fp32"
 
     def to_dict(self) -> dict[str, Any]:
-        """The JSON written by ``--json``: ``{"scenes", "mean", "checkpoint", "split", "pairs"}``."""
-        pairs = [{"scene": scene, **_finite(asdict(m))} for scene, m in self.pairs]
-        return {**self.summary.to_dict(), "checkpoint": self.checkpoint, "split": self.split, "pairs": pairs}
+        """The JSON written by ``--json``: ``{"scenes", "mean", "checkpoint", "split", "precision",
+        "pairs"}``; each pair with its metrics, ``pose_failure`` and ``seconds``."""
+        pairs = [
+            {"scene": scene, **_finite(asdict(m)), "pose_failure": failure, "seconds": round(seconds, 4)}
+            for (scene, m), failure, seconds in zip(self.pairs, self.pose_failures, self.seconds, strict=True)
+        ]
+        return {
+            **self.summary.to_dict(),
+            "checkpoint": self.checkpoint,
+            "split": self.split,
+            "precision": self.precision,
+            "pairs": pairs,
+        }
 
 
 def _finite(values: dict[str, Any]) -> dict[str, Any]:
@@ -52,8 +68,23 @@ def _cache_arrays(output, metrics: PairMetrics) -> dict[str, np.ndarray]:
         "coarse_scores": output.coarse.scores.cpu().numpy().astype(np.float32),
         "inliers": (np.zeros(0, bool) if inliers is None else inliers.cpu().numpy().astype(bool)),
         "pose": (np.full((4, 4), np.nan) if output.pose is None else output.pose.cpu().numpy()),
+        "pose_failure": np.array(_pose_failure(output)),
         "metrics": np.array(json.dumps(_finite(asdict(metrics)))),
     }
+
+
+def _pose_failure(output) -> str:
+    estimate = output.pose_estimate
+    if estimate is None:
+        return "pose estimation off (estimate_pose=False)"
+    return estimate.failure
+
+
+def _float32_features(output):
+    # bf16 autocast leaves features in bf16; the metrics and the cache read them as float32.
+    from b23d.model.outputs import map_tensors
+
+    return map_tensors(output, lambda t: t.float() if t.dtype in (torch.bfloat16, torch.float16) else t)
 
 
 def evaluate(
@@ -66,14 +97,22 @@ def evaluate(
     limit: int | None = None,
     progress: bool = True,
     overrides: dict[str, Any] | None = None,
+    precision: str = "fp32",
 ) -> EvaluationResult:
-    """Evaluate ``checkpoint`` on ``split`` of the prepared root ``data``."""
+    """Evaluate ``checkpoint`` on ``split`` of the prepared root ``data``.
+
+    ``precision``: ``fp32``, ``bf16`` or ``auto`` (:func:`b23d.precision.resolve_precision`); bf16 runs
+    the network under autocast, pose estimation and metrics in float64 / float32 as always.
+    """
     from tqdm import tqdm
 
     from b23d.data import PairDataset
     from b23d.losses.targets import build_patch_targets
+    from b23d.precision import resolve_precision
 
     model, ckpt = model_from_checkpoint(checkpoint, device, overrides)
+    resolved = resolve_precision(precision, device)
+    resolved.prepare(model)
     config = ckpt.config
     dataset = PairDataset(
         data, split, image_size=config.image_size, max_points=config.point_backbone.max_points
@@ -84,9 +123,14 @@ def evaluate(
     cache_dir = Path(cache) / cache_key if cache is not None else None
     count = len(dataset) if limit is None else min(limit, len(dataset))
     per_pair: list[tuple[str, PairMetrics]] = []
+    failures: list[str] = []
+    seconds: list[float] = []
     for index in tqdm(range(count), desc=f"eval {split}", disable=not progress, dynamic_ncols=True):
         sample = dataset[index]
-        output = model.predict(sample)
+        start = time.perf_counter()
+        with resolved.autocast():
+            output = model.predict(sample)
+        output = _float32_features(output)
         patch_targets = build_patch_targets(
             sample.to(output.points.device),
             output.points,
@@ -96,12 +140,16 @@ def evaluate(
             radius_2d=config.loss.overlap_radius_2d,
         )
         metrics = evaluate_output(sample, output.cpu(), patch_targets=patch_targets.cpu())
+        seconds.append(time.perf_counter() - start)
         per_pair.append((sample.scene_name, metrics))
+        failures.append(_pose_failure(output))
         if cache_dir is not None:
             path = cache_dir / split / f"{index:05d}.npz"
             arrays = _cache_arrays(output, metrics)
             atomic_write(path, lambda tmp, arrays=arrays: _save_npz(tmp, arrays))
-    return EvaluationResult(aggregate(per_pair), per_pair, str(checkpoint), split)
+    return EvaluationResult(
+        aggregate(per_pair), per_pair, str(checkpoint), split, failures, seconds, resolved.name
+    )
 
 
 def _overrides_key(overrides: dict[str, Any]) -> str:
@@ -133,11 +181,17 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="change an inference setting, e.g. matching__fine_min_similarity=0.5 (JSON values)",
     )
     parser.add_argument("--no-progress", action="store_true")
+    add_precision_argument(parser)
+    parser.add_argument("--threads", type=int, default=None, help="intra-op threads (default: torch's)")
 
 
 def main(args: argparse.Namespace) -> int:
     if args.limit is not None and args.limit <= 0:
         raise ValueError(f"--limit must be positive, got {args.limit}")
+    if args.threads is not None:
+        if args.threads <= 0:
+            raise ValueError(f"--threads must be positive, got {args.threads}")
+        torch.set_num_threads(args.threads)
     try:
         result = evaluate(
             args.checkpoint,
@@ -148,10 +202,15 @@ def main(args: argparse.Namespace) -> int:
             limit=args.limit,
             progress=not args.no_progress,
             overrides=parse_overrides(args.override),
+            precision=args.precision,
         )
     except CheckpointError as error:
         raise ValueError(str(error)) from None
-    print(f"{args.checkpoint} on {args.data} ({args.split}, {len(result.pairs)} pairs)")
+    per_pair = sum(result.seconds) / max(len(result.seconds), 1)
+    print(
+        f"{args.checkpoint} on {args.data} ({args.split}, {len(result.pairs)} pairs, {result.precision}, "
+        f"{per_pair:.3f} s per pair)"
+    )
     print(format_table({Path(args.checkpoint).stem: result.summary}))
     if args.json is not None:
         text = json.dumps(result.to_dict(), indent=2)

@@ -12,6 +12,7 @@ on GPU); every rank sees its shard of the epoch; only rank 0 logs and writes che
 from __future__ import annotations
 
 import argparse
+import functools
 import importlib
 import json
 import math
@@ -27,7 +28,7 @@ from typing import Any, Protocol
 import numpy as np
 import torch
 import torch.distributed as dist
-from torch.utils.data import DistributedSampler
+from torch.utils.data import DataLoader, Dataset, DistributedSampler
 
 from b23d.checkpoint import Checkpoint, CheckpointError, check_compatible, load_checkpoint, save_checkpoint
 from b23d.config import ModelConfig, config_diff, get_config, parse_overrides
@@ -76,6 +77,12 @@ class TrainConfig:
     callbacks: tuple[str, ...] = ()  # "module:factory" specs, e.g. the viz package's Rerun logger
     progress: bool = True
     model_overrides: dict[str, Any] = field(default_factory=dict)
+    # Compute (see _setup_compute / _training_pairs): autocast precision, intra-op threads per process
+    # (None: torch's default), and DataLoader workers that load the next pair and build its loss targets
+    # while the current step runs (0: in the training process, between steps).
+    precision: str = "fp32"
+    threads: int | None = None
+    workers: int = 1
 
 
 class TrainCallback(Protocol):
@@ -163,12 +170,13 @@ class Trainer:
             dist.init_process_group("nccl" if self.device.type == "cuda" else "gloo")
         self.is_main = self.rank == 0
         self.run_dir = Path(config.out)
+        self._setup_compute()
 
         self.model_config: ModelConfig = get_config(config.preset, config.ablation, **config.model_overrides)
         torch.manual_seed(config.seed)
         random.seed(config.seed)
         np.random.seed(config.seed)  # noqa: NPY002 - seeds the global stream libraries may use
-        self.model = B23DNet(self.model_config).to(self.device)
+        self.model = self.precision.prepare(B23DNet(self.model_config).to(self.device))
         self.criterion = B23DLoss(self.model_config)
         self.optimizer = torch.optim.Adam(
             self.model.parameters(), lr=config.optim.lr, weight_decay=config.optim.weight_decay
@@ -277,13 +285,60 @@ class Trainer:
             handle.write(json.dumps(record) + "\n")
 
     # ----------------------------------------------------------------------------------------------
-    def train_step(self, sample) -> tuple[dict[str, float] | None, Any]:
-        """One optimiser step on one pair; None when the loss was not finite (step skipped)."""
+    def _setup_compute(self) -> None:
+        """Threads and precision of this process, before the model is built."""
+        from b23d.precision import resolve_precision
+
+        config = self.config
+        if config.threads is not None:
+            if config.threads < 1:
+                raise ValueError(f"--threads must be positive, got {config.threads}")
+            torch.set_num_threads(config.threads)
+        if config.workers < 0:
+            raise ValueError(f"--workers must be >= 0, got {config.workers}")
+        self.precision = resolve_precision(
+            config.precision, self.device, report=print if self.is_main else None
+        )
+        if self.is_main and config.progress:
+            print(f"{self.precision.describe()}; {torch.get_num_threads()} threads, {config.workers} workers")
+
+    def _training_pairs(self, indices: list[int]):
+        """(index, sample, loss targets or None) for ``indices``, in order.
+
+        With ``workers > 0`` a DataLoader worker loads each pair and builds its loss targets (point
+        pyramid -> node patches -> ground truth, :func:`prepare_targets`) while the current step runs;
+        samples are seeded per (seed, epoch, index), so the order and content match the in-process path.
+        """
+        if self.config.workers == 0:
+            for index in indices:
+                yield index, self.dataset[index], None
+            return
+        prepared = PreparedPairs(self.dataset, indices, functools.partial(prepare_targets, self.model_config))
+        loader = DataLoader(
+            prepared,
+            batch_size=None,  # one pair per step, as the reference trains
+            num_workers=self.config.workers,
+            worker_init_fn=_single_threaded_worker,
+            prefetch_factor=2,
+            # Its own generator: drawing the workers' base seed from the global one would shift the
+            # model's RNG stream (the uncertainty sampling), and resumed runs would no longer match.
+            generator=torch.Generator().manual_seed(self.config.seed),
+        )
+        yield from loader
+
+    def train_step(self, sample, targets=None) -> tuple[dict[str, float] | None, Any]:
+        """One optimiser step on one pair; None when the loss was not finite (step skipped).
+
+        ``targets``: the pair's precomputed loss targets (``B23DLoss.targets_for``), built here when None.
+        """
         self.ddp_model.train()
         start = time.perf_counter()
         sample = sample.to(self.device)
-        output = self.ddp_model(sample)
-        terms = self.criterion(output, sample)
+        if targets is not None:
+            targets = tuple(t.to(self.device) for t in targets)
+        with self.precision.autocast():
+            output = self.ddp_model(sample)
+        terms = self.criterion(output, sample) if targets is None else self.criterion(output, sample, targets)
         total = terms.total
         finite = torch.isfinite(total)
         if self.distributed:  # every rank must skip together, or DDP's all-reduce would hang
@@ -344,9 +399,8 @@ class Trainer:
                 self.dataset.set_epoch(self.epoch)
             order = list(self.sampler)
             done_in_epoch = self.step - self.epoch * steps_per_epoch  # > 0 only right after a resume
-            for index in order[max(done_in_epoch, 0) :]:
-                sample = self.dataset[index]
-                record, output = self.train_step(sample)
+            for index, sample, targets in self._training_pairs(order[max(done_in_epoch, 0) :]):
+                record, output = self.train_step(sample, targets)
                 if record is None:
                     self._skip_bad_step(index)
                     continue
@@ -404,6 +458,51 @@ class Trainer:
             )
 
 
+class PreparedPairs(Dataset):
+    """The pairs at ``indices`` of ``dataset``, each with ``prepare(sample)``: what a DataLoader worker
+    computes ahead of the training step. Item ``i`` is ``(indices[i], sample, prepare(sample))``."""
+
+    def __init__(self, dataset, indices: list[int], prepare: Callable[[Any], Any] | None = None) -> None:
+        self.dataset, self.indices, self.prepare = dataset, list(indices), prepare
+
+    def __len__(self) -> int:
+        return len(self.indices)
+
+    def __getitem__(self, position: int) -> tuple[int, Any, Any]:
+        index = self.indices[position]
+        sample = self.dataset[index]
+        return index, sample, (self.prepare(sample) if self.prepare is not None else None)
+
+
+def prepare_targets(config: ModelConfig, sample) -> tuple[Any, Any] | None:
+    """The loss targets of ``sample`` without a forward pass: the same point pyramid and point-to-node
+    partition the network builds from the sample's points, then :meth:`B23DLoss.targets_for`.
+
+    None when the network would subsample the points itself (more than ``max_points``): its targets then
+    depend on that choice and are built after the forward pass.
+    """
+    from b23d.losses.total import B23DLoss
+    from b23d.model.point_patches import point_to_node_partition
+    from b23d.model.point_pyramid import build_point_pyramid
+
+    pb, matching = config.point_backbone, config.matching
+    if len(sample.points) > pb.max_points:
+        return None
+    with torch.no_grad():
+        pyramid = build_point_pyramid(
+            sample.points, pb.num_stages, pb.voxel_size, pb.init_radius, pb.neighbor_limits
+        )
+        patches = point_to_node_partition(
+            sample.points, pyramid.points[-1], matching.node_max_points, matching.node_min_points
+        )
+        return B23DLoss(config).targets_for(sample, sample.points, patches, config.layout)
+
+
+def _single_threaded_worker(_worker_id: int) -> None:
+    # The training process owns the cores' intra-op pools; a worker's own pool would only contend.
+    torch.set_num_threads(1)
+
+
 def _model_dict(config: ModelConfig) -> dict[str, Any]:
     from b23d.config import to_dict
 
@@ -452,6 +551,23 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="change one model config field, e.g. loss__overlap_radius_2d=4 (JSON values)",
     )
     parser.add_argument("--no-progress", action="store_true")
+    add_compute_arguments(parser)
+
+
+def add_compute_arguments(parser: argparse.ArgumentParser) -> None:
+    """``--precision``, ``--threads`` and ``--workers`` (see TrainConfig)."""
+    from b23d.precision import add_precision_argument
+
+    add_precision_argument(parser)
+    parser.add_argument(
+        "--threads", type=int, default=None, help="intra-op threads per process (default: torch's)"
+    )
+    parser.add_argument(
+        "--workers",
+        type=int,
+        default=TrainConfig.workers,
+        help="DataLoader workers preparing the next pair during the step (0: in-process)",
+    )
 
 
 def main(args: argparse.Namespace) -> int:
@@ -481,6 +597,9 @@ def main(args: argparse.Namespace) -> int:
         callbacks=tuple(args.callback),
         progress=not args.no_progress,
         model_overrides=parse_overrides(args.override),
+        precision=args.precision,
+        threads=args.threads,
+        workers=args.workers,
     )
     try:
         trainer = Trainer(config)
