@@ -7,14 +7,22 @@ Measures, each in a fresh subprocess so the peak-RSS delta belongs to one measur
 - per-stage forward times (hooks on the named submodules; the point pyramid is built outside them);
 - FLOPs per pair (``torch.utils.flop_counter.FlopCounterMode``: matmuls and convolutions only, so
   KPConv's gathers and element-wise work are not counted) and the achieved fraction of the machine's
-  ``torch.mm`` FLOP/s on 2048x2048 float32, measured in the same run.
+  ``torch.mm`` FLOP/s on 2048x2048, float32 and bf16, measured in the same run;
+- with ``--eval-data``: ``b23d eval`` (:func:`b23d.evaluate.evaluate`: inference, PnP, metrics) per pair
+  of a prepared split, ``--eval-checkpoint`` on it (defaults: the demo assets).
+
+Then the speed targets (issue 13) against the figures of this run: the ``synth-small`` training step
+<= 120 ms, the ``paper-7scenes`` forward (without PnP) <= 0.75 s at >= 25 % of this run's bf16 matmul
+rate, ``b23d eval`` <= 0.15 s per pair. ``--precision`` (fp32 / bf16 / auto, :mod:`b23d.precision`)
+applies to every measurement; the targets are meant for 2 threads on this machine's AMX cores.
 
 Inputs are the synthetic plane scene of ``tests/test_model.py`` at each preset's image size and point
 budget. The training step uses the project's total loss (:class:`b23d.losses.total.B23DLoss`, ground
 truth built per step). Run it alone (wall times are only meaningful on an idle machine; CPU times are
 printed too):
 
-    .venv/bin/python benchmarks/bench_model.py [--device cuda] [--repeats 5] [--threads 1] [--profile]
+    PYTHONPATH=$PWD .venv/bin/python benchmarks/bench_model.py [--device cuda] [--repeats 5] [--threads 2]
+        [--precision auto] [--eval-data assets/demo] [--profile]
 
 On a shared machine ``--threads 1`` gives the steadiest figures (a contended two-thread pool spins).
 """
@@ -44,9 +52,11 @@ def _sync(device: str) -> None:
         torch.cuda.synchronize()
 
 
-def matmul_flops_per_second(device: str, size: int = 2048, repeats: int = 10) -> float:
-    a = torch.randn(size, size, device=device)
-    b = torch.randn(size, size, device=device)
+def matmul_flops_per_second(
+    device: str, size: int = 2048, repeats: int = 10, dtype: torch.dtype = torch.float32
+) -> float:
+    a = torch.randn(size, size, device=device, dtype=dtype)
+    b = torch.randn(size, size, device=device, dtype=dtype)
     torch.mm(a, b)
     times = []
     for _ in range(repeats):
@@ -65,13 +75,26 @@ def _loss(sample, out, config):
     return B23DLoss(config)(out, sample).total
 
 
-def worker(preset: str, mode: str, device: str, repeats: int, profile: bool) -> dict:
+def eval_worker(checkpoint: str, data: str, device: str, precision: str, limit: int) -> dict:
+    """``b23d eval``'s per-pair time (inference, PnP, patch ground truth, metrics), first pair excluded."""
+    from b23d.evaluate import evaluate
+
+    result = evaluate(
+        checkpoint, data, "test", device=device, limit=limit, progress=False, precision=precision
+    )
+    timed = result.seconds[1:] or result.seconds
+    return {"seconds": statistics.mean(timed), "median": statistics.median(timed), "pairs": len(timed)}
+
+
+def worker(preset: str, mode: str, device: str, repeats: int, profile: bool, precision: str) -> dict:
     sys.path.insert(0, str(ROOT))
     from b23d.model.b23dnet import build_model
+    from b23d.precision import resolve_precision
     from tests.test_model import plane_pair
 
     torch.manual_seed(0)
-    model = build_model(preset).to(device)
+    chosen = resolve_precision(precision, device)
+    model = chosen.prepare(build_model(preset).to(device))
     height, width = model.config.image_size
     sample = plane_pair(height, width, num_points=model.config.point_backbone.max_points).to(device)
     optimizer = torch.optim.Adam(model.parameters(), lr=1e-4, weight_decay=1e-6)
@@ -96,11 +119,14 @@ def worker(preset: str, mode: str, device: str, repeats: int, profile: bool) -> 
 
     def run() -> None:
         if mode == "predict":
-            model.predict(sample)
+            with chosen.autocast():
+                model.predict(sample)
         else:
             model.train()
             optimizer.zero_grad()
-            _loss(sample, model(sample), model.config).backward()
+            with chosen.autocast():
+                output = model(sample)
+            _loss(sample, output, model.config).backward()
             optimizer.step()
 
     rss_before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
@@ -130,6 +156,7 @@ def worker(preset: str, mode: str, device: str, repeats: int, profile: bool) -> 
         "cuda_peak_mb": torch.cuda.max_memory_allocated() / 2**20 if device.startswith("cuda") else None,
         "points_per_level": model.predict(sample).point_pyramid.lengths,
         "params_m": sum(p.numel() for p in model.parameters()) / 1e6,
+        "precision": chosen.name,
     }
     if profile:
         from torch.profiler import ProfilerActivity
@@ -141,6 +168,27 @@ def worker(preset: str, mode: str, device: str, repeats: int, profile: bool) -> 
     return result
 
 
+TARGETS = {  # issue 13: (what, target, unit)
+    "train": ("synth-small training step", 0.120, "s"),
+    "forward": ("paper-7scenes forward (no PnP)", 0.75, "s"),
+    "share": ("paper-7scenes FLOP rate / bf16 matmul", 0.25, "share"),
+    "eval": ("b23d eval per pair", 0.15, "s"),
+}
+
+
+def _subprocess(args: argparse.Namespace, *worker_args: str) -> dict | None:
+    command = [sys.executable, __file__, *worker_args, "--device", args.device, "--precision", args.precision]
+    command += ["--repeats", str(args.repeats), "--threads", str(torch.get_num_threads())]
+    command += ["--profile"] if args.profile else []
+    done = subprocess.run(command, capture_output=True, text=True, check=False, cwd=ROOT)
+    if done.returncode != 0:
+        print(f"{' '.join(worker_args)}: failed\n{done.stderr[-3000:]}")
+        return None
+    if args.profile:
+        print(done.stderr)
+    return json.loads(done.stdout.strip().splitlines()[-1])
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
@@ -148,37 +196,44 @@ def main() -> None:
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--repeats", type=int, default=5)
     parser.add_argument("--threads", type=int, default=None, help="torch intra-op threads (default: torch's)")
+    parser.add_argument("--precision", default="fp32", choices=["fp32", "bf16", "auto"])
+    parser.add_argument("--eval-data", type=Path, default=None, help="prepared root: also time b23d eval")
+    parser.add_argument("--eval-checkpoint", type=Path, default=ROOT / "assets" / "trained.safetensors")
+    parser.add_argument("--eval-limit", type=int, default=9, help="pairs of the eval measurement")
+    parser.add_argument("--skip-paper", action="store_true", help="leave out the paper-7scenes forward")
     parser.add_argument("--profile", action="store_true", help="print the top ops of each measurement")
     parser.add_argument("--worker", nargs=2, metavar=("PRESET", "MODE"), help=argparse.SUPPRESS)
+    parser.add_argument("--eval-worker", nargs=2, metavar=("CKPT", "DATA"), help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)
     if args.worker:
-        print(json.dumps(worker(*args.worker, args.device, args.repeats, args.profile)))
+        result = worker(*args.worker, args.device, args.repeats, args.profile, args.precision)
+        print(json.dumps(result))
+        return
+    if args.eval_worker:
+        print(json.dumps(eval_worker(*args.eval_worker, args.device, args.precision, args.eval_limit)))
         return
 
     peak = matmul_flops_per_second(args.device)
-    print(f"device {args.device}, {torch.get_num_threads()} threads, torch {torch.__version__}")
-    print(f"dense matmul 2048^2 float32: {peak / 1e9:.1f} GFLOP/s")
-    jobs = [("synth-small", "predict", args.repeats), ("synth-small", "train", args.repeats)]
-    jobs.append(("paper-7scenes", "predict", max(1, min(args.repeats, 2))))
-    for preset, mode, repeats in jobs:
-        command = [sys.executable, __file__, "--worker", preset, mode, "--device", args.device]
-        command += ["--repeats", str(repeats)] + (["--profile"] if args.profile else [])
-        command += ["--threads", str(torch.get_num_threads())]
-        done = subprocess.run(command, capture_output=True, text=True, check=False)
-        if done.returncode != 0:
-            print(f"{preset} {mode}: failed\n{done.stderr}")
+    peak_bf16 = matmul_flops_per_second(args.device, dtype=torch.bfloat16)
+    print(f"device {args.device}, {torch.get_num_threads()} threads, torch {torch.__version__}, "
+          f"--precision {args.precision}")  # fmt: skip
+    print(f"dense matmul 2048^2: float32 {peak / 1e9:.1f} GFLOP/s, bf16 {peak_bf16 / 1e9:.1f} GFLOP/s")
+    jobs = [("synth-small", "predict"), ("synth-small", "train")]
+    if not args.skip_paper:
+        jobs.append(("paper-7scenes", "predict"))
+    measured: dict[str, float] = {}
+    for preset, mode in jobs:
+        r = _subprocess(args, "--worker", preset, mode)
+        if r is None:
             continue
-        if args.profile:
-            print(done.stderr)
-        r = json.loads(done.stdout.strip().splitlines()[-1])
         label = "eval forward (predict)" if mode == "predict" else "training step"
         achieved = r["flops"] / r["seconds"]
         print(
-            f"\n{preset} {label}: {r['seconds'] * 1e3:.0f} ms/pair, {r['flops'] / 1e9:.2f} GFLOP, "
-            f"{achieved / 1e9:.2f} GFLOP/s = {achieved / peak:.1%} of matmul, "
-            f"peak RSS +{r['peak_rss_delta_mb']:.0f} MB"
+            f"\n{preset} {label} [{r['precision']}]: {r['seconds'] * 1e3:.0f} ms/pair, "
+            f"{r['flops'] / 1e9:.2f} GFLOP, {achieved / 1e9:.2f} GFLOP/s = {achieved / peak:.1%} of fp32 "
+            f"matmul, {achieved / peak_bf16:.1%} of bf16, peak RSS +{r['peak_rss_delta_mb']:.0f} MB"
             + (f", CUDA peak {r['cuda_peak_mb']:.0f} MB" if r["cuda_peak_mb"] is not None else "")
         )
         print(
@@ -187,6 +242,31 @@ def main() -> None:
         )
         stages = ", ".join(f"{k} {v:.0f}" for k, v in r["stage_ms"].items())
         print(f"  forward stages (ms): {stages}")
+        if (preset, mode) == ("synth-small", "train"):
+            measured["train"] = r["seconds"]
+        if preset == "paper-7scenes":
+            forward = r["seconds"] - r["stage_ms"].get("pose_estimator", 0.0) / 1e3
+            measured["forward"] = forward
+            measured["share"] = r["flops"] / forward / peak_bf16
+    if args.eval_data is not None:
+        r = _subprocess(args, "--eval-worker", str(args.eval_checkpoint), str(args.eval_data))
+        if r is not None:
+            measured["eval"] = r["seconds"]
+            print(f"\nb23d eval {args.eval_checkpoint.name} on {args.eval_data}: {r['seconds']:.3f} s per "
+                  f"pair (mean of {r['pairs']}, median {r['median']:.3f})")  # fmt: skip
+
+    print(f"\ntargets ({torch.get_num_threads()} threads, --precision {args.precision}):")
+    for key, value in measured.items():
+        what, target, unit = TARGETS[key]
+        if unit == "share":
+            ok = value >= target
+            print(f"  {what:<40} {value:>8.1%}  target >= {target:.0%}   {'met' if ok else 'MISSED'}")
+        else:
+            ok = value <= target
+            print(
+                f"  {what:<40} {value:>7.3f} s  target <= {target:.3f} s  {value / target:.2f}x of target  "
+                f"{'met' if ok else 'MISSED'}"
+            )
 
 
 if __name__ == "__main__":

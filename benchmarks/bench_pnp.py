@@ -60,7 +60,9 @@ def cache_matches(checkpoint: Path, data: Path, split: str, cache: Path, limit: 
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     parser.add_argument("--checkpoint", type=Path, required=True)
     parser.add_argument("--data", type=Path, required=True, help="prepared data root")
     parser.add_argument("--split", default="test")
@@ -106,10 +108,11 @@ def main() -> None:
     for config in configs:
         solver, threshold = config
         reference = statistics.mean(times[("opencv-p3p", threshold)])
+        mean = statistics.mean(times[config])
         recall = statistics.mean(statistics.mean(v) for v in registered[config].values())
         print(
             f"{solver:<12} {threshold:>4g} {1e3 * statistics.median(times[config]):>10.1f} "
-            f"{1e3 * statistics.mean(times[config]):>9.1f} {statistics.mean(times[config]) / reference:>7.3f} "
+            f"{1e3 * mean:>9.1f} {mean / reference:>7.3f} "
             f"{recall:>7.1%} {failures[config]:>7d}"
         )
 

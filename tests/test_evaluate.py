@@ -51,3 +51,36 @@ def test_bad_arguments_are_one_line_errors(viz_checkpoints, tiny_prepared, tmp_p
     assert "nope.pt" in capsys.readouterr().err
     with pytest.raises(ValueError, match="unknown config field 'matching.nope'"):
         evaluate(viz_checkpoints[0], tiny_prepared, limit=1, progress=False, overrides={"matching__nope": 1})
+
+
+def test_precision_and_pose_failures_are_recorded(viz_checkpoints, tiny_prepared, tmp_path, capsys):
+    out, cache = tmp_path / "eval.json", tmp_path / "cache"
+    args = ["--checkpoint", str(viz_checkpoints[1]), "--data", str(tiny_prepared), "--limit", "2"]
+    code = b23d_main(
+        ["eval", *args, "--precision", "bf16", "--json", str(out), "--cache", str(cache), "--no-progress"]
+    )
+    assert code == 0
+    result = json.loads(out.read_text())
+    assert result["precision"] in ("bf16", "fp32")  # fp32 where this CPU has no native bf16
+    assert "s per pair" in capsys.readouterr().out
+    for pair in result["pairs"]:
+        assert pair["seconds"] > 0
+        # A failed pose says why; a successful one says nothing.
+        assert (pair["pose_failure"] == "") == pair["pose_success"] or pair["num_correspondences"] < 4
+    with np.load(sorted(cache.glob("*/test/*.npz"))[0]) as arrays:
+        assert arrays["fine_pixels"].dtype == np.float32 and arrays["pose_failure"].dtype.kind == "U"
+    # Pose estimation off: every pair fails with that reason.
+    off = evaluate(
+        viz_checkpoints[1], tiny_prepared, limit=1, progress=False, overrides={"estimate_pose": False}
+    )
+    assert off.pose_failures == ["pose estimation off (estimate_pose=False)"]
+
+
+def test_poselib_solver_from_the_command_line(viz_checkpoints, tiny_prepared, tmp_path):
+    out = tmp_path / "eval.json"
+    args = ["--checkpoint", str(viz_checkpoints[1]), "--data", str(tiny_prepared), "--limit", "2"]
+    assert (
+        b23d_main(["eval", *args, "--override", "pose__solver=poselib", "--json", str(out), "--no-progress"])
+        == 0
+    )
+    assert len(json.loads(out.read_text())["pairs"]) == 2
