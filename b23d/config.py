@@ -342,7 +342,9 @@ def _synth_small() -> ModelConfig:
         matching=MatchingConfig(coarse_topk=3, coarse_max_distance=0.75, fine_topk=1),
         # Pixel radii are the reference's 640x480 values scaled to the half-resolution image.
         loss=LossConfig(overlap_radius_2d=4.0, fine_positive_radius_2d=4.0, fine_negative_radius_2d=6.0),
-        pose=PoseConfig(reprojection_error=4.0),
+        # PoseLib's LO-RANSAC: on the generated benchmark's 170 test pairs at 4 px, the reference's RR (21.3 %
+        # against OpenCV's 21.6 %) in 1/15 of its time (benchmarks/bench_pnp.py, docs/RESULTS.md).
+        pose=PoseConfig(reprojection_error=4.0, solver="poselib"),
     )
 
 

@@ -10,9 +10,10 @@ the machine was.
     .venv/bin/python benchmarks/bench_cores.py --data PREPARED_ROOT [--preset synth-small]
         [--precision auto] [--steps 12] [--rounds 2] [--only NAME ...]
 
-Configurations: ``1 thread``, ``2 threads`` (intra-op), ``1 thread + worker`` / ``2 threads + worker``
-(a DataLoader worker loads the next pair and builds its loss targets during the step), ``DDP 2x1``
-(torchrun, two gloo processes of one thread each, each its own pair per step).
+Configurations: ``1 thread``, ``2 threads`` (intra-op; ``passive``: OMP_WAIT_POLICY=PASSIVE),
+``1 thread + worker`` / ``2 threads + worker`` (a DataLoader worker loads the next pair and builds its
+loss targets during the step), ``DDP 2x1`` (torchrun, two gloo processes of one thread each, each its
+own pair per step).
 """
 
 from __future__ import annotations
@@ -29,13 +30,16 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 CLOCK_FILE = "step_clock.txt"
 
-# name -> (processes, threads per process, DataLoader workers)
-CONFIGS: dict[str, tuple[int, int, int]] = {
-    "1 thread": (1, 1, 0),
-    "2 threads": (1, 2, 0),
-    "1 thread + worker": (1, 1, 1),
-    "2 threads + worker": (1, 2, 1),
-    "DDP 2x1": (2, 1, 0),
+# name -> (processes, threads per process, DataLoader workers, extra environment)
+CONFIGS: dict[str, tuple[int, int, int, dict[str, str]]] = {
+    "1 thread": (1, 1, 0, {}),
+    "2 threads": (1, 2, 0, {}),
+    # OpenMP threads that sleep instead of spinning at each barrier: on a busy machine a spinning pool
+    # waits for the descheduled thread while burning its own core.
+    "2 threads passive": (1, 2, 0, {"OMP_WAIT_POLICY": "PASSIVE"}),
+    "1 thread + worker": (1, 1, 1, {}),
+    "2 threads + worker": (1, 2, 1, {}),
+    "DDP 2x1": (2, 1, 0, {}),
 }
 
 
@@ -52,7 +56,7 @@ class StepClock:
 
 def run_config(name: str, args: argparse.Namespace, workdir: Path) -> float:
     """Seconds per training pair of one configuration (one fresh run)."""
-    processes, threads, workers = CONFIGS[name]
+    processes, threads, workers, extra_env = CONFIGS[name]
     out = Path(tempfile.mkdtemp(dir=workdir, prefix=name.replace(" ", "_").replace("+", "") + "-"))
     train = ["-m", "b23d.cli", "train", "--preset", args.preset, "--data", str(args.data), "--out", str(out)]
     train += ["--max-steps", str(args.steps + args.warmup), "--checkpoint-every", "100000", "--no-progress"]
@@ -63,7 +67,7 @@ def run_config(name: str, args: argparse.Namespace, workdir: Path) -> float:
         command += ["--nproc-per-node", str(processes), *train]
     else:
         command = [sys.executable, *train]
-    env = {**os.environ, "OMP_NUM_THREADS": str(threads)}
+    env = {**os.environ, "OMP_NUM_THREADS": str(threads), **extra_env}
     env["PYTHONPATH"] = os.pathsep.join([str(ROOT), str(ROOT / "benchmarks"), env.get("PYTHONPATH", "")])
     done = subprocess.run(command, cwd=ROOT, env=env, capture_output=True, text=True, check=False)
     if done.returncode != 0:
