@@ -184,13 +184,18 @@ class LossConfig:
 
 @dataclass(frozen=True)
 class PoseConfig:
-    """PnP + RANSAC (OpenCV, P3P minimal solver, refined on the inliers)."""
+    """Robust PnP, refined on the inliers (b23d.model.pose).
+
+    ``solver``: ``"opencv-p3p"`` is the reference (cv2.solvePnPRansac with P3P, then LM); ``"poselib"`` is
+    PoseLib's LO-RANSAC with bundle adjustment. Both read the same threshold, cap and confidence.
+    """
 
     reprojection_error: float = 8.0  # pixels
     iterations: int = 50000
     confidence: float = 0.99
     refine: bool = True
     min_correspondences: int = 4
+    solver: str = "opencv-p3p"
 
 
 # (use_interaction, use_uncertainty, amam.enabled) of the paper's Figure 4a.
@@ -300,6 +305,10 @@ def _validate(config: ModelConfig) -> None:
         "pose.reprojection_error and pose.iterations must be positive",
     )
     require(0.0 < config.pose.confidence < 1.0, "pose.confidence must be in (0, 1)")
+    require(
+        config.pose.solver in ("opencv-p3p", "poselib"),
+        f"pose.solver must be 'opencv-p3p' or 'poselib', got {config.pose.solver!r}",
+    )
 
 
 # ----------------------------------------------------------------------------- presets
@@ -364,7 +373,9 @@ def _synth_small() -> ModelConfig:
         matching=MatchingConfig(coarse_topk=3, coarse_max_distance=0.75, fine_topk=1),
         # Pixel radii are the reference's 640x480 values scaled to the half-resolution image.
         loss=LossConfig(overlap_radius_2d=4.0, fine_positive_radius_2d=4.0, fine_negative_radius_2d=6.0),
-        pose=PoseConfig(reprojection_error=4.0),
+        # PoseLib's LO-RANSAC: on the generated benchmark's 170 test pairs at 4 px, the reference's RR (21.3 %
+        # against OpenCV's 21.6 %) in 1/15 of its time (benchmarks/bench_pnp.py, docs/RESULTS.md).
+        pose=PoseConfig(reprojection_error=4.0, solver="poselib"),
     )
 
 

@@ -326,7 +326,7 @@ def build_patch_targets(
 
 
 def output_patch_targets(
-    sample: PairSample, output: B23DOutput, loss: LossConfig, *, pixel_stride: int = 2
+    sample: PairSample, output: B23DOutput, loss: LossConfig, *, pixel_stride: int | None = None
 ) -> PatchTargets:
     """:func:`build_patch_targets` of the points and patches the network saw (``output``) with the loss's
     overlap radii: the one call the loss, the evaluation and the viewers share."""
@@ -337,7 +337,7 @@ def output_patch_targets(
         output.layout,
         radius_3d=loss.overlap_radius_3d,
         radius_2d=loss.overlap_radius_2d,
-        pixel_stride=pixel_stride,
+        pixel_stride=output.layout.pixel_stride if pixel_stride is None else pixel_stride,
     )
 
 
