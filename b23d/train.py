@@ -464,18 +464,20 @@ class Trainer:
         )
         yield from loader
 
-    def train_step(self, sample, targets=None) -> tuple[dict[str, float] | None, Any]:
+    def train_step(self, sample, prepared=None) -> tuple[dict[str, float] | None, Any]:
         """One optimiser step on one pair; None when the loss was not finite (step skipped).
 
-        ``targets``: the pair's precomputed loss targets (``B23DLoss.targets_for``), built here when None.
+        ``prepared``: the pair's point pyramid and loss targets built ahead (:func:`prepare_targets`);
+        both are built here when None.
         """
         self.ddp_model.train()
         start = time.perf_counter()
         sample = sample.to(self.device)
+        pyramid, targets = prepared if prepared is not None else (None, None)
         if targets is not None:
             targets = tuple(t.to(self.device) for t in targets)
         with self.precision.autocast():
-            output = self.ddp_model(sample)
+            output = self.ddp_model(sample, pyramid)
         terms = self.criterion(output, sample) if targets is None else self.criterion(output, sample, targets)
         total = terms.total
         finite = torch.isfinite(total)
@@ -538,8 +540,8 @@ class Trainer:
                 self.dataset.set_epoch(self.epoch)
             order = list(self.sampler)
             done_in_epoch = self.step - self.epoch * steps_per_epoch  # > 0 only right after a resume
-            for index, sample, targets in self._training_pairs(order[max(done_in_epoch, 0) :]):
-                record, output = self.train_step(sample, targets)
+            for index, sample, prepared in self._training_pairs(order[max(done_in_epoch, 0) :]):
+                record, output = self.train_step(sample, prepared)
                 if record is None:
                     self._skip_bad_step(index)
                     continue
@@ -613,9 +615,10 @@ class PreparedPairs(Dataset):
         return index, sample, (self.prepare(sample) if self.prepare is not None else None)
 
 
-def prepare_targets(config: ModelConfig, sample) -> tuple[Any, Any] | None:
-    """The loss targets of ``sample`` without a forward pass: the same point pyramid and point-to-node
-    partition the network builds from the sample's points, then :meth:`B23DLoss.targets_for`.
+def prepare_targets(config: ModelConfig, sample) -> tuple[Any, tuple[Any, Any]] | None:
+    """The point pyramid and the loss targets of ``sample`` without a forward pass: the pyramid and
+    point-to-node partition the network would build from the sample's points (it is handed the pyramid),
+    then :meth:`B23DLoss.targets_for`.
 
     None when the network would subsample the points itself (more than ``max_points``): its targets then
     depend on that choice and are built after the forward pass.
@@ -634,7 +637,7 @@ def prepare_targets(config: ModelConfig, sample) -> tuple[Any, Any] | None:
         patches = point_to_node_partition(
             sample.points, pyramid.points[-1], matching.node_max_points, matching.node_min_points
         )
-        return B23DLoss(config).targets_for(sample, sample.points, patches, config.layout)
+        return pyramid, B23DLoss(config).targets_for(sample, sample.points, patches, config.layout)
 
 
 def _single_threaded_worker(_worker_id: int) -> None:

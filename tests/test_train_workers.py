@@ -25,7 +25,12 @@ def test_prepared_targets_equal_those_built_after_the_forward_pass(tiny_prepared
     expected = B23DLoss(config).targets(output, sample)
     prepared = prepare_targets(config, sample)
     assert prepared is not None
-    for built, ahead in zip(expected, prepared, strict=True):
+    pyramid, targets = prepared
+    assert pyramid.lengths == output.point_pyramid.lengths
+    assert all(
+        torch.equal(a, b) for a, b in zip(pyramid.neighbors, output.point_pyramid.neighbors, strict=True)
+    )
+    for built, ahead in zip(expected, targets, strict=True):
         assert len(built) > 0 and len(built) == len(ahead)
         for name, value in vars(built).items():
             other = getattr(ahead, name)
