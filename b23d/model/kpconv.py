@@ -279,7 +279,7 @@ class _WeightedRows(torch.autograd.Function):
     @staticmethod
     def forward(ctx, x: Tensor, cols: Tensor, values: Tensor) -> Tensor:
         ctx.save_for_backward(cols, values)
-        ctx.num_cols = len(x)
+        ctx.num_cols, ctx.dtype = len(x), x.dtype
         num_rows, width = cols.shape
         crow = torch.arange(0, num_rows * width + 1, width, device=cols.device)
         with warnings.catch_warnings():  # torch flags sparse CSR as beta; matmul with it is stable
@@ -287,7 +287,10 @@ class _WeightedRows(torch.autograd.Function):
             matrix = torch.sparse_csr_tensor(
                 crow, cols.flatten(), values.flatten(), (num_rows, len(x)), check_invariants=False
             )
-        return matrix @ x  # (M, C)
+        # In float32 whatever autocast made of x: the sparse kernels have no bf16 version, and the
+        # interpolation weights are float32 anyway.
+        with torch.autocast(x.device.type, enabled=False):
+            return (matrix @ x.float()).to(x.dtype)  # (M, C)
 
     @staticmethod
     def backward(ctx, grad: Tensor) -> tuple[Tensor, None, None]:
@@ -299,7 +302,8 @@ class _WeightedRows(torch.autograd.Function):
             (ctx.num_cols, len(grad)),
             check_invariants=False,
         )
-        return torch.sparse.mm(transposed, grad.contiguous()), None, None
+        with torch.autocast(grad.device.type, enabled=False):
+            return torch.sparse.mm(transposed, grad.float().contiguous()).to(ctx.dtype), None, None
 
 
 def knn_interpolate(q_points: Tensor, s_points: Tensor, s_feats: Tensor, neighbor_indices: Tensor) -> Tensor:
@@ -325,7 +329,7 @@ def knn_interpolate(q_points: Tensor, s_points: Tensor, s_feats: Tensor, neighbo
         weights = valid.to(sq_distances.dtype) / (sq_distances + INTERPOLATION_EPS)  # (M, H)
         weights = weights / (weights.sum(dim=1, keepdim=True) + INTERPOLATION_EPS)
         cols = neighbor_indices.clamp(max=len(s_points) - 1)  # padding: weight 0 on row N - 1, no compaction
-    return _WeightedRows.apply(s_feats, cols, weights.to(s_feats.dtype))
+    return _WeightedRows.apply(s_feats, cols, weights.float())
 
 
 class KPResidualBlock(nn.Module):
