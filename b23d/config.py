@@ -3,7 +3,7 @@
 Presets:
 
 - ``paper-rgbdv2`` / ``paper-7scenes``: the paper's setting on RGB-D Scenes V2 / 7-Scenes, with the numbers
-  of the 2D3D-MATR code B2-3Dnet is built on (DESIGN.md section 3). The paper gives neither the
+  of the 2D3D-MATR code B2-3Dnet is built on (docs/DESIGN.md section 3). The paper gives neither the
   uncertainty threshold gamma nor the GRL lambda (only the range 0.001-0.1 for lambda); the values here
   (gamma 10 / 15, lambda 0.003 / 0.01) are those of the authors' released code. ``synth-small`` measures
   its own (gamma -170, lambda 0.001; see its comments).
@@ -14,7 +14,7 @@ Ablations (the paper's Figure 4a): ``BL`` (2D3D-MATR: no interaction stage, no u
 ``M1`` (interaction stage), ``M2`` (interaction + uncertainty = UHMM), ``M3`` (interaction + AMAM) and
 ``full``; ``custom`` accepts any combination of the three switches.
 
-Where the authors' released code departs from the paper (DESIGN.md section 4) a switch reproduces it,
+Where the authors' released code departs from the paper (docs/DESIGN.md section 4) a switch reproduces it,
 but the defaults always follow the paper: ``UHMMConfig.score_reduce="min_similarity"`` (the max of
 distances), ``UHMMConfig.uncertainty_scales=(0, 1)``, ``UHMMConfig.mean_mode="global"``,
 ``UHMMConfig.entropy_with_e=False`` and ``LossConfig.domain_weight=0.0`` (L_d logged, not
@@ -158,7 +158,7 @@ class CircleLossConfig:
 
 @dataclass(frozen=True)
 class LossConfig:
-    """Weights of L = L_coarse + L_fine + L_sig + L_d and the circle-loss settings (DESIGN.md 3)."""
+    """Weights of L = L_coarse + L_fine + L_sig + L_d, circle-loss settings (docs/DESIGN.md section 3)."""
 
     coarse_weight: float = 1.0
     fine_weight: float = 1.0

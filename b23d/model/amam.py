@@ -4,7 +4,7 @@ The transformer's image tokens (label 1) and point nodes (label 0) pass a gradie
 three-layer classifier ``{128, 64, 2}``. Minimising the classifier's cross-entropy trains the classifier
 to tell the modalities apart while the reversed gradient ``-lambda dL_d/dx`` trains everything upstream
 to make them indistinguishable. (The released code never adds L_d to the loss it backpropagates, so
-AMAM has no effect there; DESIGN.md section 4.) A two-logit softmax cross-entropy equals the paper's
+AMAM has no effect there; docs/DESIGN.md section 4.) A two-logit softmax cross-entropy equals the paper's
 binary cross-entropy on ``d = softmax(logits)[1]``.
 """
 

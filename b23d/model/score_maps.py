@@ -3,7 +3,7 @@
 Rows are the image tokens of all scales (the :class:`b23d.model.image_patches.ImagePatchLayout` order),
 columns the point patches (nodes). The paper's final map is the element-wise **max of similarities**;
 ``reduce="min_similarity"`` reproduces the released code, which takes the max of the distances
-``sqrt(2 - 2 cos)``, i.e. the minimum similarity (DESIGN.md section 4).
+``sqrt(2 - 2 cos)``, i.e. the minimum similarity (docs/DESIGN.md section 4).
 """
 
 from __future__ import annotations

@@ -1,6 +1,6 @@
 """Uncertainty estimation layer: a diagonal Gaussian per image patch, and the entropy loss L_sig.
 
-How we read the paper (DESIGN.md section 2): each patch token of a pyramid scale gets its own Gaussian
+How we read the paper (docs/DESIGN.md section 2): each patch token of a pyramid scale gets its own Gaussian
 ``N(mu, diag(sigma^2))``. ``mu`` is the patch feature (``mean_kernel > 1``: its local average over a
 ``k x k`` neighbourhood); ``sigma^2 = softplus(conv(x)) + eps``. In training the layer outputs the
 reparameterised sample ``mu + eps * sigma`` with ``eps ~ N(0, I)``: the paper writes ``mu + eps Sigma``,
@@ -18,7 +18,7 @@ that noise on after the matches were learned undid them; a floor of std 0.1 lear
 baseline without uncertainty. Nothing in L_sig bounds the variance from above: at that plateau the
 matching loss itself raises it (noise shrinks every similarity, and negatives outnumber positives).
 
-Released-code switches (DESIGN.md section 4): ``mean_mode="global"`` (one averaged vector per layer) and
+Released-code switches (docs/DESIGN.md section 4): ``mean_mode="global"`` (one averaged vector per layer) and
 ``entropy_with_e=False`` (the ``e`` dropped). Its dropout at inference and map-sized variance conv are
 not reproduced.
 """
