@@ -15,7 +15,8 @@ median and largest size) and best / median wall and CPU times:
         --init-sigma 0.1 --clouds assets/demo/data/*/seq-01/cloud_*.npy --sizes-only       # voxels only
 
 On a shared machine the wall time depends on the other load; the CPU time of one thread
-(``--threads 1``) is the steadier figure.
+(``--threads 1``) is the steadier figure. The script only uses arguments the earlier (pre-reference)
+backbone also took, so ``PYTHONPATH=<older checkout>`` times that code on the same clouds.
 """
 
 from __future__ import annotations
