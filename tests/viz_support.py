@@ -27,6 +27,9 @@ SMALL_WIDTHS = {
     "uhmm__norm_groups": 4,
     "amam__hidden": (16, 8),
     "pose__iterations": 200,
+    # Untrained weights: a low fine threshold keeps enough fine matches for the viewers' tests (the
+    # recording test needs more than 3; at 0.75 the reference point backbone's draw keeps one).
+    "matching__fine_min_similarity": 0.5,
 }
 
 
