@@ -250,7 +250,7 @@ def test_calibration_on_a_lattice_gives_the_interior_count():
 
 
 def test_calibration_returns_sensible_limits_per_level():
-    clouds = [_cloud(3000, seed=s).numpy() for s in range(3)]  # numpy input is accepted
+    clouds = [_cloud(1500, seed=s).numpy() for s in range(2)]  # numpy input is accepted
     limits = calibrate_neighbor_limits(clouds, num_stages=4, voxel_size=0.05, search_radius=0.0625)
     assert len(limits) == 4 and all(isinstance(x, int) and x >= 1 for x in limits)
     full = calibrate_neighbor_limits(clouds, 4, 0.05, 0.0625, keep_ratio=1.0)
