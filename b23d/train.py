@@ -79,10 +79,13 @@ class TrainConfig:
     model_overrides: dict[str, Any] = field(default_factory=dict)
     # Compute (see _setup_compute / _training_pairs): autocast precision, intra-op threads per process
     # (None: torch's default), and DataLoader workers that load the next pair and build its loss targets
-    # while the current step runs (0: in the training process, between steps).
+    # while the current step runs (0: in the training process, between steps). Measured on 2 cores
+    # (benchmarks/bench_cores.py, docs/SPEED.md): a worker made synth-small's step 8 % slower, two
+    # threads 1.4x faster on a quiet machine and 2x slower on a busy one; two DDP processes of one
+    # thread (torchrun) 1.2x faster per pair, reliably.
     precision: str = "fp32"
     threads: int | None = None
-    workers: int = 1
+    workers: int = 0
 
 
 class TrainCallback(Protocol):

@@ -118,8 +118,8 @@ def test_non_finite_losses_are_skipped_and_counted_then_stop_training(tiny_prepa
     def poison(trainer: Trainer) -> None:
         criterion = trainer.criterion
 
-        def forward(output, sample, targets=None):
-            terms = criterion.forward(output, sample, targets)
+        def forward(output, sample):
+            terms = criterion.forward(output, sample)
             calls["n"] += 1
             if calls["n"] == 2 or calls["n"] >= 4:  # one bad step, then a persistent failure
                 terms.total = terms.total * float("nan")
