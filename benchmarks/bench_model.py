@@ -75,15 +75,24 @@ def _loss(sample, out, config):
     return B23DLoss(config)(out, sample).total
 
 
-def eval_worker(checkpoint: str, data: str, device: str, precision: str, limit: int) -> dict:
+def eval_worker(checkpoint: str, data: str, device: str, precision: str, limit: int, solver: str) -> dict:
     """``b23d eval``'s per-pair time (inference, PnP, patch ground truth, metrics), first pair excluded."""
     from b23d.evaluate import evaluate
 
+    overrides = {"pose__solver": solver} if solver else None
+    cpu_start = time.process_time()
     result = evaluate(
-        checkpoint, data, "test", device=device, limit=limit, progress=False, precision=precision
-    )
+        checkpoint, data, "test", device=device, limit=limit, progress=False, precision=precision,
+        overrides=overrides,
+    )  # fmt: skip
+    cpu = (time.process_time() - cpu_start) / len(result.seconds)  # all pairs: the first one included
     timed = result.seconds[1:] or result.seconds
-    return {"seconds": statistics.mean(timed), "median": statistics.median(timed), "pairs": len(timed)}
+    return {
+        "seconds": statistics.mean(timed),
+        "median": statistics.median(timed),
+        "pairs": len(timed),
+        "cpu_seconds": cpu,
+    }
 
 
 def worker(preset: str, mode: str, device: str, repeats: int, profile: bool, precision: str) -> dict:
@@ -180,6 +189,7 @@ def _subprocess(args: argparse.Namespace, *worker_args: str) -> dict | None:
     command = [sys.executable, __file__, *worker_args, "--device", args.device, "--precision", args.precision]
     command += ["--repeats", str(args.repeats), "--threads", str(torch.get_num_threads())]
     command += ["--profile"] if args.profile else []
+    command += ["--eval-limit", str(args.eval_limit), "--eval-solver", args.eval_solver]
     done = subprocess.run(command, capture_output=True, text=True, check=False, cwd=ROOT)
     if done.returncode != 0:
         print(f"{' '.join(worker_args)}: failed\n{done.stderr[-3000:]}")
@@ -200,6 +210,9 @@ def main() -> None:
     parser.add_argument("--eval-data", type=Path, default=None, help="prepared root: also time b23d eval")
     parser.add_argument("--eval-checkpoint", type=Path, default=ROOT / "assets" / "trained.safetensors")
     parser.add_argument("--eval-limit", type=int, default=9, help="pairs of the eval measurement")
+    parser.add_argument(
+        "--eval-solver", default="", choices=["", "opencv-p3p", "poselib"], help="default: the checkpoint's"
+    )
     parser.add_argument("--skip-paper", action="store_true", help="leave out the paper-7scenes forward")
     parser.add_argument("--profile", action="store_true", help="print the top ops of each measurement")
     parser.add_argument("--worker", nargs=2, metavar=("PRESET", "MODE"), help=argparse.SUPPRESS)
@@ -212,7 +225,10 @@ def main() -> None:
         print(json.dumps(result))
         return
     if args.eval_worker:
-        print(json.dumps(eval_worker(*args.eval_worker, args.device, args.precision, args.eval_limit)))
+        result = eval_worker(
+            *args.eval_worker, args.device, args.precision, args.eval_limit, args.eval_solver
+        )
+        print(json.dumps(result))
         return
 
     peak = matmul_flops_per_second(args.device)
@@ -224,6 +240,9 @@ def main() -> None:
     if not args.skip_paper:
         jobs.append(("paper-7scenes", "predict"))
     measured: dict[str, float] = {}
+    cpu: dict[
+        str, float
+    ] = {}  # CPU time of all threads: what an idle machine's wall time would be, x threads
     for preset, mode in jobs:
         r = _subprocess(args, "--worker", preset, mode)
         if r is None:
@@ -243,29 +262,38 @@ def main() -> None:
         stages = ", ".join(f"{k} {v:.0f}" for k, v in r["stage_ms"].items())
         print(f"  forward stages (ms): {stages}")
         if (preset, mode) == ("synth-small", "train"):
-            measured["train"] = r["seconds"]
+            measured["train"], cpu["train"] = r["seconds"], r["cpu_seconds"]
         if preset == "paper-7scenes":
-            forward = r["seconds"] - r["stage_ms"].get("pose_estimator", 0.0) / 1e3
-            measured["forward"] = forward
+            pose = r["stage_ms"].get("pose_estimator", 0.0) / 1e3
+            forward = r["seconds"] - pose
+            measured["forward"], cpu["forward"] = forward, r["cpu_seconds"] - pose
             measured["share"] = r["flops"] / forward / peak_bf16
+            cpu["share"] = r["flops"] / (cpu["forward"] / torch.get_num_threads()) / peak_bf16
     if args.eval_data is not None:
         r = _subprocess(args, "--eval-worker", str(args.eval_checkpoint), str(args.eval_data))
         if r is not None:
-            measured["eval"] = r["seconds"]
-            print(f"\nb23d eval {args.eval_checkpoint.name} on {args.eval_data}: {r['seconds']:.3f} s per "
-                  f"pair (mean of {r['pairs']}, median {r['median']:.3f})")  # fmt: skip
+            measured["eval"], cpu["eval"] = r["seconds"], r["cpu_seconds"]
+            solver = args.eval_solver or "the checkpoint's solver"
+            print(
+                f"\nb23d eval {args.eval_checkpoint.name} on {args.eval_data} ({solver}): "
+                f"{r['seconds']:.3f} s per pair (mean of {r['pairs']}, median {r['median']:.3f})"
+            )
 
-    print(f"\ntargets ({torch.get_num_threads()} threads, --precision {args.precision}):")
+    threads = torch.get_num_threads()
+    print(f"\ntargets ({threads} threads, --precision {args.precision}; wall, then from CPU time / threads):")
     for key, value in measured.items():
         what, target, unit = TARGETS[key]
         if unit == "share":
             ok = value >= target
-            print(f"  {what:<40} {value:>8.1%}  target >= {target:.0%}   {'met' if ok else 'MISSED'}")
+            print(
+                f"  {what:<40} {value:>8.1%}  target >= {target:.0%}   {'met' if ok else 'MISSED'}   "
+                f"(CPU-time based {cpu[key]:.1%})"
+            )
         else:
             ok = value <= target
             print(
                 f"  {what:<40} {value:>7.3f} s  target <= {target:.3f} s  {value / target:.2f}x of target  "
-                f"{'met' if ok else 'MISSED'}"
+                f"{'met' if ok else 'MISSED'}   (CPU time / threads {cpu[key] / threads:.3f} s)"
             )
 
 
