@@ -77,9 +77,11 @@ def test_bf16_forward_agrees_with_fp32(tiny_pair):
     reference = model.predict(sample)
     with BF16_CPU.autocast():
         reduced = model.predict(sample)
-    # Cosine score maps in [-1, 1]: bf16 keeps 8 significant bits, so ~1e-2 after the network's layers.
-    assert reduced.scores.dtype == torch.bfloat16
-    assert (reduced.scores.float() - reference.scores).abs().max() < 0.05
+    # The score maps are computed in fp32 (an island under autocast); their inputs went through bf16
+    # layers (8 significant bits), so ~1e-2 apart.
+    assert reduced.scores.dtype == torch.float32
+    assert reduced.backbone.image_coarse.dtype == torch.bfloat16  # the network itself did run in bf16
+    assert (reduced.scores - reference.scores).abs().max() < 0.05
     # Features agree in direction (what matching uses).
     for name in ("image_fine", "point_fine"):
         a, b = getattr(reference.backbone, name), getattr(reduced.backbone, name).float()

@@ -80,29 +80,11 @@ class FineMatching(nn.Module):
         num_points = point_fine.shape[0]
         if len(coarse) == 0:
             return FineMatches.empty(point_fine.device)
-        image_flat = image_fine[0].flatten(1)  # (C, H*W)
-        point_unit = F.normalize(point_fine, dim=-1)  # (N0, C)
-        found = []
-        for scale in range(self.num_scales):
-            at_scale = torch.nonzero(coarse.scales == scale, as_tuple=True)[0]  # in coarse-match order
-            table = self.token_pixels(scale)
-            for start in range(0, len(at_scale), self.chunk_size):
-                match = at_scale[start : start + self.chunk_size]  # (k,)
-                nodes = coarse.node_indices[match]
-                pixel_idx = table[coarse.image_indices[match] - self.token_offsets[scale]]  # (k, n_s)
-                point_idx = knn_indices[nodes]  # (k, Kp)
-                masks = knn_masks[nodes]  # (k, Kp)
-                # Normalising only the gathered pixels is cheaper than the whole map; same values.
-                pixel_unit = F.normalize(image_flat[:, pixel_idx].permute(1, 2, 0), dim=-1)  # (k, n_s, C)
-                point_feats = point_unit[point_idx.clamp_max(num_points - 1)]  # (k, Kp, C)
-                cosine = torch.bmm(pixel_unit, point_feats.transpose(1, 2)).float()  # (k, n_s, Kp)
-                # Padding columns are zero features in the reference (score 0.5): below any threshold
-                # >= 0.5, so masking them out selects the same pairs.
-                cosine.masked_fill_(~masks[:, None, :], float("-inf"))
-                score = 0.5 * (1.0 + cosine)
-                keep = mutual_topk_mask(score, self.topk, self.topk) & (score > self.threshold)
-                b, row, col = torch.nonzero(keep, as_tuple=True)
-                found.append((pixel_idx[b, row], point_idx[b, col], cosine[b, row, col], match[b]))
+        # fp32 whatever autocast did upstream: the threshold and the top-k decide on these cosines.
+        image_flat = image_fine[0].flatten(1).float()  # (C, H*W)
+        point_unit = F.normalize(point_fine.float(), dim=-1)  # (N0, C)
+        with torch.autocast(point_fine.device.type, enabled=False):
+            found = self._match(coarse, image_flat, point_unit, knn_indices, knn_masks)
         if not found:
             return FineMatches.empty(point_fine.device)
         pixel_flat, point_index, scores, coarse_index = (
@@ -119,6 +101,39 @@ class FineMatching(nn.Module):
             coarse_indices=coarse_index,
             scales=coarse.scales[coarse_index],
         )
+
+    def _match(
+        self,
+        coarse: CoarseMatches,
+        image_flat: torch.Tensor,
+        point_unit: torch.Tensor,
+        knn_indices: torch.Tensor,
+        knn_masks: torch.Tensor,
+    ) -> list[tuple[torch.Tensor, ...]]:
+        """Per scale and chunk: (pixel index, point index, cosine, coarse index) of the kept pairs."""
+        num_points = point_unit.shape[0]
+        found = []
+        for scale in range(self.num_scales):
+            at_scale = torch.nonzero(coarse.scales == scale, as_tuple=True)[0]  # in coarse-match order
+            table = self.token_pixels(scale)
+            for start in range(0, len(at_scale), self.chunk_size):
+                match = at_scale[start : start + self.chunk_size]  # (k,)
+                nodes = coarse.node_indices[match]
+                pixel_idx = table[coarse.image_indices[match] - self.token_offsets[scale]]  # (k, n_s)
+                point_idx = knn_indices[nodes]  # (k, Kp)
+                masks = knn_masks[nodes]  # (k, Kp)
+                # Normalising only the gathered pixels is cheaper than the whole map; same values.
+                pixel_unit = F.normalize(image_flat[:, pixel_idx].permute(1, 2, 0), dim=-1)  # (k, n_s, C)
+                point_feats = point_unit[point_idx.clamp_max(num_points - 1)]  # (k, Kp, C)
+                cosine = torch.bmm(pixel_unit, point_feats.transpose(1, 2))  # (k, n_s, Kp)
+                # Padding columns are zero features in the reference (score 0.5): below any threshold
+                # >= 0.5, so masking them out selects the same pairs.
+                cosine.masked_fill_(~masks[:, None, :], float("-inf"))
+                score = 0.5 * (1.0 + cosine)
+                keep = mutual_topk_mask(score, self.topk, self.topk) & (score > self.threshold)
+                b, row, col = torch.nonzero(keep, as_tuple=True)
+                found.append((pixel_idx[b, row], point_idx[b, col], cosine[b, row, col], match[b]))
+        return found
 
 
 __all__ = ["FineMatching", "unique_pairs"]

@@ -54,9 +54,11 @@ class ScoreMaps(nn.Module):
         """
         if len(point_feats) == 0:
             raise ValueError("point_feats: need at least one point feature set")
-        image = F.normalize(image_tokens, dim=-1)  # (T, D)
-        points = [F.normalize(f, dim=-1) for f in point_feats]  # K x (M, D)
-        initial = torch.stack([image @ p.T for p in points])  # (K, T, M)
+        # In fp32 under autocast: bf16 resolves cosines near 1 to ~0.004, coarser than the matching needs.
+        with torch.autocast(image_tokens.device.type, enabled=False):
+            image = F.normalize(image_tokens.float(), dim=-1)  # (T, D)
+            points = [F.normalize(f.float(), dim=-1) for f in point_feats]  # K x (M, D)
+            initial = torch.stack([image @ p.T for p in points])  # (K, T, M)
         if self.reduce == "max_similarity":
             final = initial.amax(dim=0)  # (T, M)
         else:
