@@ -15,6 +15,9 @@ EST_CAMERA = np.array([255, 0, 200], dtype=np.uint8)
 # Figure 1a's uncertainty scale: green (low variance) -> yellow -> red (high).
 _RAMP_STOPS = np.array([0.0, 0.5, 1.0])
 _RAMP_COLORS = np.array([[30, 190, 60], [250, 220, 30], [220, 30, 30]], dtype=np.float64)
+# Match scores without ground truth: deep blue (low) -> magenta -> yellow (high), far from the
+# green / red of correctness so that the two can never be read for each other.
+_SCORE_COLORS = np.array([[40, 30, 160], [210, 60, 150], [250, 230, 40]], dtype=np.float64)
 
 
 def correctness_colors(correct: np.ndarray) -> np.ndarray:
@@ -45,6 +48,14 @@ def uncertainty_colors(t: np.ndarray) -> np.ndarray:
     return colors
 
 
+def score_colors(t: np.ndarray) -> np.ndarray:
+    """(..., 3) uint8 blue -> magenta -> yellow for match scores ``t`` in [0, 1] (:func:`normalize` them);
+    what matches are coloured by when there is no ground truth to call them correct or wrong."""
+    t = np.clip(np.nan_to_num(np.asarray(t, dtype=np.float64)), 0.0, 1.0)
+    channels = [np.interp(t, _RAMP_STOPS, _SCORE_COLORS[:, c]) for c in range(3)]
+    return np.rint(np.stack(channels, axis=-1)).astype(np.uint8)
+
+
 def similarity_colors(t: np.ndarray) -> np.ndarray:
     """(..., 3) uint8 dark blue -> white for ``t`` in [0, 1]: high similarity is bright."""
     t = np.clip(np.nan_to_num(np.asarray(t, dtype=np.float64)), 0.0, 1.0)[..., None]
@@ -62,6 +73,7 @@ __all__ = [
     "WRONG",
     "correctness_colors",
     "normalize",
+    "score_colors",
     "uncertainty_colors",
     "similarity_colors",
 ]

@@ -8,6 +8,9 @@ the model's own scores:
   the overlap is :func:`b23d.losses.targets.output_patch_targets`' (the loss's radii);
 - a fine match (pixel, point) is correct when it is an inlier of :func:`b23d.metrics.inlier_ratio`: the
   pixel back-projected with its depth lies within 5 cm of the ground-truth-moved point.
+
+Both need the depth and the ground-truth pose. A user's pair may have neither, or the pose alone:
+:func:`judge_pair` then leaves correctness out and computes only the metrics that the known parts allow.
 """
 
 from __future__ import annotations
@@ -24,6 +27,9 @@ from b23d.data.sample import PairSample
 from b23d.losses.targets import PatchTargets, output_patch_targets
 from b23d.metrics import MetricThresholds, PairMetrics, evaluate_output, inlier_ratio
 from b23d.model.outputs import B23DOutput
+
+# The metrics that need nothing but the model's output.
+GROUND_TRUTH_FREE = ("num_correspondences", "pose_success")
 
 
 @dataclass
@@ -78,6 +84,7 @@ def evaluate_matches(
         config: the model's config (the loss's overlap radii define a ground-truth patch pair).
         thresholds: the evaluation's thresholds (default :class:`b23d.metrics.MetricThresholds`).
     """
+    sample.require_ground_truth("viz.correctness.evaluate_matches")
     thresholds = thresholds or MetricThresholds()
     targets = output_patch_targets(sample, output, config.loss)
     coarse = output.coarse
@@ -92,4 +99,37 @@ def evaluate_matches(
     )
 
 
-__all__ = ["MatchCorrectness", "evaluate_matches", "fine_correctness"]
+def judge_pair(
+    sample: PairSample,
+    output: B23DOutput,
+    config: ModelConfig,
+    thresholds: MetricThresholds | None = None,
+) -> tuple[MatchCorrectness | None, dict[str, Any]]:
+    """Correctness and metrics of ``output`` as far as ``sample``'s ground truth goes.
+
+    With the depth and the pose: :func:`evaluate_matches` and its metrics. With the pose alone: no
+    correctness (it needs the depth), and the pose errors (RMSE, registered, RRE, RTE) as ``b23d
+    register`` computes them. With neither: no correctness, and only :data:`GROUND_TRUTH_FREE`. Metrics
+    that cannot be computed are left out of the dict, never filled in.
+    """
+    from b23d.register import ground_truth_metrics
+
+    thresholds = thresholds or MetricThresholds()
+    if sample.has_ground_truth:
+        judged = evaluate_matches(sample, output, config, thresholds)
+        return judged, judged.metrics_dict()
+    pixels = output.fine.pixels.detach().cpu()
+    pose = None if output.pose is None else output.pose.detach().cpu().double().numpy()
+    count = int(pixels.shape[0])
+    if sample.cloud_to_image is None:
+        success = pose is not None and count >= thresholds.min_correspondences
+        return None, {"num_correspondences": count, "pose_success": bool(success)}
+    metrics = ground_truth_metrics(sample, pixels, pose, thresholds) or {}
+    return None, {
+        key: value if isinstance(value, bool | int) else float(value)
+        for key, value in metrics.items()
+        if value is not None
+    }
+
+
+__all__ = ["GROUND_TRUTH_FREE", "MatchCorrectness", "evaluate_matches", "fine_correctness", "judge_pair"]

@@ -30,7 +30,7 @@ from b23d.config import ModelConfig
 from b23d.data.sample import PairSample
 from b23d.metrics import MetricThresholds
 from b23d.model.outputs import B23DOutput
-from viz.correctness import evaluate_matches
+from viz.correctness import judge_pair
 from viz.stages import MODEL_STAGES
 from viz.trace import FeatureColors, GroundTruth, Trace, TraceInfo, to_numpy
 
@@ -106,7 +106,8 @@ class Probe:
         step: int = -1,
         thresholds: MetricThresholds | None = None,
     ) -> Trace:
-        """The latest complete run as a :class:`Trace`, with ground-truth correctness and metrics.
+        """The latest complete run as a :class:`Trace`, with ground-truth correctness and metrics (as far
+        as the sample has ground truth).
 
         Args:
             checkpoint: label of the weights, shown in recordings ("full step 4000").
@@ -136,8 +137,9 @@ def build_trace(
     step: int = -1,
     thresholds: MetricThresholds | None = None,
 ) -> Trace:
-    """``sample`` and the model's ``output`` for it as a trace, with what the viewers add."""
-    truth = evaluate_matches(sample, output, config, thresholds)
+    """``sample`` and the model's ``output`` for it as a trace, with what the viewers add; a pair without
+    ground truth gets no correctness and only the metrics it allows (:func:`viz.correctness.judge_pair`)."""
+    truth, metrics = judge_pair(sample, output, config, thresholds)
     image_colors, point_colors = joint_pca_colors(output.backbone.image_fine[0], output.backbone.point_fine)
     index = int(sample.index)
     where = Path(sample.image_file)
@@ -152,13 +154,15 @@ def build_trace(
         info=info,
         sample=to_numpy(sample),
         output=to_numpy(output),
-        truth=GroundTruth(
+        truth=None
+        if truth is None
+        else GroundTruth(
             coarse_correct=truth.coarse_correct,
             coarse_overlaps=truth.coarse_overlaps.astype(np.float32),
             fine_correct=truth.fine_correct,
         ),
         colors=FeatureColors(image=image_colors, points=point_colors),
-        metrics=truth.metrics_dict(),
+        metrics=metrics,
     )
 
 

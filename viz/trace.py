@@ -7,6 +7,11 @@ scores`` exactly as the losses read ``output.coarse.scores``. Next to them sits 
 ground-truth correctness of the matches (:class:`GroundTruth`), the feature PCA colours
 (:class:`FeatureColors`) and the pair's metrics.
 
+A user's own pair may lack ground truth (:func:`b23d.data.user_pair.read_user_pair`): without the depth
+and the ground-truth pose ``truth`` is None and the viewers colour matches by their score
+(:meth:`Trace.match_colors`); with the pose alone the pose errors are known but correctness is not.
+``metrics`` then holds only what can be computed (no value is made up for the rest).
+
 On disk a trace is one ``.npz`` (arrays only, read back with ``allow_pickle=False``, so loading someone
 else's trace runs no code). The conversion and the file walk the dataclass fields recursively: a field
 the model gains is carried without a change here. Each node's kind and, for dataclasses, its class and
@@ -72,9 +77,11 @@ class Trace:
     info: TraceInfo
     sample: PairSample  # the model's input, tensors as arrays
     output: B23DOutput  # the model's output, tensors as arrays
-    truth: GroundTruth
+    truth: GroundTruth | None  # None: the pair has no depth + ground-truth pose to judge matches by
     colors: FeatureColors
     # b23d.metrics.PairMetrics as a dict: inlier_ratio, rmse, registered, rre, rte, patch_inlier_ratio, ...
+    # Without ground truth only the keys that can be computed (num_correspondences, pose_success; with the
+    # pose alone also rmse, registered, rre, rte); the others are absent or None.
     metrics: dict[str, Any] = field(default_factory=dict)
 
     # Shortcuts the viewers share (derived, not stored).
@@ -96,6 +103,52 @@ class Trace:
     def node_masks(self) -> np.ndarray:
         """(M,) bool nodes with enough points to be matched."""
         return self.output.point_patches.node_masks
+
+    @property
+    def has_ground_truth(self) -> bool:
+        """Whether the matches can be judged: the pair's depth and ground-truth pose are both known."""
+        return self.truth is not None
+
+    @property
+    def gt_pose(self) -> np.ndarray | None:
+        """(4, 4) float64 ground-truth cloud -> camera transform, None when unknown."""
+        pose = self.sample.cloud_to_image
+        return None if pose is None else np.asarray(pose, dtype=np.float64)
+
+    @property
+    def view_pose(self) -> np.ndarray | None:
+        """(4, 4) float64 the camera the picture is drawn at: the ground truth, else the estimate, else
+        None (no camera is known: the picture has no place in 3D)."""
+        if self.gt_pose is not None:
+            return self.gt_pose
+        pose = self.output.pose
+        return None if pose is None else np.asarray(pose, dtype=np.float64)
+
+    def match_colors(self, kind: str) -> np.ndarray:
+        """(n, 3) uint8 colours of the ``"coarse"`` or ``"fine"`` matches: green correct / red wrong under
+        the ground truth, or without it each match's score, normalised over this pair's matches of that
+        kind (:func:`viz.colors.score_colors`)."""
+        if kind not in ("coarse", "fine"):
+            raise ValueError(f"match kind must be 'coarse' or 'fine', got {kind!r}")
+        if self.truth is not None:
+            correct = self.truth.coarse_correct if kind == "coarse" else self.truth.fine_correct
+            return colors.correctness_colors(correct)
+        scores = getattr(self.output, kind).scores
+        return colors.score_colors(colors.normalize(scores)).reshape(-1, 3)
+
+    def match_legend(self, kind: str) -> str:
+        """One sentence saying what :meth:`match_colors` shows, and why."""
+        if self.truth is not None:
+            if kind == "coarse":
+                return "green = the patches overlap under the ground truth, red = they do not"
+            return "green = within 5 cm under the ground truth (IR inliers), red = not"
+        scores = np.asarray(getattr(self.output, kind).scores, dtype=np.float64)
+        span = f" ({scores.min():.3f} blue .. {scores.max():.3f} yellow)" if scores.size else ""
+        why = "no depth" if self.gt_pose is not None else "no ground truth"
+        return (
+            f"coloured by match score{span}, not by correctness: this pair has {why}, so no match can be "
+            "called correct or wrong"
+        )
 
     @cached_property
     def point_to_node(self) -> np.ndarray:
