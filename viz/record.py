@@ -16,6 +16,11 @@
    frustum's image plane to the 3D point. Each set is one batch entity;
 7. the estimated camera frustum next to the ground-truth one, and the pair's metrics.
 
+A pair without ground truth (your own photo and scan, :mod:`viz.user_inputs`) is recorded with what is
+known: matches coloured by score instead of correctness (blue -> yellow, :meth:`viz.trace.Trace.match_colors`,
+the story says so), the picture on the estimated camera when there is no ground-truth pose, 2D lines to
+where that camera projects the point, no depth image, and only the metrics that can be computed.
+
 Frames: the 3D view is the fragment's (cloud) frame; cameras are placed with the inverse of their
 cloud -> camera transforms. Rerun puts pixel centres at half-integers, the project at integers
 (:mod:`b23d.geometry`): 2D positions get ``+0.5`` and the pinhole's principal point likewise.
@@ -60,7 +65,10 @@ def recording_id(trace: Trace) -> str:
     """Deterministic id per (pair, checkpoint), so re-recording replaces rather than duplicates."""
     label = re.sub(r"[^A-Za-z0-9]+", "-", trace.info.checkpoint or "untrained").strip("-")
     index = trace.sample.index
-    return f"pair{index:03d}-{label}" if index >= 0 else f"pair-{label}"
+    if index >= 0:
+        return f"pair{index:03d}-{label}"
+    image = re.sub(r"[^A-Za-z0-9]+", "-", Path(trace.sample.image_file).stem).strip("-")
+    return f"pair-{image}-{label}" if image else f"pair-{label}"
 
 
 def default_blueprint(trace: Trace):
@@ -148,23 +156,32 @@ class _Scene:
         self.trace = trace
         self.layout = trace.layout
         self.intrinsics = np.asarray(trace.sample.intrinsics, dtype=np.float64)
-        self.gt_pose = np.asarray(trace.sample.cloud_to_image, dtype=np.float64)
-        self.camera_to_cloud = invert_transform(self.gt_pose)
-        camera_points = apply_transform(self.gt_pose, trace.points.astype(np.float64))
-        in_front = camera_points[:, 2] > 0
-        median = float(np.median(camera_points[in_front, 2])) if in_front.any() else 1.0
+        self.gt_pose = trace.gt_pose  # None: no ground-truth pose
+        # The camera the picture hangs on and matches are projected with: the ground truth, else the
+        # estimate, else none (then matches are pixels in 2D and points in 3D, without lines).
+        self.view_pose = trace.view_pose
+        median = 1.0
+        if self.view_pose is not None:
+            camera_points = apply_transform(self.view_pose, trace.points.astype(np.float64))
+            in_front = camera_points[:, 2] > 0
+            median = float(np.median(camera_points[in_front, 2])) if in_front.any() else 1.0
         self.plane_distance = max(PLANE_FRACTION * median, 0.05)
         self.picture = trace.picture
 
+    @property
+    def projected_by(self) -> str:
+        """Which camera the 2D lines end at, for the story."""
+        return "the ground truth" if self.gt_pose is not None else "the estimated pose"
+
     def lift(self, uv: np.ndarray) -> np.ndarray:
-        """(N, 2) pixels -> (N, 3) cloud-frame points on the ground-truth frustum's image plane."""
+        """(N, 2) pixels -> (N, 3) cloud-frame points on the picture's camera's image plane."""
         uv = np.asarray(uv, dtype=np.float64).reshape(-1, 2)
         on_plane = backproject(uv, np.full(len(uv), self.plane_distance), self.intrinsics)
-        return apply_transform(self.camera_to_cloud, on_plane).astype(np.float32)
+        return apply_transform(invert_transform(self.view_pose), on_plane).astype(np.float32)
 
-    def project_gt(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(N, 3) cloud-frame points -> (N, 2) pixels under the ground truth and (N,) in-front mask."""
-        camera = apply_transform(self.gt_pose, np.asarray(points, dtype=np.float64).reshape(-1, 3))
+    def project_view(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(N, 3) cloud-frame points -> (N, 2) pixels under the picture's camera and (N,) in-front mask."""
+        camera = apply_transform(self.view_pose, np.asarray(points, dtype=np.float64).reshape(-1, 3))
         uv, z = project(camera, self.intrinsics)
         return uv, z > 1e-6
 
@@ -190,21 +207,33 @@ class _Scene:
         rec,
         pixels: np.ndarray,
         points: np.ndarray,
-        correct: np.ndarray,
+        match_colors: np.ndarray,
         labels: list[str],
     ) -> None:
-        """One batch per view: 2D pixel -> ground-truth projection lines, 3D lifted pixel -> point lines."""
+        """One batch per view: 2D pixel -> projection lines, 3D lifted pixel -> point lines (both under the
+        picture's camera; without one, pixels and points alone)."""
         import rerun as rr
 
-        match_colors = colors.correctness_colors(correct)
-        projected, in_front = self.project_gt(points)
-        strips_2d = np.stack([to_viewer_pixels(pixels), to_viewer_pixels(projected)], axis=1)  # (N, 2, 2)
-        rec.log(
-            "image/matches/lines",
-            rr.LineStrips2D(
-                strips_2d[in_front], colors=match_colors[in_front], radii=rr.Radius.ui_points(1.0)
-            ),
-        )
+        match_colors = np.asarray(match_colors, dtype=np.uint8).reshape(-1, 3)
+        pixels = np.asarray(pixels, dtype=np.float32).reshape(-1, 2)
+        points = np.asarray(points, dtype=np.float32).reshape(-1, 3)
+        if self.view_pose is None:
+            rec.log("image/matches/lines", rr.LineStrips2D([]))
+            rec.log("world/matches/lines", rr.LineStrips3D([]))
+        else:
+            projected, in_front = self.project_view(points)
+            strips_2d = np.stack([to_viewer_pixels(pixels), to_viewer_pixels(projected)], axis=1)  # (N, 2, 2)
+            rec.log(
+                "image/matches/lines",
+                rr.LineStrips2D(
+                    strips_2d[in_front], colors=match_colors[in_front], radii=rr.Radius.ui_points(1.0)
+                ),
+            )
+            strips_3d = np.stack([self.lift(pixels), points], axis=1)  # (N, 2, 3)
+            rec.log(
+                "world/matches/lines",
+                rr.LineStrips3D(strips_3d, colors=match_colors, radii=rr.Radius.ui_points(1.0)),
+            )
         rec.log(
             "image/matches/pixels",
             rr.Points2D(
@@ -214,11 +243,6 @@ class _Scene:
                 show_labels=False,
                 radii=rr.Radius.ui_points(2.5),
             ),
-        )
-        strips_3d = np.stack([self.lift(pixels), np.asarray(points, dtype=np.float32)], axis=1)  # (N, 2, 3)
-        rec.log(
-            "world/matches/lines",
-            rr.LineStrips3D(strips_3d, colors=match_colors, radii=rr.Radius.ui_points(1.0)),
         )
         rec.log(
             "world/matches/points",
@@ -237,16 +261,27 @@ def _inputs(rec, scene: _Scene) -> str:
 
     trace = scene.trace
     rec.log("image/picture", rr.Image(scene.picture))
-    rec.log("depth", rr.DepthImage(trace.sample.depth, meter=1.0))
     rec.log(
         "world/fragment", rr.Points3D(trace.points, colors=colors.NEUTRAL, radii=rr.Radius.ui_points(1.5))
     )
-    scene.log_camera(rec, "world/camera_gt", scene.gt_pose, colors.GT_CAMERA)
-    valid = float(np.mean(trace.sample.depth > 0))
-    return (
-        f"Image {scene.layout.width}x{scene.layout.height}, {len(trace.points)} fragment points, "
-        f"{valid:.0%} of pixels with depth. The green frustum is the ground-truth camera."
-    )
+    text = f"Image {scene.layout.width}x{scene.layout.height}, {len(trace.points)} fragment points"
+    if trace.sample.depth is not None:
+        rec.log("depth", rr.DepthImage(trace.sample.depth, meter=1.0))
+        text += f", {float(np.mean(trace.sample.depth > 0)):.0%} of pixels with depth"
+    else:
+        text += ", no depth"
+    if scene.gt_pose is not None:
+        scene.log_camera(rec, "world/camera_gt", scene.gt_pose, colors.GT_CAMERA)
+        text += ". The green frustum is the ground-truth camera."
+    elif scene.view_pose is not None:
+        scene.log_camera(rec, "world/camera_est", scene.view_pose, colors.EST_CAMERA)
+        text += (
+            ". No ground-truth pose: the picture hangs on the estimated camera (magenta), and matches are "
+            "coloured by score, not correctness."
+        )
+    else:
+        text += ". No ground-truth pose and no estimate: the picture has no place in 3D."
+    return text
 
 
 def _backbone(rec, scene: _Scene) -> str:
@@ -322,51 +357,57 @@ def _coarse(rec, scene: _Scene) -> str:
     import rerun as rr
 
     coarse, layout, trace = scene.trace.output.coarse, scene.layout, scene.trace
-    correct = trace.truth.coarse_correct
     rec.log("image/overlay", rr.Clear(recursive=False))
     boxes = layout.token_boxes[coarse.image_indices]  # (K, 4) [u0, v0, u1, v1) pixel centres
-    match_colors = colors.correctness_colors(correct)
+    match_colors = trace.match_colors("coarse")
     # A patch covering pixel centres [u0, u1) spans [u0, u1] in the viewer's corner-based coordinates.
     rec.log(
         "image/matches/boxes",
         rr.Boxes2D(mins=boxes[:, :2], sizes=boxes[:, 2:] - boxes[:, :2], colors=match_colors),
     )
-    fields = (
-        coarse.image_indices,
-        coarse.scales,
-        coarse.node_indices,
-        coarse.scores,
-        trace.truth.coarse_overlaps,
-    )
+    fields = (coarse.image_indices, coarse.scales, coarse.node_indices, coarse.scores)
     labels = [
-        f"coarse {i}: token {t} (scale {s}) <-> node {n}, score {c:.3f}, gt overlap {o:.2f}"
-        for i, (t, s, n, c, o) in enumerate(zip(*fields, strict=True))
+        f"coarse {i}: token {t} (scale {s}) <-> node {n}, score {c:.3f}"
+        for i, (t, s, n, c) in enumerate(zip(*fields, strict=True))
     ]
+    if trace.truth is not None:
+        labels = [
+            f"{label}, gt overlap {o:.2f}"
+            for label, o in zip(labels, trace.truth.coarse_overlaps, strict=True)
+        ]
     scene.log_matches(
         rec,
         layout.token_centers[coarse.image_indices],
         trace.nodes[coarse.node_indices],
-        correct,
+        match_colors,
         labels,
     )
     per_scale = ", ".join(f"scale {s}: {int(np.sum(coarse.scales == s))}" for s in range(layout.num_scales))
-    return (
-        f"{len(correct)} coarse patch matches ({per_scale}); "
-        f"{int(correct.sum())} overlap under the ground truth (green), the rest do not (red). "
-        "Lines: patch centre to where the ground truth projects the node."
-    )
+    text = f"{len(labels)} coarse patch matches ({per_scale}); "
+    if trace.truth is not None:
+        correct = trace.truth.coarse_correct
+        text += f"{int(correct.sum())} overlap under the ground truth (green), the rest do not (red)."
+    else:
+        text += f"{trace.match_legend('coarse')}."
+    if scene.view_pose is not None:
+        text += f" Lines: patch centre to where {scene.projected_by} projects the node."
+    return text
 
 
 def _fine(rec, scene: _Scene) -> str:
     import rerun as rr
 
-    fine, correct = scene.trace.output.fine, scene.trace.truth.fine_correct
+    trace = scene.trace
+    fine = trace.output.fine
     rec.log("image/matches/boxes", rr.Clear(recursive=False))
     labels = [
         f"fine {i}: score {c:.3f}, scale {s}"
         for i, (c, s) in enumerate(zip(fine.scores, fine.scales, strict=True))
     ]
-    scene.log_matches(rec, fine.pixels, fine.points, correct, labels)
+    scene.log_matches(rec, fine.pixels, fine.points, trace.match_colors("fine"), labels)
+    if trace.truth is None:
+        return f"{len(labels)} fine pixel-point matches, {trace.match_legend('fine')}."
+    correct = trace.truth.fine_correct
     return (
         f"{len(correct)} fine pixel-point matches, {int(correct.sum())} within 5 cm under the "
         "ground truth (green, IR inliers)."
@@ -374,14 +415,15 @@ def _fine(rec, scene: _Scene) -> str:
 
 
 def _inliers(rec, scene: _Scene) -> str:
-    fine, correct = scene.trace.output.fine, scene.trace.truth.fine_correct
-    keep = scene.trace.ransac_inliers
+    trace = scene.trace
+    fine = trace.output.fine
+    keep = trace.ransac_inliers
     labels = [f"fine {i}: score {fine.scores[i]:.3f}" for i in np.flatnonzero(keep)]
-    scene.log_matches(rec, fine.pixels[keep], fine.points[keep], correct[keep], labels)
-    return (
-        f"{int(keep.sum())} of {len(keep)} fine matches are RANSAC inliers; {int(correct[keep].sum())} "
-        "of them are correct (green)."
-    )
+    scene.log_matches(rec, fine.pixels[keep], fine.points[keep], trace.match_colors("fine")[keep], labels)
+    text = f"{int(keep.sum())} of {len(keep)} fine matches are RANSAC inliers; "
+    if trace.truth is None:
+        return text + f"{trace.match_legend('fine')}."
+    return text + f"{int(trace.truth.fine_correct[keep].sum())} of them are correct (green)."
 
 
 def _pose(rec, scene: _Scene) -> str:
@@ -393,6 +435,8 @@ def _pose(rec, scene: _Scene) -> str:
     rec.log("metrics", rr.TextDocument(_metrics_markdown(trace), media_type="text/markdown"))
     if trace.output.pose is None:
         return "No pose estimate (too few matches or PnP failed)."
+    if scene.gt_pose is None:
+        return "Magenta: the estimated camera; no ground-truth pose to compare it with."
     return "Magenta: the estimated camera; green: the ground truth."
 
 
@@ -423,8 +467,15 @@ def _metrics_markdown(trace: Trace) -> str:
         ("PIR (patch inlier ratio)", m.get("patch_inlier_ratio")),
         ("RANSAC inliers", int(trace.ransac_inliers.sum())),
     ]
-    body = "\n".join(f"| {name} | {_format(value)} |" for name, value in rows)
-    return f"**{recording_name(trace)}**\n\n| metric | value |\n|---|---|\n{body}\n"
+    # A pair without ground truth lacks some metrics: they are named as not computed, never shown.
+    judged = trace.truth is not None
+    absent = [] if judged else [name.split(" (")[0] for name, value in rows if value is None]
+    body = "\n".join(f"| {name} | {_format(value)} |" for name, value in rows if judged or value is not None)
+    text = f"**{recording_name(trace)}**\n\n| metric | value |\n|---|---|\n{body}\n"
+    if absent:
+        missing = "no depth" if trace.gt_pose is not None else "no ground truth"
+        text += f"\nNot computed ({missing} for this pair): {', '.join(absent)}.\n"
+    return text
 
 
 def _format(value) -> str:

@@ -1,4 +1,9 @@
-"""``python -m viz record``: Rerun recordings (:mod:`viz.record`) from checkpoints or saved traces."""
+"""``python -m viz record``: Rerun recordings (:mod:`viz.record`) from checkpoints or saved traces.
+
+The pairs come from a prepared split (``--data --pair``) or are your own (``--image --cloud --intrinsics
+[--depth] [--gt]``, repeatable, or ``--pairs LIST``: :mod:`viz.user_inputs`); every file is read once
+before the first recording is written, so a wrong one stops the command with one line and nothing written.
+"""
 
 from __future__ import annotations
 
@@ -8,6 +13,7 @@ from pathlib import Path
 from b23d.options import add_device_argument
 from viz.record import record_trace, recording_id, recording_name
 from viz.trace import Trace
+from viz.user_inputs import add_user_pair_arguments, check_user_pair, user_pairs_from_args
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -32,16 +38,31 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--save-traces", action="store_true", help="also write each trace (.npz) beside its recording"
     )
     add_device_argument(parser)
+    add_user_pair_arguments(parser)
 
 
 def main(args: argparse.Namespace) -> int:
-    if args.trace and (args.checkpoint or args.pair):
-        raise ValueError("--trace records saved traces: do not combine it with --checkpoint / --pair")
+    user_pairs = user_pairs_from_args(args)
+    args.user_pairs = user_pairs
+    if args.trace and (args.checkpoint or args.pair or user_pairs):
+        raise ValueError(
+            "--trace records saved traces: do not combine it with --checkpoint / --pair / --image"
+        )
+    if user_pairs and (args.data is not None or args.pair):
+        raise ValueError("--data / --pair and --image / --pairs: give prepared pairs or your own")
     if args.trace:
         jobs = len(args.trace)
+    elif user_pairs:
+        if not args.checkpoint:
+            raise ValueError("need --checkpoint to record your own pairs")
+        for pair in user_pairs:
+            check_user_pair(pair)
+        jobs = len(args.checkpoint) * len(user_pairs)
     else:
         if not args.checkpoint or args.data is None or not args.pair:
-            raise ValueError("need --checkpoint, --data and --pair (or --trace FILE)")
+            raise ValueError(
+                "need --checkpoint, --data and --pair (or --image --cloud --intrinsics, or --trace FILE)"
+            )
         jobs = len(args.checkpoint) * len(args.pair)
     single = jobs == 1 and args.out is not None and args.out.suffix == ".rrd"
     folder = None if single else (args.out or Path("recordings"))
@@ -73,6 +94,17 @@ def _traces(args: argparse.Namespace):
     for checkpoint_path in args.checkpoint:
         model, checkpoint = load_model(checkpoint_path, device)
         config = model.config
+        label = checkpoint_label(checkpoint_path, checkpoint.step)
+        if args.user_pairs:
+            # Read them all for this model first: a pair it cannot take (too few points) writes nothing.
+            samples = [pair.read(config).sample for pair in args.user_pairs]
+            for index, sample in enumerate(samples):
+                if len(samples) > 1:
+                    sample.index = index  # names the recordings apart
+                with Probe(model) as probe:
+                    probe.run(sample)
+                    yield probe.trace(checkpoint=label, step=checkpoint.step)
+            continue
         dataset = PairDataset(
             args.data, args.split, image_size=config.image_size, max_points=config.point_backbone.max_points
         )
