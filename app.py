@@ -4,6 +4,13 @@ With no arguments it opens the demo pairs and checkpoints that ``assets/manifest
 
     python app.py --data prepared/7scenes --split test --checkpoints 'runs/full/checkpoints/*.pt'
 
+Your own photo, scan and intrinsics (ground truth optional; repeat the flags, or --pairs LIST, for more):
+
+    python app.py --image photo.jpg --cloud scan.ply --intrinsics K.txt --checkpoints trained.safetensors
+
+--depth D.png and --gt POSE.txt add ground truth to a pair. A --pairs LIST file holds one pair a line,
+IMAGE CLOUD INTRINSICS [DEPTH|-] [GT] (paths relative to the list; '-': no depth).
+
 Every browser tab is its own view. See docs/APP.md for what the app shows.
 """
 
@@ -16,10 +23,15 @@ from pathlib import Path
 from b23d.options import add_device_argument, from_args
 from viz.app.assets import DEFAULT_ASSETS, resolve_sources
 from viz.app.server import LOOPBACK, AppOptions, serve
+from viz.user_inputs import add_user_pair_arguments, check_user_pair, user_pairs_from_args
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
-    parser = argparse.ArgumentParser(prog="app.py", description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(
+        prog="app.py",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     parser.add_argument("--assets", type=Path, default=DEFAULT_ASSETS, help="folder with manifest.json")
     parser.add_argument("--data", type=Path, help="prepared data root (metadata/, data/)")
     parser.add_argument(
@@ -47,13 +59,19 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument(
         "--demo-pairs", type=int, default=100, help="pairs (spread over the split) of the demo-set metrics"
     )
+    add_user_pair_arguments(parser)
     return parser.parse_args(argv)
 
 
 def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
     try:
-        sources = resolve_sources(args.assets, data=args.data, checkpoints=args.checkpoints, split=args.split)
+        user_pairs = user_pairs_from_args(args)
+        for pair in user_pairs:  # a wrong file is one line now, not an error in the browser later
+            check_user_pair(pair)
+        sources = resolve_sources(
+            args.assets, data=args.data, checkpoints=args.checkpoints, split=args.split, user_pairs=user_pairs
+        )
         options = from_args(AppOptions, args, background=not args.no_background)
     except (OSError, ValueError) as error:
         print(f"app.py: error: {error}", file=sys.stderr)

@@ -8,7 +8,9 @@
 
 Paths are relative to the manifest's folder (absolute ones are kept). ``--data`` / ``--checkpoints`` /
 ``--split`` replace the manifest's entries; with both ``--data`` and ``--checkpoints`` no manifest is
-needed. A checkpoint that is missing or unreadable is still listed: the app shows its error when it is
+needed. ``--image`` / ``--cloud`` / ``--intrinsics`` or ``--pairs`` (:mod:`viz.user_inputs`) open your own
+pairs instead of prepared data; they need no manifest when ``--checkpoints`` is given. A checkpoint that is
+missing or unreadable is still listed: the app shows its error when it is
 picked, so one bad file never stops the others from opening.
 """
 
@@ -19,7 +21,10 @@ import glob
 import json
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    from viz.user_inputs import UserPairFiles
 
 MANIFEST = "manifest.json"
 DEFAULT_ASSETS = Path(__file__).resolve().parents[2] / "assets"
@@ -39,12 +44,18 @@ class CheckpointSource:
 
 @dataclass(frozen=True)
 class Sources:
-    """The pairs and the checkpoints to show."""
+    """The pairs and the checkpoints to show: a prepared split, or a user's own pairs."""
 
-    data: Path  # prepared root (metadata/, data/)
+    data: Path | None  # prepared root (metadata/, data/); None with user pairs
     split: str
     checkpoints: tuple[CheckpointSource, ...]
     manifest: Path | None = None  # where they came from, None: the command line
+    user_pairs: tuple[UserPairFiles, ...] = ()  # a user's own pairs, shown instead of ``data``
+
+    @property
+    def describe(self) -> str:
+        """Where the pairs come from, for messages: "prepared/7scenes (test)" or "your own pairs"."""
+        return "your own pairs" if self.user_pairs else f"{self.data} ({self.split})"
 
 
 def read_manifest(assets: str | Path) -> Sources:
@@ -104,11 +115,22 @@ def resolve_sources(
     data: str | Path | None = None,
     checkpoints: list[str] | None = None,
     split: str | None = None,
+    user_pairs: tuple[UserPairFiles, ...] | list[UserPairFiles] = (),
 ) -> Sources:
-    """The manifest in ``assets`` with the command line's ``--data`` / ``--checkpoints`` / ``--split`` on top.
+    """The manifest in ``assets`` with the command line's ``--data`` / ``--checkpoints`` / ``--split`` on top,
+    or ``user_pairs`` (then the manifest gives only the checkpoints, when ``checkpoints`` does not).
 
-    Without a manifest, ``data`` and ``checkpoints`` are both required (FileNotFoundError saying so).
+    Without a manifest, ``data`` (or ``user_pairs``) and ``checkpoints`` are required (FileNotFoundError
+    saying so).
     """
+    if user_pairs:
+        if data is not None or split is not None:
+            raise ValueError("--data / --split and --image / --pairs: give prepared data or your own pairs")
+        if checkpoints:
+            entries = tuple(CheckpointSource(checkpoint_name(p), p) for p in expand_checkpoints(checkpoints))
+        else:
+            entries = read_manifest(assets).checkpoints
+        return Sources(data=None, split="", checkpoints=_unique_names(entries), user_pairs=tuple(user_pairs))
     manifest = None
     if data is None or not checkpoints:
         manifest = read_manifest(assets)

@@ -12,6 +12,8 @@ from __future__ import annotations
 
 import contextlib
 import functools
+import hashlib
+import json
 from collections import OrderedDict
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -19,7 +21,7 @@ from pathlib import Path
 from typing import Any
 
 from viz.app.assets import CheckpointSource, Sources
-from viz.app.cache import TraceCache
+from viz.app.cache import CACHE_VERSION, TraceCache
 from viz.app.worker import Progress
 
 MODELS_KEPT = 2  # loaded models kept in memory (the two sides of a comparison)
@@ -27,14 +29,17 @@ MODELS_KEPT = 2  # loaded models kept in memory (the two sides of a comparison)
 
 @dataclass(frozen=True)
 class PairEntry:
-    index: int  # in the split's metadata
+    index: int  # in the split's metadata, or in the user's pair list
     scene: str
     image_file: str
-    overlap: float
+    overlap: float | None  # None: a user's pair (no ground truth to measure it)
+    description: str = ""  # a user pair's label (:attr:`viz.user_inputs.UserPairFiles.label`)
 
     @property
     def label(self) -> str:
         """ "003 scene-01 seq-02/frame-000050 (62 %)": how the pair selector lists it."""
+        if self.overlap is None:
+            return f"{self.index:03d} {self.description}"
         where = Path(self.image_file)
         return f"{self.index:03d} {self.scene} {where.parent.name}/{where.stem} ({self.overlap:.0%})"
 
@@ -75,8 +80,13 @@ class Jobs:
     # ---------------------------------------------------------------------------------------- pairs
 
     def pairs(self, progress: Progress | None = None) -> list[PairEntry]:
-        """The split's pairs (reads the metadata only)."""
+        """The split's pairs (reads the metadata only), or the user's pairs."""
         self._configure()
+        if self.sources.user_pairs:
+            return [
+                PairEntry(i, "user", str(files.image), None, files.label)
+                for i, files in enumerate(self.sources.user_pairs)
+            ]
         from b23d.data import PairDataset
 
         dataset = PairDataset(self.sources.data, self.sources.split)
@@ -135,15 +145,26 @@ class Jobs:
         progress(0.05, f"loading {source.name}")
         model, loaded, digest = self._model(source)
         progress(0.15, f"reading pair {pair}")
-        dataset = self._dataset(model.config)
-        if not 0 <= pair < len(dataset):
-            raise ValueError(f"pair {pair}: the {self.sources.split} split has {len(dataset)} pairs")
-        sample = dataset[pair]
+        sample = self._sample(model.config, pair)
         with Probe(model) as probe, _stage_progress(model, MODEL_STAGES, progress, 0.2, 0.85):
             probe.run(sample)
             progress(0.9, "ground-truth correctness and metrics")
             trace = probe.trace(checkpoint=source.name, step=loaded.step)
         return trace, self._key(digest, pair)
+
+    def _sample(self, config, pair: int):
+        """Pair ``pair`` prepared for a model built with ``config``."""
+        user_pairs = self.sources.user_pairs
+        if user_pairs:
+            if not 0 <= pair < len(user_pairs):
+                raise ValueError(f"pair {pair}: {len(user_pairs)} pairs were given")
+            sample = user_pairs[pair].read(config).sample
+            sample.index = pair  # names the trace and its recording apart from the other pairs
+            return sample
+        dataset = self._dataset(config)
+        if not 0 <= pair < len(dataset):
+            raise ValueError(f"pair {pair}: the {self.sources.split} split has {len(dataset)} pairs")
+        return dataset[pair]
 
     # ------------------------------------------------------------------------------ modality gap
 
@@ -155,6 +176,8 @@ class Jobs:
         from viz.gap import GapSettings, analyse_checkpoint
 
         source = self.sources.checkpoints[checkpoint]
+        if self.sources.data is None:
+            raise ValueError("the modality gap runs on a prepared data set (--data), not on your own pairs")
         if not source.path.is_file():
             raise FileNotFoundError(f"{source.path}: checkpoint not found")
         progress(0.1, f"features and t-SNE of {source.name}")
@@ -187,7 +210,20 @@ class Jobs:
         return self.cache.file_digest(source.path)
 
     def _key(self, digest: str, pair: int) -> str:
-        return self.cache.key(digest, self.sources.data, self.sources.split, pair)
+        user_pairs = self.sources.user_pairs
+        if not user_pairs:
+            return self.cache.key(digest, self.sources.data, self.sources.split, pair)
+        from viz.trace import FORMAT_VERSION
+
+        # A user's pair is filed under its files' contents (edited files are read again).
+        fields = {
+            "version": CACHE_VERSION,
+            "trace_format": FORMAT_VERSION,
+            "checkpoint": digest,
+            "user_pair": {k: self.cache.file_digest(p) for k, p in user_pairs[pair].files.items()},
+            "pair": int(pair),
+        }
+        return hashlib.sha256(json.dumps(fields, sort_keys=True).encode()).hexdigest()
 
     def _configure(self) -> None:
         if not self._configured and self.threads > 0:

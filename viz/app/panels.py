@@ -15,12 +15,13 @@ import numpy as np
 
 from viz import colors
 from viz.app.state import PatchMatches
-from viz.stages import VIEW_STAGES, VIEW_TEXT
+from viz.stages import COARSE, FINE, INLIERS, INPUTS, POSE, VIEW_STAGES, VIEW_TEXT
 
 if TYPE_CHECKING:
     import viser
 
     from viz.app.scene import TraceGeometry
+    from viz.trace import Trace
 
 SCORE_WIDTH = 480  # score-map images are resized to this width (columns: image tokens)
 SCORE_HEIGHT = 160  # and at most this height (rows: point nodes)
@@ -33,6 +34,7 @@ class ImagePanel:
 
     def __init__(self, gui: viser.GuiApi) -> None:
         self.main = [gui.add_image(_BLANK, label=name, format="jpeg") for name in SLOT_NAMES]
+        self.legend = gui.add_markdown("")  # what the colours of the stage on screen mean
         gui.add_markdown(
             "**Per-patch variance** (Figure 1a), scales 0 | 1 | 2: green = certain, yellow, red = "
             "uncertain; each scale normalised to its own range."
@@ -51,6 +53,10 @@ class ImagePanel:
         self.variances[slot].image = image
         self.variances[slot].label = f"{name}: " + "; ".join(ranges)
         self.variances[slot].visible = True
+
+    def show_legend(self, trace: Trace, stage: int) -> None:
+        """The legend of ``stage`` for ``trace`` (:func:`stage_legend`)."""
+        self.legend.content = stage_legend(trace, stage)
 
     def hide(self, slot: int) -> None:
         self.main[slot].visible = False
@@ -171,6 +177,9 @@ class MetricsPanel:
     def show_demo(self, summaries: list[tuple[str, Any, int, int, int]]) -> None:
         """``summaries``: (name, :class:`b23d.metrics.MetricsSummary` or None, pairs done, pairs that failed
         to run, pairs in the split) per checkpoint."""
+        if summaries and all(total == 0 for *_, total in summaries):
+            self.demo.content = "**Over the demo set**: only for a prepared data set (`--data`)."
+            return
         header = (
             "| checkpoint | IR % | FMR % | RR % | RRE deg | RTE m | pairs |\n|---|---|---|---|---|---|---|"
         )
@@ -224,7 +233,10 @@ def score_map_image(scores: np.ndarray, offsets: tuple[int, ...]) -> np.ndarray:
 
 
 def pair_metrics_table(rows: list[tuple[str, dict[str, Any], int]]) -> str:
-    """Markdown table: one column per checkpoint, the paper's metrics as rows."""
+    """Markdown table: one column per checkpoint, the paper's metrics as rows.
+
+    A metric absent from every checkpoint's dict (a pair without ground truth: :attr:`viz.trace.Trace.
+    metrics`) is left out, and a line under the table says which and why; nothing is shown in its place."""
     fields = (
         ("IR, inlier ratio (%)", "inlier_ratio", _pct),
         ("fine correspondences", "num_correspondences", str),
@@ -238,9 +250,16 @@ def pair_metrics_table(rows: list[tuple[str, dict[str, Any], int]]) -> str:
     header = "| metric | " + " | ".join(name for name, _, _ in rows) + " |"
     rule = "|---|" + "---|" * len(rows)
     lines = [header, rule]
+    absent = []
     for title, key, fmt in fields:
+        if all(key not in m for _, m, _ in rows):  # not computed (None: computed, undefined)
+            absent.append(title.split(",")[0].split(" (")[0])
+            continue
         lines.append(f"| {title} | " + " | ".join(fmt(m.get(key)) for _, m, _ in rows) + " |")
     lines.append("| RANSAC inliers | " + " | ".join(str(n) for _, _, n in rows) + " |")
+    if absent:
+        missing = "no depth" if any("rmse" in m for _, m, _ in rows) else "no ground truth"
+        lines += ["", f"Not computed ({missing} for this pair): {', '.join(absent)}."]
     return "\n".join(lines)
 
 
@@ -261,16 +280,75 @@ def patch_markdown(trace, matches: PatchMatches, name: str) -> str:
     ]
     ranked = enumerate(zip(matches.nodes, matches.scores, strict=True))
     lines += [f"| {i + 1} | {n} | {c:.3f} |" for i, (n, c) in ranked]
-    correct = int(trace.truth.fine_correct[matches.fine].sum()) if len(matches.fine) else 0
+    if trace.truth is None:
+        judged = "correctness unknown: no ground truth"
+    else:
+        judged = f"{int(trace.truth.fine_correct[matches.fine].sum()) if len(matches.fine) else 0} correct"
     lines += [
         "",
-        f"{len(matches.coarse)} coarse match(es), {len(matches.fine)} fine match(es) ({correct} correct).",
+        f"{len(matches.coarse)} coarse match(es), {len(matches.fine)} fine match(es) ({judged}).",
     ]
     return "\n".join(lines)
 
 
-def stage_markdown(stage: int) -> str:
-    return f"**{stage}. {VIEW_STAGES[stage]}**  \n" + VIEW_TEXT[stage]
+_MATCH_KINDS = {COARSE: "coarse", FINE: "fine", INLIERS: "fine"}
+
+
+def stage_markdown(stage: int, trace: Trace | None = None) -> str:
+    """The text under the stage slider; for a pair without ground truth, what it shows instead."""
+    return f"**{stage}. {VIEW_STAGES[stage]}**  \n" + _stage_text(stage, trace)
+
+
+def _stage_text(stage: int, trace: Trace | None) -> str:
+    if trace is None or trace.has_ground_truth:
+        return VIEW_TEXT[stage]
+    placed = (
+        "the ground-truth frustum (green)"
+        if trace.gt_pose is not None
+        else "the estimated camera's frustum (no ground-truth pose)"
+        if trace.output.pose is not None
+        else "no frustum: no camera is known (no ground truth, no pose estimate), see the Image tab"
+    )
+    if stage == INPUTS:
+        return f"The picture on {placed}, and the fragment."
+    if stage in _MATCH_KINDS:
+        what = {COARSE: "Coarse patch matches", FINE: "Fine pixel-point matches", INLIERS: "RANSAC inliers"}
+        return f"{what[stage]}, {trace.match_legend(_MATCH_KINDS[stage])}."
+    if stage == POSE:
+        if trace.output.pose is None:
+            return "No pose was estimated; metrics in the Metrics tab."
+        if trace.gt_pose is None:
+            return "The estimated camera (magenta); no ground-truth pose to compare it with."
+    return VIEW_TEXT[stage]
+
+
+def stage_legend(trace: Trace, stage: int) -> str:
+    """What the colours on screen mean at ``stage``: the match colours, and why a pair without ground
+    truth shows scores instead of correctness."""
+    if stage in _MATCH_KINDS:
+        return f"**Match colours:** {trace.match_legend(_MATCH_KINDS[stage])}."
+    if not trace.has_ground_truth:
+        missing = "no depth" if trace.gt_pose is not None else "no ground truth"
+        return f"**This pair has {missing}:** matches are coloured by score, not correctness."
+    return ""
+
+
+def registration_message(name: str, trace: Trace, pair: int) -> tuple[str, bool]:
+    """(status line, is an error) for ``trace`` just drawn: registered or not, as far as it is known."""
+    metrics = trace.metrics
+    count = metrics.get("num_correspondences", len(trace.output.fine.pixels))
+    if not metrics.get("pose_success"):
+        return f"{name}: registration failed on pair {pair} ({count} fine matches, no pose).", True
+    if metrics.get("rmse") is None:
+        inliers = int(trace.ransac_inliers.sum())
+        return (
+            f"{name}: pose estimated from {count} fine matches ({inliers} RANSAC inliers); "
+            "no ground-truth pose to check it against.",
+            False,
+        )
+    if not metrics.get("registered"):
+        return f"{name}: pose estimated but not registered (RMSE {metrics['rmse']:.3f} m).", False
+    return f"{name}: registered (RMSE {metrics['rmse']:.3f} m).", False
 
 
 def _empty_figure(title: str):
@@ -300,7 +378,9 @@ __all__ = [
     "ScorePanel",
     "pair_metrics_table",
     "patch_markdown",
+    "registration_message",
     "score_map_image",
     "variance_strip",
+    "stage_legend",
     "stage_markdown",
 ]

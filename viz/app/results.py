@@ -23,6 +23,7 @@ if TYPE_CHECKING:
     from concurrent.futures import Future
 
 GEOMETRIES_KEPT = 12  # traces kept drawn-ready in memory, over all sessions
+USER_PAIRS_GAP = "runs on a prepared data set (--data), not on your own pairs"
 
 
 class Listener(Protocol):
@@ -83,16 +84,30 @@ class SharedResults:
         with self.lock:
             try:
                 self.pairs = future.result()
-                self.demo_pairs = pair_indices(len(self.pairs), self._demo_pairs_wanted)
+                if self.user_pairs:
+                    # Your own pairs are not a demo set, and the modality gap pools a prepared split.
+                    self.gap_errors = dict.fromkeys(range(len(self.names)), USER_PAIRS_GAP)
+                else:
+                    self.demo_pairs = pair_indices(len(self.pairs), self._demo_pairs_wanted)
             except Exception as error:  # noqa: BLE001 - shown in every session
-                where = f"{self.jobs.sources.data} ({self.jobs.sources.split})"
-                self.pairs_error = f"cannot read the pairs of {where}: {one_line(error)}"
+                self.pairs_error = f"cannot read the pairs of {self.jobs.sources.describe}: {one_line(error)}"
             for listener in list(self.listeners):
                 listener.pairs_loaded()
             if self.pairs:
                 # The first view every tab opens on, prepared before the first tab connects.
                 self.request_trace(0, 0)
                 self.queue_background(0, gap_all=True)
+
+    @property
+    def user_pairs(self) -> bool:
+        """The pairs are a user's own (``--image`` / ``--pairs``), not a prepared split."""
+        return bool(self.jobs.sources.user_pairs)
+
+    def pairs_description(self) -> str:
+        """ "12 pairs in prepared (test)." / "2 pairs of your own.": the status line once they are read."""
+        if self.user_pairs:
+            return f"{len(self.pairs)} pair(s) of your own."
+        return f"{len(self.pairs)} pairs in {self.jobs.sources.describe}."
 
     # ----------------------------------------------------------------------------------- traces
 
@@ -243,4 +258,4 @@ def one_line(error: BaseException) -> str:
     return text[0] if text else type(error).__name__
 
 
-__all__ = ["GEOMETRIES_KEPT", "Listener", "SharedResults", "one_line"]
+__all__ = ["GEOMETRIES_KEPT", "USER_PAIRS_GAP", "Listener", "SharedResults", "one_line"]

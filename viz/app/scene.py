@@ -6,10 +6,12 @@ camera poses. :class:`CheckpointScene` owns the viser handles of one checkpoint 
 root, created once; a new trace, a stage change or a patch click only assigns their properties, so
 nothing is rebuilt and a stage change costs a few property updates.
 
-The picture lies on the ground-truth frustum's image plane, at :data:`PLANE_FRACTION` of the fragment's
-median depth, and is drawn ``texture_scale`` times larger than the image so that thin grid lines and
-match dots stay visible: pixel ``u`` maps to texel ``(u + 0.5) * s - 0.5``, the resize convention of
-:mod:`b23d.geometry`. Match lines run from the pixel lifted onto that plane to the 3D point.
+The picture lies on the ground-truth frustum's image plane (for a pair without a ground-truth pose, the
+estimated camera's; with neither it has no place in 3D and is shown in the Image panel only), at
+:data:`PLANE_FRACTION` of the fragment's median depth, and is drawn ``texture_scale`` times larger than
+the image so that thin grid lines and match dots stay visible: pixel ``u`` maps to texel
+``(u + 0.5) * s - 0.5``, the resize convention of :mod:`b23d.geometry`. Match lines run from the pixel
+lifted onto that plane to the 3D point.
 """
 
 from __future__ import annotations
@@ -79,13 +81,14 @@ class TraceGeometry:
     variance_textures: list[np.ndarray | None]  # per scale (Hs, Ws, 3) uint8, None: no uncertainty
     texture_scale: int
     plane_distance: float
-    gt_camera: CameraPose
+    gt_camera: CameraPose | None  # None: the pair has no ground-truth pose
     est_camera: CameraPose | None
+    view_camera: CameraPose | None  # the picture's camera: the ground truth, else the estimate
     coarse_segments: np.ndarray  # (K, 2, 3) float32 lifted patch centre -> node
-    coarse_colors: np.ndarray  # (K, 2, 3) uint8 green correct / red wrong
+    coarse_colors: np.ndarray  # (K, 2, 3) uint8 green correct / red wrong, or by score (no ground truth)
     fine_segments: np.ndarray  # (F, 2, 3) float32 lifted pixel -> point
     fine_colors: np.ndarray  # (F, 2, 3) uint8
-    centre: np.ndarray  # (3,) of the fragment and the ground-truth camera
+    centre: np.ndarray  # (3,) of the fragment and the picture's camera
     extent: np.ndarray  # (3,) their bounding-box size (1st to 99th percentile of the points)
     point_size: float  # world units, from the fragment's density
     node_scores: np.ndarray  # (M,) best final similarity per node, NaN for invalid nodes
@@ -93,28 +96,37 @@ class TraceGeometry:
     @classmethod
     def from_trace(cls, trace: Trace) -> TraceGeometry:
         layout, output = trace.layout, trace.output
-        gt_pose = np.asarray(trace.sample.cloud_to_image, dtype=np.float64)
         intrinsics = np.asarray(trace.sample.intrinsics, dtype=np.float64)
-        gt = CameraPose.from_transform(gt_pose, intrinsics)
+        gt_pose, view_pose = trace.gt_pose, trace.view_pose
+        gt = None if gt_pose is None else CameraPose.from_transform(gt_pose, intrinsics)
         est = None if output.pose is None else CameraPose.from_transform(output.pose, intrinsics)
+        view = gt if gt is not None else est
         points = trace.points
-        camera_points = apply_transform(gt_pose, points.astype(np.float64))
-        in_front = camera_points[:, 2] > 0
-        median = float(np.median(camera_points[in_front, 2])) if in_front.any() else 1.0
+        median = 1.0
+        if view_pose is not None:
+            camera_points = apply_transform(view_pose, points.astype(np.float64))
+            in_front = camera_points[:, 2] > 0
+            median = float(np.median(camera_points[in_front, 2])) if in_front.any() else 1.0
         plane = max(PLANE_FRACTION * median, 0.05)
         scale = max(1, math.ceil(TEXTURE_WIDTH / layout.width))
+        coarse, fine = output.coarse, output.fine
+        nodes = trace.nodes[coarse.node_indices].astype(np.float32)  # (K, 3)
 
-        def lift(uv: np.ndarray) -> np.ndarray:
+        def lift(uv: np.ndarray, ends: np.ndarray) -> np.ndarray:
+            """Pixels onto the picture's plane; without a camera, the lines' 3D ends (never drawn)."""
+            if view_pose is None:
+                return ends
             uv = np.asarray(uv, dtype=np.float64).reshape(-1, 2)
             on_plane = backproject(uv, np.full(len(uv), plane), intrinsics)
-            return apply_transform(invert_transform(gt_pose), on_plane).astype(np.float32)
+            return apply_transform(invert_transform(view_pose), on_plane).astype(np.float32)
 
-        coarse, fine, truth = output.coarse, output.fine, trace.truth
         inliers = trace.ransac_inliers
+        coarse_colors, fine_colors = trace.match_colors("coarse"), trace.match_colors("fine")
         coarse_segments = np.stack(
-            [lift(layout.token_centers[coarse.image_indices]), trace.nodes[coarse.node_indices]], 1
+            [lift(layout.token_centers[coarse.image_indices], nodes), nodes], 1
         ).astype(np.float32)  # (K, 2, 3)
-        fine_segments = np.stack([lift(fine.pixels), fine.points.astype(np.float32)], 1)  # (F, 2, 3)
+        fine_points = fine.points.astype(np.float32).reshape(-1, 3)
+        fine_segments = np.stack([lift(fine.pixels, fine_points), fine_points], 1)  # (F, 2, 3)
 
         picture = textures.upscale(trace.picture, scale, smooth=True)
         grids = [textures.draw_grid(picture, layout, s, scale) for s in range(layout.num_scales)]
@@ -128,10 +140,10 @@ class TraceGeometry:
             variance[0] if variance[0] is not None else grids[0],
             textures.blend(grids[0], textures.best_score_colors(trace, scale)),
             textures.draw_boxes(
-                picture, layout.token_boxes[coarse.image_indices], truth.coarse_correct, scale
+                picture, layout.token_boxes[coarse.image_indices], None, scale, item_colors=coarse_colors
             ),
-            textures.draw_dots(picture, fine.pixels, truth.fine_correct, scale),
-            textures.draw_dots(picture, fine.pixels[inliers], truth.fine_correct[inliers], scale),
+            textures.draw_dots(picture, fine.pixels, None, scale, item_colors=fine_colors),
+            textures.draw_dots(picture, fine.pixels[inliers], None, scale, item_colors=fine_colors[inliers]),
         ]
         stage_textures.append(stage_textures[INLIERS])
 
@@ -144,9 +156,11 @@ class TraceGeometry:
             "neutral": neutral,
             "features": trace.colors.points,
         }
-        # Framing: the fragment and the ground-truth camera. Not the estimate: a wrong one can be far off.
+        # Framing: the fragment and the picture's camera. Not an estimate beside the ground truth: a wrong
+        # one can be far off.
         low, high = np.percentile(points, 1, axis=0), np.percentile(points, 99, axis=0)
-        low, high = np.minimum(low, gt.position), np.maximum(high, gt.position)
+        if view is not None:
+            low, high = np.minimum(low, view.position), np.maximum(high, view.position)
         extent = np.maximum(high - low, 1e-3)
         return cls(
             trace=trace,
@@ -158,10 +172,11 @@ class TraceGeometry:
             plane_distance=plane,
             gt_camera=gt,
             est_camera=est,
+            view_camera=view,
             coarse_segments=coarse_segments,
-            coarse_colors=_segment_colors(truth.coarse_correct),
+            coarse_colors=_segment_colors(coarse_colors),
             fine_segments=fine_segments,
-            fine_colors=_segment_colors(truth.fine_correct),
+            fine_colors=_segment_colors(fine_colors),
             centre=(low + high) / 2.0,
             extent=extent,
             point_size=float(np.linalg.norm(extent) / 400.0),
@@ -197,10 +212,14 @@ class TraceGeometry:
         return _node_colors(self.trace, colors.similarity_colors(colors.normalize(scores)))
 
     def lift_tokens(self, tokens: np.ndarray) -> np.ndarray:
-        """(n, 3) cloud-frame points of the token centres on the ground-truth image plane."""
+        """(n, 3) cloud-frame points of the token centres on the picture's image plane (needs a camera)."""
+        if self.view_camera is None:
+            raise ValueError("lift_tokens: the pair has no camera to place the picture with")
         uv = self.trace.layout.token_centers[np.asarray(tokens, dtype=np.int64)]
-        on_plane = backproject(uv, np.full(len(uv), self.plane_distance), self.gt_camera.intrinsics)
-        return apply_transform(invert_transform(self.gt_camera.cloud_to_camera), on_plane).astype(np.float32)
+        on_plane = backproject(uv, np.full(len(uv), self.plane_distance), self.view_camera.intrinsics)
+        return apply_transform(invert_transform(self.view_camera.cloud_to_camera), on_plane).astype(
+            np.float32
+        )
 
 
 class CheckpointScene:
@@ -270,15 +289,19 @@ class CheckpointScene:
         self.geometry = geometry
         trace = geometry.trace
         height, width = trace.layout.height, trace.layout.width
-        k = geometry.gt_camera.intrinsics
+        k = np.asarray(trace.sample.intrinsics, dtype=np.float64)
         d = geometry.plane_distance
         self.fragment.points = geometry.points
         self.fragment.colors = geometry.point_colors["neutral"]
         self.fragment.point_size = geometry.point_size
         self.highlight.point_size = geometry.point_size * 3.0
         fov = 2.0 * math.atan(height / (2.0 * k[1, 1]))
+        # The picture hangs in the ground-truth camera's frame: without a ground truth that frame sits at
+        # the estimate with its own frustum hidden (nothing drawn where the truth is unknown).
+        self.gt_frame.visible = geometry.view_camera is not None
+        self.gt_frustum.visible = geometry.gt_camera is not None
         for frame, frustum, camera in (
-            (self.gt_frame, self.gt_frustum, geometry.gt_camera),
+            (self.gt_frame, self.gt_frustum, geometry.view_camera),
             (self.est_frame, self.est_frustum, geometry.est_camera),
         ):
             if camera is None:
@@ -311,9 +334,10 @@ class CheckpointScene:
             return
         if not 0 <= stage < len(VIEW_STAGES):
             raise ValueError(f"stage must be in 0..{len(VIEW_STAGES) - 1}, got {stage}")
-        self.coarse.visible = stage == COARSE and len(geometry.coarse_segments) > 0
-        self.fine.visible = stage == FINE and len(geometry.fine_segments) > 0
-        self.inliers.visible = stage >= INLIERS and bool(geometry.trace.ransac_inliers.any())
+        placed = geometry.view_camera is not None  # match lines start on the picture's plane
+        self.coarse.visible = placed and stage == COARSE and len(geometry.coarse_segments) > 0
+        self.fine.visible = placed and stage == FINE and len(geometry.fine_segments) > 0
+        self.inliers.visible = placed and stage >= INLIERS and bool(geometry.trace.ransac_inliers.any())
         self.est_frame.visible = stage == POSE and geometry.est_camera is not None
         self.select(matches, stage=stage, color_mode=color_mode, scale=scale)
 
@@ -338,14 +362,17 @@ class CheckpointScene:
         best = np.isin(trace.point_to_node, matches.nodes)
         self.highlight.points = geometry.points[best] if best.any() else geometry.points[:1]
         self.highlight.visible = bool(best.any())
-        start = geometry.lift_tokens(np.array([matches.token]))[0]
         nodes = trace.nodes[matches.nodes]
-        to_nodes = np.stack([np.broadcast_to(start, nodes.shape), nodes], 1)  # (k, 2, 3)
-        node_colors = np.broadcast_to(SELECTED, to_nodes.shape)
-        segments = np.concatenate([to_nodes, geometry.fine_segments[matches.fine]])
-        segment_colors = np.concatenate([node_colors, geometry.fine_colors[matches.fine]])
-        _set_segments(self.selection, segments, segment_colors)
-        self.selection.visible = len(segments) > 0
+        if geometry.view_camera is None:  # no picture in 3D for the lines to start from
+            self.selection.visible = False
+        else:
+            start = geometry.lift_tokens(np.array([matches.token]))[0]
+            to_nodes = np.stack([np.broadcast_to(start, nodes.shape), nodes], 1)  # (k, 2, 3)
+            node_colors = np.broadcast_to(SELECTED, to_nodes.shape)
+            segments = np.concatenate([to_nodes, geometry.fine_segments[matches.fine]])
+            segment_colors = np.concatenate([node_colors, geometry.fine_colors[matches.fine]])
+            _set_segments(self.selection, segments, segment_colors)
+            self.selection.visible = len(segments) > 0
         for i, label in enumerate(self.labels):
             if i < len(matches.nodes):
                 label.text = f"#{i + 1} node {int(matches.nodes[i])}: {float(matches.scores[i]):.3f}"
@@ -368,7 +395,7 @@ class CheckpointScene:
         geometry = self.geometry
         if geometry is None:
             return None
-        pose = geometry.gt_camera if camera == "gt" else geometry.est_camera
+        pose = geometry.view_camera if camera == "gt" else geometry.est_camera
         if pose is None:
             return None
         origin = np.asarray(origin, dtype=np.float64) - self.offset  # world -> this scene's cloud frame
@@ -395,9 +422,9 @@ def _set_segments(handle, segments: np.ndarray, segment_colors: np.ndarray) -> N
     handle.colors = np.ascontiguousarray(segment_colors, dtype=np.uint8)
 
 
-def _segment_colors(correct: np.ndarray) -> np.ndarray:
-    per_match = colors.correctness_colors(correct)  # (n, 3)
-    return np.repeat(per_match[:, None], 2, axis=1)  # (n, 2, 3): both ends
+def _segment_colors(per_match: np.ndarray) -> np.ndarray:
+    """(n, 2, 3) uint8: each match's (n, 3) colour at both ends of its line."""
+    return np.repeat(np.asarray(per_match, dtype=np.uint8).reshape(-1, 1, 3), 2, axis=1)
 
 
 def _node_best_scores(trace: Trace) -> np.ndarray:

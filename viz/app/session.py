@@ -21,7 +21,7 @@ import numpy as np
 
 from viz.app import layout
 from viz.app.controls import NEXT, NO_COMPARISON, PREVIOUS, build_gui
-from viz.app.panels import stage_markdown
+from viz.app.panels import registration_message, stage_markdown
 from viz.app.results import SharedResults, one_line
 from viz.app.scene import CheckpointScene, TraceGeometry
 from viz.app.selection import Selection
@@ -269,7 +269,7 @@ class Session:
         self.controls.pair.options = labels
         self.controls.pair.value = labels[self.state.pair]
         self.controls.pair.disabled = False
-        self._message(f"{len(labels)} pairs in {self.sources.data} ({self.sources.split}).")
+        self._message(self.results.pairs_description())
         self._refresh()
 
     def trace_arrived(self, checkpoint: int, pair: int) -> None:
@@ -359,17 +359,7 @@ class Session:
             self._draw_stage(slot)
         self.first_drawn.set()
         self._frame()
-        metrics = geometry.trace.metrics
-        if not metrics.get("pose_success"):
-            self._message(
-                f"{name}: registration failed on pair {self.state.pair} "
-                f"({metrics.get('num_correspondences', 0)} fine matches, no pose).",
-                error=True,
-            )
-        elif not metrics.get("registered"):
-            self._message(f"{name}: pose estimated but not registered (RMSE {metrics.get('rmse', 0):.3f} m).")
-        else:
-            self._message(f"{name}: registered (RMSE {metrics.get('rmse', 0):.3f} m).")
+        self._message(*registration_message(name, geometry.trace, self.state.pair))
         self.metrics_changed()
 
     def _redraw_stage(self) -> None:
@@ -388,6 +378,9 @@ class Session:
         name = self._slot_name(slot)
         self.panels.image.show_texture(slot, scene.texture, f"{name}: {VIEW_STAGES[state.stage]}")
         if slot == 0:
+            # Without ground truth the stage text and the legend say what the colours show instead.
+            self.controls.stage_text.content = stage_markdown(state.stage, shown.geometry.trace)
+            self.panels.image.show_legend(shown.geometry.trace, state.stage)
             self.panels.scores.select(shown.matches, name)
 
     def _frame(self) -> None:

@@ -68,10 +68,12 @@ def draw_boxes(
     *,
     color: np.ndarray | None = None,
     thickness: int = 1,
+    item_colors: np.ndarray | None = None,
 ) -> np.ndarray:
-    """A copy with rectangle outlines around (n, 4) ``[u0, v0, u1, v1)`` pixel-centre boxes."""
+    """A copy with rectangle outlines around (n, 4) ``[u0, v0, u1, v1)`` pixel-centre boxes: green /
+    red by ``correct``, else each box's (n, 3) ``item_colors``, else all in ``color``."""
     out = texture.copy()
-    box_colors = colors.correctness_colors(correct) if correct is not None else None
+    box_colors = colors.correctness_colors(correct) if correct is not None else item_colors
     for i, (u0, v0, u1, v1) in enumerate(np.asarray(boxes, dtype=np.int64)):
         rgb = color if box_colors is None else box_colors[i]
         top_left = (int(u0 * scale), int(v0 * scale))
@@ -80,8 +82,16 @@ def draw_boxes(
     return out
 
 
-def draw_dots(texture: np.ndarray, pixels: np.ndarray, correct: np.ndarray, scale: int) -> np.ndarray:
-    """A copy with a square dot per (n, 2) pixel, green where ``correct`` else red (vectorised)."""
+def draw_dots(
+    texture: np.ndarray,
+    pixels: np.ndarray,
+    correct: np.ndarray | None,
+    scale: int,
+    *,
+    item_colors: np.ndarray | None = None,
+) -> np.ndarray:
+    """A copy with a square dot per (n, 2) pixel, green where ``correct`` else red, or in each dot's
+    (n, 3) ``item_colors`` when ``correct`` is None (vectorised)."""
     out = texture.copy()
     if len(pixels) == 0:
         return out
@@ -92,7 +102,7 @@ def draw_dots(texture: np.ndarray, pixels: np.ndarray, correct: np.ndarray, scal
     du, dv = np.meshgrid(offsets, offsets)
     u = np.clip(centres[:, 0, None] + du.ravel(), 0, width - 1)  # (n, (2r+1)^2)
     v = np.clip(centres[:, 1, None] + dv.ravel(), 0, height - 1)
-    dot_colors = colors.correctness_colors(correct)
+    dot_colors = colors.correctness_colors(correct) if correct is not None else np.asarray(item_colors)
     out[v, u] = dot_colors[:, None]
     return out
 
