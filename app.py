@@ -68,7 +68,8 @@ def main(argv: list[str] | None = None) -> int:
     try:
         user_pairs = user_pairs_from_args(args)
         for pair in user_pairs:  # a wrong file is one line now, not an error in the browser later
-            check_user_pair(pair)
+            for note in check_user_pair(pair):
+                print(f"app.py: note: {note}", file=sys.stderr)
         sources = resolve_sources(
             args.assets, data=args.data, checkpoints=args.checkpoints, split=args.split, user_pairs=user_pairs
         )

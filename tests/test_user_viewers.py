@@ -394,3 +394,16 @@ def test_record_reads_every_pair_before_writing(files, checkpoint, tmp_path, cap
     error = capsys.readouterr().err.strip()
     assert "\n" not in error and "few.ply: 5 usable points" in error
     assert not out.exists()  # the first, good pair was not recorded either
+
+
+def test_record_says_what_reading_did_to_your_files(files, checkpoint, tmp_path, capsys, read_rrd):
+    from b23d.data.user_pair import read_cloud
+
+    points, _ = read_cloud(files["cloud"])
+    holed = tmp_path / "holed.npy"
+    np.save(holed, np.concatenate([points, np.full((7, 3), np.nan)]))
+    out = tmp_path / "holed.rrd"
+    assert viz_main(record_args({**files, "cloud": holed}, checkpoint, out)) == 0
+    printed = capsys.readouterr().out
+    assert f"note: {holed}: 7 of {len(points) + 7} points with NaN or infinite coordinates" in printed
+    assert np.isfinite(at_stage(read_rrd(out)["/world/fragment"], INPUTS)["Points3D:positions"]).all()

@@ -56,7 +56,8 @@ def main(args: argparse.Namespace) -> int:
         if not args.checkpoint:
             raise ValueError("need --checkpoint to record your own pairs")
         for pair in user_pairs:
-            check_user_pair(pair)
+            for note in check_user_pair(pair):
+                print(f"note: {note}")
         jobs = len(args.checkpoint) * len(user_pairs)
     else:
         if not args.checkpoint or args.data is None or not args.pair:

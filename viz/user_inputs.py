@@ -174,13 +174,17 @@ def _relative(folder: Path, value: str) -> Path:
     return resolved if resolved.is_absolute() else folder / resolved
 
 
-def check_user_pair(pair: UserPairFiles) -> None:
+def check_user_pair(pair: UserPairFiles) -> list[str]:
     """Read every file of ``pair`` once, as :func:`b23d.data.user_pair.read_user_pair` will: a missing,
-    unreadable or inconsistent file raises one line naming it. Nothing is kept."""
+    unreadable or inconsistent file raises one line naming it. Returns the notes on what reading will do
+    to the files (a conversion, dropped NaN / inf points); nothing else is kept."""
     from b23d.data.dataset import read_depth
     from b23d.data.user_pair import read_cloud, read_image, read_intrinsics, read_pose
 
-    rgb, _ = read_image(pair.image)
+    notes = []
+    rgb, conversion = read_image(pair.image)
+    if conversion:
+        notes.append(f"{pair.image}: {conversion}")
     size = rgb.shape[:2]
     del rgb
     read_intrinsics(pair.intrinsics, size)
@@ -193,9 +197,15 @@ def check_user_pair(pair: UserPairFiles) -> None:
             )
     if pair.gt is not None:
         read_pose(pair.gt)
-    points, _ = read_cloud(pair.cloud)
+    points, dropped = read_cloud(pair.cloud)
     if len(points) == 0:
         raise ValueError(f"{pair.cloud}: no usable point")
+    if dropped:
+        notes.append(
+            f"{pair.cloud}: {dropped} of {dropped + len(points)} points with NaN or infinite coordinates "
+            "will be dropped"
+        )
+    return notes
 
 
 __all__ = [
