@@ -407,3 +407,44 @@ def test_record_says_what_reading_did_to_your_files(files, checkpoint, tmp_path,
     printed = capsys.readouterr().out
     assert f"note: {holed}: 7 of {len(points) + 7} points with NaN or infinite coordinates" in printed
     assert np.isfinite(at_stage(read_rrd(out)["/world/fragment"], INPUTS)["Points3D:positions"]).all()
+
+
+def test_a_pair_with_no_camera_at_all(demo_assets, files, tiny_model_overrides, tmp_path, read_rrd):
+    """No ground truth and no pose estimate (a checkpoint that keeps no fine match): the picture has no
+    place in 3D, so neither it nor match lines are drawn there; the views still open and say why."""
+    from b23d.checkpoint import export_compact
+    from tests.support.viz import small_model
+
+    model = small_model(tiny_model_overrides | {"matching__fine_min_similarity": 1.0})
+    checkpoint = export_compact(
+        tmp_path / "strict.safetensors", config=model.config, model_state=model.state_dict(), step=0
+    )
+    sources = resolve_sources(demo_assets, checkpoints=[str(checkpoint)], user_pairs=[bare(files)])
+    app = App(sources, options(tmp_path))
+    try:
+        assert app.wait_idle(120)
+        view = app.local_session()
+        assert app.wait_idle(120)
+        geometry = view.shown[0].geometry
+        assert geometry.view_camera is None and geometry.est_camera is None
+        scene = view.scenes[0]
+        for stage in range(8):
+            view.controls.stage.value = stage
+            assert not (scene.gt_frame.visible or scene.est_frame.visible)
+            assert not (scene.coarse.visible or scene.fine.visible or scene.inliers.visible)
+        assert scene.frame.visible  # the fragment is drawn
+        view.controls.stage.value = INPUTS
+        assert "no camera is known" in view.controls.stage_text.content
+        view.look_through()
+        view.reset_view()
+        assert any("registration failed" in m for m in view.messages)
+        view.select_pixel(geometry.trace.layout.token_centers[0])
+        assert not scene.selection.visible and scene.highlight.visible
+    finally:
+        app.close()
+    out = tmp_path / "nocamera.rrd"
+    assert viz_main(record_args(files, checkpoint, out)) == 0
+    rows = read_rrd(out)
+    assert not {"/world/camera_gt", "/world/camera_est"} & set(rows)
+    assert at_stage(rows["/world/matches/lines"], FINE)["LineStrips3D:strips"] == []
+    assert "no place in 3D" in at_stage(rows["/story"], INPUTS)["TextDocument:text"][0]
