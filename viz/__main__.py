@@ -14,7 +14,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "record": ("viz.record_cli", "write per-pair Rerun recordings that step through the pipeline"),
     "gap": ("viz.gap", "modality gap across checkpoints: t-SNE and MMD of image vs point features"),
     "atlas": (
-        "viz.atlas",
+        "viz.atlas_cli",
         "failure atlas: where each pair first fails, what a second checkpoint changed",
     ),
     "serve": ("viz.serve", "open recordings in the browser viewer, on 127.0.0.1 only"),

@@ -27,12 +27,8 @@ reads them back without loading the model. :class:`Atlas` is the typed result wi
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
-import hashlib
 import json
-import math
-import os
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field
 from enum import StrEnum
@@ -42,11 +38,19 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 if TYPE_CHECKING:
-    from b23d.config import ModelConfig
-    from b23d.data.sample import PairSample
-    from b23d.model.outputs import B23DOutput
+    pass
 
-ATLAS_VERSION = 1  # of the per-pair cache files and the JSON; bump when a measurement changes
+from viz.atlas_measure import (  # noqa: F401 -- the measurement half, re-exported
+    ATLAS_VERSION,
+    CheckpointMeasurements,
+    MeasurementCache,
+    PairMeasurement,
+    default_cache_dir,
+    match_variances,
+    measure_checkpoint,
+    measure_pair,
+    run_key,
+)
 
 
 class Stage(StrEnum):
@@ -100,108 +104,6 @@ def _option(name: str) -> str:
     return "--" + name.replace("_", "-")
 
 
-# ----------------------------------------------------------------------------- measurement of one pair
-
-
-@dataclass(frozen=True)
-class PairMeasurement:
-    """Everything the atlas needs of one pair under one checkpoint; no threshold applied (cached)."""
-
-    index: int  # position in the split's metadata
-    scene: str
-    image_file: str
-    overlap_patches: int  # finest-grid image patches with a ground-truth partner patch (overlap > 0)
-    grid_patches: int  # finest-grid image patches in all
-    patch_inlier_ratio: float  # PIR of the coarse matches (0 without matches)
-    inlier_ratio: float  # IR of the fine matches (0 without matches)
-    fine_matches: int
-    correct_matches: int  # fine matches that are IR inliers
-    ransac_inliers: int  # PnP + RANSAC inliers of the final pose (0 when it failed)
-    pose_success: bool
-    registered: bool  # RMSE < 0.1 m
-    rmse: float | None  # metres; None without a pose
-    rre: float | None  # degrees; None without a pose
-    rte: float | None  # metres; None without a pose
-    match_variances: tuple[float, ...] = ()  # (K,) variance of each coarse match's image patch; empty: none
-    match_scales: tuple[int, ...] = ()  # (K,) scale of each coarse match's image patch
-    match_correct: tuple[bool, ...] = ()  # (K,) the coarse match is a ground-truth patch pair
-
-    @property
-    def overlap_fraction(self) -> float:
-        return self.overlap_patches / self.grid_patches if self.grid_patches else 0.0
-
-    @property
-    def mean_variance(self) -> float | None:
-        """Mean variance of the matched image patches (channel mean, each on its own scale's map)."""
-        return float(np.mean(self.match_variances)) if self.match_variances else None
-
-    def to_dict(self) -> dict[str, Any]:
-        return dataclasses.asdict(self)
-
-    @classmethod
-    def from_dict(cls, values: dict[str, Any]) -> PairMeasurement:
-        values = dict(values)
-        values["match_variances"] = tuple(float(v) for v in values.get("match_variances", ()))
-        values["match_scales"] = tuple(int(v) for v in values.get("match_scales", ()))
-        values["match_correct"] = tuple(bool(v) for v in values.get("match_correct", ()))
-        return cls(**values)
-
-
-def _finite_or_none(value: float) -> float | None:
-    return float(value) if math.isfinite(value) else None
-
-
-def match_variances(output: B23DOutput) -> tuple[np.ndarray, np.ndarray] | None:
-    """(K,) variance of each coarse match's image patch on its scale's map and (K,) that scale, or None
-    when a matched scale has no uncertainty layer (the BL and M1 ablations have none at all)."""
-    coarse, layout = output.coarse, output.layout
-    scales = coarse.scales.cpu().numpy()
-    tokens = coarse.image_indices.cpu().numpy()
-    variance = np.full(len(tokens), np.nan)
-    for scale, maps in enumerate(output.variance_maps):
-        at = scales == scale
-        if maps is None:
-            if at.any():
-                return None
-            continue
-        variance[at] = maps.detach().cpu().numpy().ravel()[tokens[at] - layout.offsets[scale]]
-    return variance, scales
-
-
-def measure_pair(sample: PairSample, output: B23DOutput, config: ModelConfig) -> PairMeasurement:
-    """The atlas's measurement of one pair from the model's ``output`` and the sample's ground truth."""
-    from viz.correctness import evaluate_matches
-
-    judged = evaluate_matches(sample, output, config)
-    metrics = judged.metrics
-    layout = output.layout
-    targets = judged.patch_targets
-    finest = targets.image_indices[targets.overlaps > 0].cpu().numpy()
-    finest = finest[finest < layout.offsets[1]]
-    estimate = output.pose_estimate
-    variances = match_variances(output)
-    return PairMeasurement(
-        index=int(sample.index),
-        scene=str(sample.scene_name),
-        image_file=str(sample.image_file),
-        overlap_patches=int(len(np.unique(finest))),
-        grid_patches=int(layout.offsets[1]),
-        patch_inlier_ratio=float(metrics.patch_inlier_ratio or 0.0),
-        inlier_ratio=float(metrics.inlier_ratio),
-        fine_matches=int(metrics.num_correspondences),
-        correct_matches=int(judged.fine_correct.sum()),
-        ransac_inliers=0 if estimate is None or not estimate.success else int(estimate.num_inliers),
-        pose_success=bool(metrics.pose_success),
-        registered=bool(metrics.registered),
-        rmse=_finite_or_none(metrics.rmse),
-        rre=_finite_or_none(metrics.rre),
-        rte=_finite_or_none(metrics.rte),
-        match_variances=() if variances is None else tuple(float(v) for v in variances[0]),
-        match_scales=tuple(int(s) for s in output.coarse.scales.cpu().numpy()),
-        match_correct=tuple(bool(c) for c in judged.coarse_correct),
-    )
-
-
 def classify(pair: PairMeasurement, thresholds: AtlasThresholds = AtlasThresholds()) -> Stage:
     """The first stage ``pair`` failed under ``thresholds``, or :attr:`Stage.REGISTERED`."""
     if pair.registered:
@@ -216,135 +118,6 @@ def classify(pair: PairMeasurement, thresholds: AtlasThresholds = AtlasThreshold
     ):
         return Stage.FINE
     return Stage.POSE
-
-
-# ----------------------------------------------------------------------------- the per-pair cache
-
-
-def default_cache_dir() -> Path:
-    """``$XDG_CACHE_HOME/b23d/atlas`` (``~/.cache/b23d/atlas``)."""
-    return Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "b23d" / "atlas"
-
-
-def run_key(checkpoint_sha256: str, data: Path, split: str, metadata_sha256: str, overrides: dict) -> str:
-    """Content hash of everything a checkpoint's measurements on a split depend on."""
-    fields = {
-        "version": ATLAS_VERSION,
-        "checkpoint": checkpoint_sha256,
-        "overrides": overrides,
-        "metadata": metadata_sha256,
-        "data": str(Path(data).resolve()),
-        "split": split,
-    }
-    return hashlib.sha256(json.dumps(fields, sort_keys=True).encode()).hexdigest()
-
-
-class MeasurementCache:
-    """Per-pair measurements as JSON under ``<folder>/<run key>/<index>.json``, written atomically; an
-    unreadable file, or one of another version, is a miss."""
-
-    def __init__(self, folder: str | Path) -> None:
-        self.folder = Path(folder)
-
-    def path(self, key: str, index: int) -> Path:
-        return self.folder / key[:32] / f"{index:05d}.json"
-
-    def load(self, key: str, index: int) -> PairMeasurement | None:
-        path = self.path(key, index)
-        try:
-            payload = json.loads(path.read_text(encoding="utf-8"))
-            if payload.get("version") != ATLAS_VERSION or payload.get("key") != key:
-                return None
-            return PairMeasurement.from_dict(payload["pair"])
-        except (OSError, ValueError, KeyError, TypeError):
-            return None
-
-    def save(self, key: str, pair: PairMeasurement) -> Path:
-        from b23d.fileio import atomic_write_text
-
-        payload = {"version": ATLAS_VERSION, "key": key, "pair": pair.to_dict()}
-        return atomic_write_text(self.path(key, pair.index), json.dumps(payload))
-
-
-# ----------------------------------------------------------------------------- one checkpoint on a split
-
-
-@dataclass
-class CheckpointMeasurements:
-    """A checkpoint's measurements on every pair of a split, in split order."""
-
-    checkpoint: str
-    label: str  # "<run> step N"
-    sha256: str
-    step: int
-    ablation: str
-    pairs: list[PairMeasurement]
-    computed: int = 0  # pairs the model ran on in this call (the rest came from the cache)
-
-
-def measure_checkpoint(
-    checkpoint: str | Path,
-    data: str | Path,
-    split: str = "test",
-    *,
-    cache: MeasurementCache | None = None,
-    device: str = "cpu",
-    limit: int | None = None,
-    overrides: dict[str, Any] | None = None,
-    progress: bool = True,
-    on_pair: Callable[[int, int], None] | None = None,
-) -> CheckpointMeasurements:
-    """Measure every pair of ``split`` (the first ``limit``) under ``checkpoint``; cached pairs are read
-    back, and the model is loaded only when a pair is missing. ``on_pair(done, count)`` follows the
-    progress (for a background job; ``progress`` is the terminal's bar)."""
-    from tqdm import tqdm
-
-    from b23d.checkpoint import load_checkpoint
-    from b23d.data import PairDataset
-    from viz.checkpoints import checkpoint_label, file_sha256, pick_device
-
-    checkpoint = Path(checkpoint)
-    overrides = dict(overrides or {})
-    header = load_checkpoint(checkpoint)  # config and step; the model is built only for a cache miss
-    config = header.config
-    dataset = PairDataset(
-        data, split, image_size=config.image_size, max_points=config.point_backbone.max_points
-    )
-    if len(dataset) == 0:
-        raise ValueError(f"--data: {data}: split {split!r} has no pairs")
-    digest = file_sha256(checkpoint)
-    key = run_key(digest, Path(data), split, file_sha256(dataset.metadata_file), overrides)
-    count = len(dataset) if limit is None else min(limit, len(dataset))
-    model = None
-    pairs: list[PairMeasurement] = []
-    computed = 0
-    label = checkpoint_label(checkpoint, header.step)
-    for index in tqdm(range(count), desc=f"atlas {label}", disable=not progress, dynamic_ncols=True):
-        pair = cache.load(key, index) if cache is not None else None
-        if pair is None:
-            if model is None:
-                from b23d.checkpoint import model_from_checkpoint
-
-                model, loaded = model_from_checkpoint(checkpoint, pick_device(device), overrides)
-                config = loaded.config
-            sample = dataset[index]
-            output = model.predict(sample.to(next(model.parameters()).device))
-            pair = measure_pair(sample, output.cpu(), config)
-            computed += 1
-            if cache is not None:
-                cache.save(key, pair)
-        pairs.append(pair)
-        if on_pair is not None:
-            on_pair(len(pairs), count)
-    return CheckpointMeasurements(
-        checkpoint=str(checkpoint),
-        label=label,
-        sha256=digest,
-        step=header.step,
-        ablation=config.ablation,
-        pairs=pairs,
-        computed=computed,
-    )
 
 
 # ----------------------------------------------------------------------------- the atlas of a checkpoint
@@ -683,131 +456,6 @@ def format_atlas(atlas: Atlas) -> str:
             f"unchanged {t.unchanged}"
         )
     return "\n".join(lines[1:])
-
-
-# ----------------------------------------------------------------------------- command line
-
-_DEFAULTS = AtlasThresholds()
-
-
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument(
-        "--checkpoint",
-        required=True,
-        nargs="+",
-        type=Path,
-        metavar="CK",
-        help="one checkpoint (.pt or .safetensors), or two to compare (the transition goes first -> second)",
-    )
-    parser.add_argument(
-        "--data", required=True, type=Path, metavar="ROOT", help="prepared data root (metadata/, data/)"
-    )
-    parser.add_argument("--split", default="test", metavar="NAME", help="split to classify (default test)")
-    parser.add_argument("--out", type=Path, default=None, metavar="FILE", help="write the atlas as JSON")
-    parser.add_argument(
-        "--cache",
-        type=Path,
-        default=None,
-        metavar="DIR",
-        help="per-pair measurement cache (default ~/.cache/b23d/atlas)",
-    )
-    parser.add_argument("--no-cache", action="store_true", help="measure every pair, keep nothing")
-    parser.add_argument("--device", default="cpu", help="cpu, cuda, ... or auto")
-    parser.add_argument("--limit", type=int, default=None, metavar="N", help="only the first N pairs")
-    parser.add_argument(
-        "--override",
-        action="append",
-        default=[],
-        metavar="SECTION__FIELD=VALUE",
-        help="change an inference setting, e.g. matching__fine_min_similarity=0 (JSON values)",
-    )
-    parser.add_argument(
-        "--min-overlap-fraction",
-        metavar="F",
-        type=float,
-        default=_DEFAULTS.min_overlap_fraction,
-        help="no_overlap below this share of finest-grid image patches with a ground-truth partner "
-        f"(default {_DEFAULTS.min_overlap_fraction})",
-    )
-    parser.add_argument(
-        "--min-patch-inlier-ratio",
-        metavar="F",
-        type=float,
-        default=_DEFAULTS.min_patch_inlier_ratio,
-        help=f"coarse below this patch inlier ratio (default {_DEFAULTS.min_patch_inlier_ratio})",
-    )
-    parser.add_argument(
-        "--min-inlier-ratio",
-        metavar="F",
-        type=float,
-        default=_DEFAULTS.min_inlier_ratio,
-        help=f"fine below this fine inlier ratio (default {_DEFAULTS.min_inlier_ratio})",
-    )
-    parser.add_argument(
-        "--min-correct-matches",
-        metavar="N",
-        type=int,
-        default=_DEFAULTS.min_correct_matches,
-        help=f"fine below this many correct fine matches (default {_DEFAULTS.min_correct_matches})",
-    )
-    parser.add_argument("--no-progress", action="store_true")
-
-
-def main(args: argparse.Namespace) -> int:
-    from b23d.checkpoint import load_checkpoint
-    from b23d.config import parse_overrides
-    from b23d.data.dataset import metadata_path
-
-    # Every input is checked before the first pair runs, so a mistake costs no time.
-    thresholds = AtlasThresholds(
-        min_overlap_fraction=args.min_overlap_fraction,
-        min_patch_inlier_ratio=args.min_patch_inlier_ratio,
-        min_inlier_ratio=args.min_inlier_ratio,
-        min_correct_matches=args.min_correct_matches,
-    )
-    if len(args.checkpoint) > 2:
-        raise ValueError(f"--checkpoint: give one or two checkpoints, got {len(args.checkpoint)}")
-    for path in args.checkpoint:
-        if not path.is_file():
-            raise ValueError(f"--checkpoint: {path} not found")
-        load_checkpoint(path)  # an unreadable one raises CheckpointError (a ValueError) with its one line
-    if not (args.data / "metadata").is_dir():
-        raise ValueError(f"--data: {args.data} is not a prepared root (no metadata/ folder)")
-    try:
-        metadata_path(args.data, args.split)
-    except FileNotFoundError:
-        folder = args.data / "metadata"
-        known = sorted({p.name.removesuffix(".pkl").removesuffix("-full") for p in folder.glob("*.pkl")})
-        raise ValueError(
-            f"--split: no split {args.split!r} in {folder} (it has: {', '.join(known) or 'none'})"
-        ) from None
-    if args.limit is not None and args.limit <= 0:
-        raise ValueError(f"--limit must be positive, got {args.limit}")
-    if args.out is not None and args.out.is_dir():
-        raise ValueError(f"--out: {args.out} is a folder; give a file name such as atlas.json")
-    cache = None if args.no_cache else MeasurementCache(args.cache or default_cache_dir())
-
-    def report(measured: CheckpointMeasurements) -> None:
-        reused = len(measured.pairs) - measured.computed
-        print(f"{measured.label}: {measured.computed} pairs measured, {reused} from the cache")
-
-    atlas = build_atlas(
-        args.checkpoint,
-        args.data,
-        args.split,
-        thresholds,
-        cache=cache,
-        device=args.device,
-        limit=args.limit,
-        overrides=parse_overrides(args.override),
-        progress=not args.no_progress,
-        on_measured=report,
-    )
-    print(format_atlas(atlas))
-    if args.out is not None:
-        atlas.write(args.out)
-        print(f"wrote {args.out}")
-    return 0
 
 
 __all__ = [
