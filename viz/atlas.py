@@ -301,7 +301,8 @@ def measure_checkpoint(
 
     from b23d.checkpoint import load_checkpoint
     from b23d.data import PairDataset
-    from viz.checkpoints import checkpoint_label, file_sha256, pick_device
+    from b23d.device import pick_device
+    from viz.checkpoints import checkpoint_label, file_sha256
 
     checkpoint = Path(checkpoint)
     overrides = dict(overrides or {})

@@ -9,6 +9,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
+from viz.app.atlas_tab import AtlasPanel
 from viz.app.panels import GapPanel, ImagePanel, MetricsPanel, ScorePanel, stage_markdown
 from viz.app.state import COLOR_MODES, COMPARE_LAYOUTS
 from viz.stages import VIEW_MARKS, VIEW_STAGES
@@ -54,6 +55,7 @@ class Panels:
     scores: ScorePanel
     gap: GapPanel
     metrics: MetricsPanel
+    atlas: AtlasPanel
 
 
 def build_gui(gui: viser.GuiApi, names: list[str], checkpoint_text: str) -> tuple[Controls, Panels]:
@@ -94,6 +96,8 @@ def build_gui(gui: viser.GuiApi, names: list[str], checkpoint_text: str) -> tupl
         gap = GapPanel(gui)
     with inspector.add_tab("Metrics"):
         metrics = MetricsPanel(gui)
+    with inspector.add_tab("Atlas"):
+        atlas = AtlasPanel(gui)
     inspector.dock_left()
     inspector.set_width(INSPECTOR_WIDTH)
     gui.main_panel.dock_right()
@@ -102,7 +106,7 @@ def build_gui(gui: viser.GuiApi, names: list[str], checkpoint_text: str) -> tupl
         stage_text, color, scale, look_through, reset_view, clear_selection, compare, compare_layout,
         compare_show, record, record_text,
     )  # fmt: skip
-    return controls, Panels(image, scores, gap, metrics)
+    return controls, Panels(image, scores, gap, metrics, atlas)
 
 
 __all__ = ["INSPECTOR_WIDTH", "NEXT", "NO_COMPARISON", "PREVIOUS", "Controls", "Panels", "build_gui"]

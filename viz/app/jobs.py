@@ -145,6 +145,38 @@ class Jobs:
             trace = probe.trace(checkpoint=source.name, step=loaded.step)
         return trace, self._key(digest, pair)
 
+    def measure(self, checkpoint: int, pair: int, atlas_cache, progress: Progress | None = None):
+        """(digest, :class:`viz.atlas.PairMeasurement`) of ``pair`` under ``checkpoint`` for the Atlas tab:
+        from ``atlas_cache`` (a :class:`viz.atlas.MeasurementCache`, keyed as ``python -m viz atlas``
+        keys it), else measured with the model kept for the checkpoint's content and cached."""
+        progress = progress or _no_progress
+        from viz.atlas import measure_pair
+
+        source = self.sources.checkpoints[checkpoint]
+        digest = self._digest(source)
+        if atlas_cache is not None and (hit := atlas_cache.load(self._atlas_key(digest), pair)) is not None:
+            return digest, hit
+        self._configure()
+        progress(0.1, f"loading {source.name}")
+        model, _, digest = self._model(source)
+        dataset = self._dataset(model.config)
+        if not 0 <= pair < len(dataset):
+            raise ValueError(f"pair {pair}: the {self.sources.split} split has {len(dataset)} pairs")
+        sample = dataset[pair]
+        progress(0.3, f"running pair {pair}")
+        output = model.predict(sample.to(next(model.parameters()).device))
+        measured = measure_pair(sample, output.cpu(), model.config)
+        if atlas_cache is not None:
+            atlas_cache.save(self._atlas_key(digest), measured)  # under the digest of the bytes it ran
+        return digest, measured
+
+    def _atlas_key(self, digest: str) -> str:
+        from b23d.data.dataset import metadata_path
+        from viz.atlas import run_key
+
+        metadata = self.cache.file_digest(metadata_path(Path(self.sources.data), self.sources.split))
+        return run_key(digest, Path(self.sources.data), self.sources.split, metadata, {})
+
     # ------------------------------------------------------------------------------ modality gap
 
     def gap(self, checkpoint: int, progress: Progress | None = None):

@@ -15,6 +15,7 @@ from collections import OrderedDict
 from collections.abc import Callable
 from typing import TYPE_CHECKING, Any, Protocol
 
+from viz.app.atlas_results import SharedAtlas
 from viz.app.jobs import Jobs, PairEntry
 from viz.app.scene import TraceGeometry
 from viz.app.worker import BACKGROUND, INTERACTIVE, Worker
@@ -32,6 +33,7 @@ class Listener(Protocol):
     def trace_arrived(self, checkpoint: int, pair: int) -> None: ...
     def metrics_changed(self) -> None: ...
     def gap_changed(self) -> None: ...
+    def atlas_changed(self) -> None: ...
     def wanted(self) -> set[tuple[int, int]]: ...
 
 
@@ -69,6 +71,7 @@ class SharedResults:
         self.first_ready = threading.Event()  # set once a trace is ready to draw
         self._saves = itertools.count()
         self._demo_pairs_wanted = demo_pairs
+        self.atlas = SharedAtlas(self)  # the Atlas tab's, per checkpoint content
 
     # ------------------------------------------------------------------------------------ pairs
 
@@ -157,11 +160,13 @@ class SharedResults:
     # ------------------------------------------------------------------------------- background
 
     def queue_background(self, checkpoint: int, gap_all: bool = False) -> None:
-        """Fill in behind the current pair: this checkpoint's gap, its demo-set metrics, the others' gaps."""
+        """Fill in behind the current pair: this checkpoint's gap, demo-set metrics and atlas, the others'
+        gaps."""
         if not self.background or not self.pairs:
             return
         self.request_gap(checkpoint)
         self.request_demo(checkpoint)
+        self.atlas.request(checkpoint)
         if gap_all:
             for other in range(len(self.names)):
                 self.request_gap(other)

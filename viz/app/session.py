@@ -101,6 +101,7 @@ class Session:
         c.compare_layout.on_update(lambda _: self._guarded(self._on_compare))
         c.compare_show.on_click(lambda event: self._guarded(self._on_compare_show, event.target.value))
         c.record.on_click(lambda _: self._guarded(self.write_recording))
+        self.panels.atlas.wire(self._guarded, self.open_pair, self.request_atlas)
 
     def _guarded(self, action: Callable, *args: Any) -> None:
         """Run a GUI action under the lock; an unexpected error becomes a message, not a dead app."""
@@ -135,6 +136,7 @@ class Session:
         self._refresh()
         self.results.queue_background(index)
         self.gap_changed()
+        self.atlas_changed()
 
     def _on_stage(self) -> None:
         start = time.perf_counter()
@@ -160,8 +162,11 @@ class Session:
         self.state.compare = None if value == NO_COMPARISON else self.names.index(value)
         self.state.compare_layout = self.controls.compare_layout.value
         self.controls.compare_show.visible = self.state.compare is not None and not self._side_by_side
+        if self.state.compare is not None and self.results.background:
+            self.results.atlas.request(self.state.compare)
         self._refresh()
         self._frame()
+        self.atlas_changed()
 
     def _on_compare_show(self, which: str) -> None:
         self.state.show_second = which == "B"
@@ -228,6 +233,19 @@ class Session:
                     client.camera.look_at = view.look_at
                     client.camera.up_direction = view.up
 
+    def open_pair(self, pair: int, stage: str) -> None:
+        """Show ``pair`` at the stepper stage named ``stage``, as a row of the Atlas tab opens it."""
+        with self.lock:
+            self.controls.pair.value = self.results.pairs[pair].label  # runs _on_pair
+            self.set_stage(VIEW_STAGES.index(stage))
+
+    def request_atlas(self) -> None:
+        """Measure the failure atlas of the checkpoints on screen in the background (the tab's button)."""
+        with self.lock:
+            for checkpoint in self.state.slots:
+                self.results.atlas.request(checkpoint)
+            self.atlas_changed()
+
     def write_recording(self) -> None:
         """Write the current pair's Rerun recording (checkpoint A) in the background; say how to open it."""
         with self.lock:
@@ -271,6 +289,7 @@ class Session:
         self.controls.pair.disabled = False
         self._message(f"{len(labels)} pairs in {self.sources.data} ({self.sources.split}).")
         self._refresh()
+        self.atlas_changed()
 
     def trace_arrived(self, checkpoint: int, pair: int) -> None:
         if self._closed or pair != self.state.pair or checkpoint not in self.state.slots:
@@ -300,6 +319,10 @@ class Session:
         if not self._closed:
             r = self.results
             self.panels.gap.show(r.gap, self.names, self.state.checkpoint, r.gap_errors)
+
+    def atlas_changed(self) -> None:
+        if not self._closed:
+            self.panels.atlas.show(self.results.atlas.view(self.state.slots))
 
     def worker_status(self, status: WorkerStatus) -> None:
         if self._closed:

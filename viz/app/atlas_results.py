@@ -1,0 +1,177 @@
+"""The failure atlas every tab's Atlas tab shows, computed once per checkpoint content and shared.
+
+Each pair is one background job (:meth:`viz.app.jobs.Jobs.measure`), so a pair the user asks for
+overtakes the atlas as it does the demo-set metrics. Measurements are kept by the SHA-256 of the
+checkpoint bytes they came from: two checkpoint entries with the same bytes are measured once, and a
+checkpoint replaced on disk is measured again. On disk they sit under the app's cache (``atlas/``) in the
+format and keys of ``python -m viz atlas``'s cache. Once every pair of a checkpoint has run, its
+:class:`viz.atlas.CheckpointAtlas` is built with the default thresholds (docs/ATLAS.md). Methods run
+under the app's lock, as :class:`viz.app.results.SharedResults`'s do.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
+
+from viz.app.worker import BACKGROUND
+from viz.atlas import AtlasThresholds, CheckpointAtlas, CheckpointMeasurements, MeasurementCache, Transition
+
+if TYPE_CHECKING:
+    from concurrent.futures import Future
+
+    from viz.app.results import SharedResults
+    from viz.atlas import PairMeasurement
+
+
+@dataclass
+class AtlasProgress:
+    """How far one checkpoint's atlas is."""
+
+    name: str
+    total: int  # pairs in the split
+    done: int = 0
+    failed: int = 0
+    error: str | None = None  # the first failure's message
+    atlas: CheckpointAtlas | None = None  # once every pair has run (built from the pairs that did)
+
+    @property
+    def finished(self) -> bool:
+        return self.done + self.failed >= self.total
+
+
+@dataclass
+class AtlasView:
+    """What one session's Atlas tab shows: its checkpoints on screen (A, then B when comparing)."""
+
+    slots: list[AtlasProgress]
+    requested: bool  # whether every slot's atlas has been asked for
+    transition: Transition | None = None  # A -> B, when both are complete
+
+
+@dataclass
+class _Run:
+    """The measurements of one checkpoint content, by pair."""
+
+    pairs: dict[int, PairMeasurement] = field(default_factory=dict)
+    errors: dict[int, str] = field(default_factory=dict)
+    atlas: CheckpointAtlas | None = None
+
+
+class SharedAtlas:
+    """The atlas of each checkpoint on the app's split, for every session."""
+
+    def __init__(self, results: SharedResults, thresholds: AtlasThresholds | None = None) -> None:
+        self.results = results
+        self.thresholds = thresholds or AtlasThresholds()  # read when a checkpoint's atlas is built
+        cache = results.jobs.cache
+        self.cache = None if cache.in_memory else MeasurementCache(cache.folder / "atlas")
+        self.digests: dict[int, str] = {}  # checkpoint -> digest its latest measurement came from
+        self.runs: dict[str, _Run] = {}  # by digest
+        self.requested: set[int] = set()
+        self.errors: dict[int, dict[int, str]] = {}  # checkpoint -> pair -> message, before any digest
+        self._requests: dict[tuple, Future] = {}
+
+    def request(self, checkpoint: int) -> None:
+        """Measure every pair of the split under ``checkpoint`` in the background (idempotent)."""
+        results = self.results
+        if not results.pairs:
+            return
+        self.requested.add(checkpoint)
+        run = self._run(checkpoint)
+        for entry in results.pairs:
+            pair = entry.index
+            if run is not None and (pair in run.pairs or pair in run.errors):
+                continue
+            if pair in self.errors.get(checkpoint, {}):
+                continue
+            key = ("atlas", checkpoint, pair)
+            future = results.worker.submit(
+                f"atlas of {results.names[checkpoint]}, pair {pair}",
+                lambda progress, pair=pair: results.jobs.measure(checkpoint, pair, self.cache, progress),
+                priority=BACKGROUND,
+                key=key,
+            )
+            if self._requests.get(key) is not future:  # one done callback however often it is asked for
+                self._requests[key] = future
+                future.add_done_callback(lambda future, pair=pair: self._done(checkpoint, pair, future))
+
+    def progress(self, checkpoint: int) -> AtlasProgress:
+        run = self._run(checkpoint)
+        early = self.errors.get(checkpoint, {})
+        failures = {**early, **(run.errors if run else {})}
+        return AtlasProgress(
+            name=self.results.names[checkpoint],
+            total=len(self.results.pairs),
+            done=len(run.pairs) if run else 0,
+            failed=len(failures),
+            error=next(iter(failures.values()), None),
+            atlas=run.atlas if run else None,
+        )
+
+    def view(self, checkpoints: tuple[int, ...]) -> AtlasView:
+        """The Atlas tab's content for the checkpoints a session shows."""
+        from viz.atlas import transition
+
+        slots = [self.progress(c) for c in checkpoints]
+        atlases = [s.atlas for s in slots]
+        both = len(atlases) == 2 and all(a is not None for a in atlases)
+        same_pairs = both and atlases[0].stages().keys() == atlases[1].stages().keys()
+        return AtlasView(
+            slots=slots,
+            requested=all(c in self.requested for c in checkpoints),
+            transition=transition(*atlases) if same_pairs else None,
+        )
+
+    # --------------------------------------------------------------------------------- internals
+
+    def _run(self, checkpoint: int) -> _Run | None:
+        digest = self.digests.get(checkpoint)
+        return None if digest is None else self.runs.get(digest)
+
+    def _done(self, checkpoint: int, pair: int, future: Future) -> None:
+        if future.cancelled():
+            return
+        from viz.app.results import one_line
+
+        results = self.results
+        with results.lock:
+            self._requests.pop(("atlas", checkpoint, pair), None)
+            error = future.exception()
+            if error is not None:
+                message = f"{results.names[checkpoint]}, pair {pair}: {one_line(error)}"
+                run = self._run(checkpoint)
+                (run.errors if run is not None else self.errors.setdefault(checkpoint, {}))[pair] = message
+            else:
+                digest, measured = future.result()
+                replaced = self.digests.get(checkpoint) not in (None, digest)
+                self.digests[checkpoint] = digest
+                self.errors.pop(checkpoint, None)
+                self.runs.setdefault(digest, _Run()).pairs[pair] = measured
+                if replaced:  # the file changed under the app: the pairs measured before run again
+                    self.request(checkpoint)
+            self._build(checkpoint)
+            for listener in list(results.listeners):
+                listener.atlas_changed()
+
+    def _build(self, checkpoint: int) -> None:
+        """The checkpoint's atlas, once every pair of the split has run (or failed)."""
+        from viz.atlas import build_checkpoint_atlas
+
+        run, digest = self._run(checkpoint), self.digests.get(checkpoint)
+        total = len(self.results.pairs)
+        if run is None or run.atlas is not None or not run.pairs or len(run.pairs) + len(run.errors) < total:
+            return
+        source = self.results.jobs.sources.checkpoints[checkpoint]
+        measured = CheckpointMeasurements(
+            checkpoint=str(source.path),
+            label=source.name,
+            sha256=digest,
+            step=source.step or 0,
+            ablation=source.ablation or "",
+            pairs=[run.pairs[p] for p in sorted(run.pairs)],
+        )
+        run.atlas = build_checkpoint_atlas(measured, self.thresholds)
+
+
+__all__ = ["AtlasProgress", "AtlasView", "SharedAtlas"]
