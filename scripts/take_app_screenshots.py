@@ -2,6 +2,7 @@
 
     .venv/bin/python scripts/take_app_screenshots.py                 # assets/ -> docs/img/app-*.jpg
     .venv/bin/python scripts/take_app_screenshots.py --assets DIR --out DIR --checkpoint trained
+    .venv/bin/python scripts/take_app_screenshots.py --only app-atlas.jpg   # one shot only
 
 The app runs in this process (as the browser test drives it); its state is set through the same public
 actions the controls call, and Chromium only renders the page, so every picture shows exactly the state
@@ -35,7 +36,8 @@ SHOTS = (
     ("app-patch-click.jpg", STAGE["coarse"], "Scores", False, True),
     ("app-modality-gap.jpg", STAGE["variance"], "Gap", False, False),
     ("app-metrics.jpg", STAGE["fine"], "Metrics", False, False),
-    ("app-compare.jpg", STAGE["fine"], "Image", True, False),  # last: the status line then names B
+    ("app-compare.jpg", STAGE["fine"], "Image", True, False),  # last but one: the status line names B
+    ("app-atlas.jpg", STAGE["coarse"], "Atlas", True, False),  # comparing: with the transition matrix
 )
 
 
@@ -53,7 +55,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--compare", default="untrained", help="manifest name of checkpoint B")
     parser.add_argument("--pair", type=int, default=0, help="index of the pair in the split")
     parser.add_argument("--quality", type=int, default=85, help="JPEG quality")
+    parser.add_argument("--only", nargs="+", metavar="FILE", help="only these shots, e.g. app-atlas.jpg")
     args = parser.parse_args(argv)
+    shots = [shot for shot in SHOTS if args.only is None or shot[0] in args.only]
+    if not shots:
+        parser.error(f"--only: none of {args.only} is a shot ({', '.join(shot[0] for shot in SHOTS)})")
     if not CHROMIUM.is_file():
         parser.error(f"{CHROMIUM} not found: `bash setup.sh --dev` installs Debian's chromium")
     sources = read_manifest(args.assets)
@@ -89,11 +95,11 @@ def main(argv: list[str] | None = None) -> int:
                 with app.lock:
                     for index in range(len(names)):  # the Metrics tab's demo-set table, every checkpoint
                         app.results.request_demo(index)
-                # The background jobs (demo-set metrics, every checkpoint's modality gap) fill the Gap and
-                # Metrics tabs; wait for them so those shots are complete.
+                # The background jobs (demo-set metrics, every checkpoint's modality gap, the atlas) fill
+                # the Gap, Metrics and Atlas tabs; wait for them so those shots are complete.
                 if not app.wait_idle(1800):
                     raise SystemExit("take_app_screenshots: the app's jobs did not finish in 30 minutes")
-                for file, stage, tab, compare, click in SHOTS:
+                for file, stage, tab, compare, click in shots:
                     controls.compare.value = args.compare if compare else NO_COMPARISON
                     app.wait_idle(600)
                     view.select_pixel(None)
@@ -105,6 +111,8 @@ def main(argv: list[str] | None = None) -> int:
                     else:
                         view.reset_view()
                     page.get_by_role("tab", name=tab).click()
+                    if tab == "Atlas":
+                        view.panels.atlas.sort.value = "class (pipeline order)"
                     _dismiss_notifications(page)
                     settled_shot(page.locator("canvas").first, None)  # the 3D view has drawn
                     shot = decode(page.screenshot())

@@ -15,9 +15,12 @@ import pytest
 from tests.support.app import GOOD, OTHER, options
 from tests.support.browser import CHROMIUM, CHROMIUM_ARGS, VIEWPORT, changed, settled_shot, wait
 from viz.app.assets import read_manifest
+from viz.app.atlas_tab import row_label
 from viz.app.controls import NEXT
 from viz.app.server import App
 from viz.app.state import token_at
+from viz.atlas import STEPPER_STAGE
+from viz.stages import VIEW_STAGES
 
 pytest_plugins = ["tests.support.viz"]
 
@@ -139,6 +142,27 @@ def test_two_tabs_keep_their_own_views(served, browser, tmp_path):
         first.close()
         second.close()
     wait(lambda: one not in app.sessions.values() and two not in app.sessions.values(), 30, "tabs gone")
+
+
+def test_atlas_tab_opens_a_pair_at_its_failing_stage(served, browser, tmp_path):
+    app = served
+    page, session, _ = _open(browser, app)
+    try:
+        page.get_by_role("tab", name="Atlas").click()
+        page.get_by_role("button", name="Compute the atlas of the checkpoints on screen").click()
+        tab = session.panels.atlas
+        wait(lambda: tab.rows and app.wait_idle(0.1), 180, "the atlas on the server")
+        page.get_by_text(f"{len(tab.rows)} of {len(tab.rows)} pairs").wait_for(timeout=30_000)
+        row = next(r for r in reversed(tab.rows) if r.index != session.state.pair)
+        page.get_by_label("Open pair").click()
+        page.get_by_role("option", name=row_label(row), exact=True).click()
+        stage = VIEW_STAGES.index(STEPPER_STAGE[row.stage])
+        wait(lambda: (session.state.pair, session.state.stage) == (row.index, stage), 30, "the row opened")
+        wait(lambda: app.wait_idle(0.1), 60, "its trace")
+        assert session.shown[0].geometry.trace.sample.index == row.index
+        page.screenshot(path=str(tmp_path / "atlas.png"))
+    finally:
+        page.close()
 
 
 def test_a_token_gates_every_tab(demo_assets, browser, tmp_path):

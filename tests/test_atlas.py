@@ -28,7 +28,7 @@ from viz.atlas import (
     transition,
 )
 
-pytest_plugins = ["tests.viz_support"]
+pytest_plugins = ["tests.support.viz"]
 
 ROOT = Path(__file__).resolve().parents[1]
 ASSETS = ROOT / "assets"

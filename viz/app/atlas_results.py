@@ -37,7 +37,7 @@ class AtlasProgress:
 
     @property
     def finished(self) -> bool:
-        return self.done + self.failed >= self.total
+        return self.total > 0 and self.done + self.failed >= self.total
 
 
 @dataclass

@@ -62,8 +62,8 @@ class AtlasPanel:
         self.compute = gui.add_button("Compute the atlas of the checkpoints on screen")
         self.progress = gui.add_progress_bar(0.0, visible=False)
         self.status = gui.add_markdown("")
-        self.counts = gui.add_plotly(_empty_figure("pairs per class"), aspect=1.4)
-        self.transition = gui.add_plotly(_empty_figure("transition A -> B"), aspect=1.2, visible=False)
+        self.counts = gui.add_plotly(_empty_figure("pairs per class"), aspect=0.6)
+        self.transition = gui.add_plotly(_empty_figure("transition A -> B"), aspect=0.8, visible=False)
         self.transition_text = gui.add_markdown("", visible=False)
         self.sort = gui.add_dropdown("Sort by", tuple(SORTS))
         self.filter = gui.add_dropdown("Show", (ALL, *CLASSES))
@@ -114,8 +114,10 @@ class AtlasPanel:
             state = "done" if s.atlas is not None else f"{s.done} / {s.total} pairs measured"
             if s.finished and s.atlas is None:
                 state = "no pair could be measured"
+            elif s.total == 0:
+                state = "waiting for the pair list"
             lines.append(f"{prefix}**{s.name}**: {state}{failed}")
-            if not s.finished:
+            if s.total and not s.finished:
                 running.append((s.done + s.failed) / max(s.total, 1))
         self.status.content = "  \n".join(lines)
         self.progress.visible = bool(running) and bool(self.view and self.view.requested)
