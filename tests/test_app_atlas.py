@@ -9,6 +9,7 @@ numbers.
 from __future__ import annotations
 
 import dataclasses
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -192,3 +193,30 @@ def test_an_unreadable_checkpoint_says_so_in_the_tab(app, view):
     view.controls.checkpoint.value = GOOD  # the app keeps working
     assert app.wait_idle(60)
     assert view.shown[0].geometry.trace.info.checkpoint == GOOD and tab.rows
+
+
+def test_a_checkpoint_replaced_on_disk_gets_the_atlas_of_its_new_content(app, reference, tmp_path):
+    import shutil
+
+    from viz.app.assets import CheckpointSource, Sources
+
+    good, other = (app.sources.checkpoints[app.names.index(name)].path for name in (GOOD, OTHER))
+    path = Path(shutil.copyfile(good, tmp_path / "replaced.safetensors"))
+    sources = Sources(app.sources.data, app.sources.split, (CheckpointSource("replaced", path),))
+    replaced = App(sources, options(tmp_path))
+    try:
+        view = replaced.local_session()
+        assert replaced.wait_idle(60)
+        replaced.results.atlas.thresholds = app.results.atlas.thresholds
+        view.panels.atlas.compute.value = True
+        assert replaced.wait_idle(120)
+        assert {r.index: r.stage for r in view.panels.atlas.rows} == reference[0].stages()
+        shutil.copyfile(other, path)  # new bytes under the same name
+        assert reference[0].stages() != reference[1].stages()
+        with replaced.lock:
+            view.request_atlas()  # as switching to the checkpoint (with background work) or the button does
+            assert f"0 / {len(replaced.results.pairs)} pairs measured" in view.panels.atlas.status.content
+        assert replaced.wait_idle(120)
+        assert {r.index: r.stage for r in view.panels.atlas.rows} == reference[1].stages()
+    finally:
+        replaced.close()

@@ -78,6 +78,13 @@ class SharedAtlas:
         if not results.pairs:
             return
         self.requested.add(checkpoint)
+        if checkpoint in self.digests:
+            # A file replaced on disk is another content with its own atlas. Hashing is remembered while
+            # the file's stat stays, so this is one stat unless the file changed.
+            try:
+                self.digests[checkpoint] = self.results.jobs.cache.file_digest(self._source(checkpoint).path)
+            except OSError:
+                pass  # gone: the pair jobs say so
         run = self._run(checkpoint)
         for entry in results.pairs:
             pair = entry.index
@@ -125,6 +132,9 @@ class SharedAtlas:
 
     # --------------------------------------------------------------------------------- internals
 
+    def _source(self, checkpoint: int):
+        return self.results.jobs.sources.checkpoints[checkpoint]
+
     def _run(self, checkpoint: int) -> _Run | None:
         digest = self.digests.get(checkpoint)
         return None if digest is None else self.runs.get(digest)
@@ -162,7 +172,7 @@ class SharedAtlas:
         total = len(self.results.pairs)
         if run is None or run.atlas is not None or not run.pairs or len(run.pairs) + len(run.errors) < total:
             return
-        source = self.results.jobs.sources.checkpoints[checkpoint]
+        source = self._source(checkpoint)
         measured = CheckpointMeasurements(
             checkpoint=str(source.path),
             label=source.name,

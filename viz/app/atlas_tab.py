@@ -215,7 +215,7 @@ class AtlasPanel:
             b = f"{after[r.index]} | " if after else ""
             lines.append(
                 f"| {r.index:03d} | {r.stage} | {b}{_pct(r.patch_inlier_ratio)} | {_pct(r.inlier_ratio)} | "
-                f"{_num(r.rmse, 3)} | {r.ransac_inliers} | {_num(r.normalised_variance, 2)} |"
+                f"{_fixed(r.rmse, 3)} | {r.ransac_inliers} | {_fixed(r.normalised_variance, 2)} |"
             )
         more = f'\n\n{len(rows) - TABLE_ROWS} more in "Open pair".' if len(rows) > TABLE_ROWS else ""
         content = (
@@ -272,6 +272,10 @@ def _empty_figure(title: str):
 
 def _pct(value: float | None) -> str:
     return "-" if value is None or not math.isfinite(value) else f"{100.0 * value:.1f}"
+
+
+def _fixed(value: float | None, decimals: int) -> str:
+    return "-" if value is None or not math.isfinite(value) else f"{value:.{decimals}f}"
 
 
 def _num(value: float | None, digits: int) -> str:
