@@ -16,11 +16,14 @@ from collections import OrderedDict
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from viz.app.assets import CheckpointSource, Sources
 from viz.app.cache import TraceCache
 from viz.app.worker import Progress
+
+if TYPE_CHECKING:
+    from viz.atlas import MeasurementCache, PairMeasurement
 
 MODELS_KEPT = 2  # loaded models kept in memory (the two sides of a comparison)
 
@@ -145,7 +148,13 @@ class Jobs:
             trace = probe.trace(checkpoint=source.name, step=loaded.step)
         return trace, self._key(digest, pair)
 
-    def measure(self, checkpoint: int, pair: int, atlas_cache, progress: Progress | None = None):
+    def measure(
+        self,
+        checkpoint: int,
+        pair: int,
+        atlas_cache: MeasurementCache | None,
+        progress: Progress | None = None,
+    ) -> tuple[str, PairMeasurement]:
         """(digest, :class:`viz.atlas.PairMeasurement`) of ``pair`` under ``checkpoint`` for the Atlas tab:
         from ``atlas_cache`` (a :class:`viz.atlas.MeasurementCache`, keyed as ``python -m viz atlas``
         keys it), else measured with the model kept for the checkpoint's content and cached."""
