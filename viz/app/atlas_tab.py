@@ -92,7 +92,8 @@ class AtlasPanel:
         self.view = view
         self.compute.visible = not view.requested
         self._render_progress(view.slots)
-        figures_for = (tuple((s.name, id(s.atlas)) for s in view.slots), id(view.transition))
+        # The atlases are kept by SharedAtlas, so their ids name them; the transition follows from them.
+        figures_for = (tuple((s.name, id(s.atlas)) for s in view.slots), view.transition is not None)
         if figures_for != self._figures_for:
             self._figures_for = figures_for
             self._render_counts(view.slots)
