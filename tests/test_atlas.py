@@ -378,7 +378,7 @@ def test_cli_end_to_end_and_a_rerun_reads_the_cache(
     assert all(len(c.rows) == 3 and sum(c.counts.values()) == 3 for c in atlas.checkpoints)
 
     # Without the pair files the model could not run: a rerun that succeeds read every pair from the cache.
-    shutil.rmtree(own_data / "data")
+    _delete_pair_files(own_data)
     copy = tmp_path / "renamed.pt"  # the cache is keyed by content, not path
     shutil.copy(viz_checkpoints[1], copy)
     rerun = tmp_path / "again.json"
@@ -390,11 +390,19 @@ def test_cli_end_to_end_and_a_rerun_reads_the_cache(
     assert again["checkpoints"][1]["rows"] == json.loads(first)["checkpoints"][1]["rows"]
 
 
+def _delete_pair_files(root: Path) -> None:
+    """Every image, depth map and cloud of a prepared root: a rerun that still works read none of them
+    (the data set's own record, data/generation.json, stays, or the root would be refused as foreign)."""
+    for path in (root / "data").rglob("*"):
+        if path.is_file() and path.name != "generation.json":
+            path.unlink()
+
+
 def test_cli_other_thresholds_reclassify_from_the_cache(viz_checkpoints, own_data, tmp_path, capsys):
     args = ["--checkpoint", str(viz_checkpoints[0]), "--data", str(own_data), "--limit", "2"]
     args += ["--cache", str(tmp_path / "cache")]
     assert run_cli(*args, "--out", str(tmp_path / "a.json")) == 0
-    shutil.rmtree(own_data / "data")
+    _delete_pair_files(own_data)
     strict = ["--min-patch-inlier-ratio", "1", "--min-overlap-fraction", "0"]
     assert run_cli(*args, *strict, "--out", str(tmp_path / "b.json")) == 0
     assert "0 pairs measured, 2 from the cache" in capsys.readouterr().out

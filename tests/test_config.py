@@ -56,7 +56,7 @@ def test_paper_presets_carry_the_reference_numbers():
 
 def test_synth_small_is_smaller():
     small, paper = get_config("synth-small"), get_config("paper-rgbdv2")
-    assert small.coarse_shape == (12, 16)
+    assert small.coarse_shape == (24, 32)  # the reference's fixed coarse grid, 10 px patches
     assert small.point_backbone.max_points <= 8000
     assert small.transformer.hidden < paper.transformer.hidden
     assert small.image_backbone.coarse_channels < paper.image_backbone.coarse_channels
@@ -102,7 +102,7 @@ def test_overrides_nested_and_top_level():
     assert config.image_size == (160, 240)
     assert config.transformer.hidden == 32
     assert config.matching.fine_topk == 1
-    assert config.layout.grid_shapes == ((8, 12), (4, 6), (2, 3))
+    assert config.layout.grid_shapes == ((16, 24), (8, 12), (4, 6))  # 10 px patches
 
 
 def test_replace_fields_dotted_and_list_to_tuple():

@@ -28,7 +28,7 @@ SMALL_WIDTHS = {
     "pose__iterations": 200,
     # Untrained weights: a low fine threshold keeps enough fine matches for the viewers' tests (the
     # recording test needs more than 3; at 0.75 the reference point backbone's draw keeps one).
-    "matching__fine_min_similarity": 0.5,
+    "matching__fine_min_similarity": 0.0,  # untrained: keep every mutual pair, the recordings need several
 }
 
 
