@@ -31,17 +31,13 @@ from b23d.train import latest_checkpoint
 
 _TRAIN = (
     "b23d train --preset synth-small --data {data} --out {run} --ablation {ablation} --seed 0 "
-    "--checkpoint-every 500"
+    "--checkpoint-every 500 --precision fp32 --threads 1 --workers 1"
 )
-# How each run was made (docs/RESULTS.md), the resumes included. BL's first 45 minutes predate
-# synth-small's gamma and lambda changes, which BL does not use, so its resumes name the values its
-# checkpoints were saved with.
+# How each run was made (docs/RESULTS.md): the reference architecture's first sitting, full and BL side
+# by side with the same budget.
 TRAIN_COMMANDS = {
-    "full": _TRAIN
-    + " --time-limit 60, then again with --resume --time-limit 80, then with --resume --time-limit 100",
-    "BL": _TRAIN
-    + " --time-limit 45, then again with --resume --time-limit 15 --override uhmm__gamma=15, then with"
-    " --resume --time-limit 79 --override uhmm__gamma=15 --override amam__grl_lambda=0.01",
+    "full": _TRAIN + " --time-limit 75",
+    "BL": _TRAIN + " --time-limit 75",
 }
 
 
@@ -78,7 +74,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--bench", type=Path, default=Path("runs/synth-bench"))
     parser.add_argument("--assets", type=Path, default=Path("assets"))
     parser.add_argument("--pairs", type=int, default=8)
-    parser.add_argument("--in-training-step", type=int, default=3000)
+    parser.add_argument("--in-training-step", type=int, default=1000)
     parser.add_argument(
         "--fine-min-similarity",
         type=float,

@@ -415,7 +415,7 @@ def test_a_pair_with_no_camera_at_all(demo_assets, files, tiny_model_overrides, 
     from b23d.checkpoint import export_compact
     from tests.support.viz import small_model
 
-    model = small_model(tiny_model_overrides | {"matching__fine_min_similarity": 1.0})
+    model = small_model(tiny_model_overrides, extra={"matching__fine_min_similarity": 1.0})
     checkpoint = export_compact(
         tmp_path / "strict.safetensors", config=model.config, model_state=model.state_dict(), step=0
     )

@@ -26,9 +26,9 @@ SMALL_WIDTHS = {
     "uhmm__norm_groups": 4,
     "amam__hidden": (16, 8),
     "pose__iterations": 200,
-    # Untrained weights: a low fine threshold keeps enough fine matches for the viewers' tests (the
-    # recording test needs more than 3; at 0.75 the reference point backbone's draw keeps one).
-    "matching__fine_min_similarity": 0.0,  # untrained: keep every mutual pair, the recordings need several
+    # Untrained weights: no fine threshold keeps every mutual pair, enough for the viewers' tests (the
+    # recording test needs more than 3; at 0.75 the reference architecture's seed-0 draw keeps one).
+    "matching__fine_min_similarity": 0.0,
 }
 
 
@@ -47,11 +47,12 @@ def single_thread():
     torch.set_num_threads(before)
 
 
-def small_model(overrides: dict, seed: int = 0):
+def small_model(overrides: dict, seed: int = 0, extra: dict | None = None):
+    """``synth-small`` at SMALL_WIDTHS over ``overrides``; ``extra`` wins over both."""
     from b23d.model.b23dnet import build_model
 
     torch.manual_seed(seed)
-    return build_model("synth-small", **(overrides | SMALL_WIDTHS)).eval()
+    return build_model("synth-small", **(overrides | SMALL_WIDTHS | (extra or {}))).eval()
 
 
 @pytest.fixture(scope="module")
