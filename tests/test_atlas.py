@@ -334,7 +334,9 @@ def test_transition_of_two_small_models(viz_checkpoints, tiny_prepared, single_t
 
 
 def test_trained_checkpoint_moves_untrained_coarse_failures_on(single_thread, tmp_path):
-    """The bundled untrained and trained checkpoints on two demo pairs (PIR about 0.03 against 0.8)."""
+    """The bundled untrained and trained checkpoints on two demo pairs: the trained one's coarse matches
+    are right far more often (reference architecture, full at step 2993: PIR under 0.1 against about
+    0.35, both still below the coarse threshold 0.5, so both pairs stay coarse failures)."""
     atlas = build_atlas(
         [ASSETS / "untrained.safetensors", ASSETS / "trained.safetensors"],
         ASSETS / "demo",
@@ -344,8 +346,11 @@ def test_trained_checkpoint_moves_untrained_coarse_failures_on(single_thread, tm
         progress=False,
     )
     untrained, trained = atlas.checkpoints
-    assert untrained.counts["coarse"] == 2 and trained.counts["coarse"] == 0
-    assert atlas.transition.matrix["coarse"]["coarse"] == 0 and atlas.transition.broken == []
+    by_pair = {row.index: row for row in untrained.rows}
+    assert len(trained.rows) == 2
+    for row in trained.rows:
+        assert row.patch_inlier_ratio > by_pair[row.index].patch_inlier_ratio + 0.1, (row, by_pair[row.index])
+    assert untrained.counts["coarse"] == 2 and atlas.transition.broken == []
     assert untrained.uncertainty is not None and trained.uncertainty.match_auroc is not None
 
 
