@@ -1,14 +1,14 @@
 """Build ``assets/``: a few test pairs of the generated benchmark and compact checkpoints, with a manifest.
 
-    .venv/bin/python scripts/make_demo_assets.py --bench runs/synth-bench --pairs 8 --fine-min-similarity 0
+    .venv/bin/python scripts/make_demo_assets.py --bench runs/synth-bench --pairs 8 --in-training-step 1000
 
 Reads the prepared benchmark (``scripts/make_synth_benchmark.sh``) and the ``full`` and ``BL`` training
 runs inside it; writes ``assets/demo/`` (the chosen test pairs in the prepared layout, self-contained)
 and float16 safetensors of the ``full`` model untrained (its seed-0 initialisation), in training and
 trained, and of ``BL`` trained, plus ``assets/manifest.json`` saying which command made each file.
-``--fine-min-similarity 0`` stores a fine threshold of 0 in the exported configs (the manifest says so):
-at the reference's 0.75 the benchmark's trained models keep no fine match (docs/RESULTS.md), and the
-debugger would have nothing to show after the coarse stage.
+``--fine-min-similarity T`` would store another fine threshold in the exported configs (the manifest then
+says so); the current assets keep their own (the reference's 0.75 on ``0.5 (1 + cos)``), at which the
+trained checkpoints keep fine matches.
 """
 
 from __future__ import annotations
