@@ -145,4 +145,24 @@ def add_precision_argument(parser) -> None:
     )
 
 
-__all__ = ["PRECISIONS", "Precision", "add_precision_argument", "bf16_support", "resolve_precision"]
+def full_precision(device: torch.device | str) -> contextlib.AbstractContextManager:
+    """Autocast switched off for ``device``'s type while it is on: an fp32 island inside the model.
+
+    A no-op where autocast is off or does not exist (the meta device), so model code can use it anywhere.
+    """
+    device_type = torch.device(device).type
+    try:
+        enabled = torch.is_autocast_enabled(device_type)
+    except RuntimeError:  # a device type autocast does not know
+        enabled = False
+    return torch.autocast(device_type, enabled=False) if enabled else contextlib.nullcontext()
+
+
+__all__ = [
+    "PRECISIONS",
+    "Precision",
+    "add_precision_argument",
+    "bf16_support",
+    "full_precision",
+    "resolve_precision",
+]

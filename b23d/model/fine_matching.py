@@ -19,6 +19,7 @@ from b23d.config import MatchingConfig
 from b23d.model.coarse_matching import mutual_topk_mask
 from b23d.model.image_patches import ImagePatchLayout
 from b23d.model.outputs import CoarseMatches, FineMatches
+from b23d.precision import full_precision
 
 
 def unique_pairs(keys: torch.Tensor, scores: torch.Tensor) -> torch.Tensor:
@@ -83,7 +84,7 @@ class FineMatching(nn.Module):
         # fp32 whatever autocast did upstream: the threshold and the top-k decide on these cosines.
         image_flat = image_fine[0].flatten(1).float()  # (C, H*W)
         point_unit = F.normalize(point_fine.float(), dim=-1)  # (N0, C)
-        with torch.autocast(point_fine.device.type, enabled=False):
+        with full_precision(point_fine.device):
             found = self._match(coarse, image_flat, point_unit, knn_indices, knn_masks)
         if not found:
             return FineMatches.empty(point_fine.device)

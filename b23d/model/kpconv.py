@@ -29,6 +29,7 @@ import torch
 from torch import Tensor, nn
 
 from b23d.model.norm import group_norm, leaky_relu
+from b23d.precision import full_precision
 
 KERNEL_RATIO = 0.66  # KPConv: mean distance of the outer kernel points, as a fraction of the radius
 KERNEL_JITTER = 0.01  # std of the Gaussian jitter of each kernel point, as a fraction of the radius
@@ -289,7 +290,7 @@ class _WeightedRows(torch.autograd.Function):
             )
         # In float32 whatever autocast made of x: the sparse kernels have no bf16 version, and the
         # interpolation weights are float32 anyway.
-        with torch.autocast(x.device.type, enabled=False):
+        with full_precision(x.device):
             return (matrix @ x.float()).to(x.dtype)  # (M, C)
 
     @staticmethod
@@ -302,7 +303,7 @@ class _WeightedRows(torch.autograd.Function):
             (ctx.num_cols, len(grad)),
             check_invariants=False,
         )
-        with torch.autocast(grad.device.type, enabled=False):
+        with full_precision(grad.device):
             return torch.sparse.mm(transposed, grad.float().contiguous()).to(ctx.dtype), None, None
 
 

@@ -16,6 +16,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from b23d.model.outputs import TensorContainer
+from b23d.precision import full_precision
 
 REDUCTIONS = ("max_similarity", "min_similarity")
 
@@ -55,7 +56,7 @@ class ScoreMaps(nn.Module):
         if len(point_feats) == 0:
             raise ValueError("point_feats: need at least one point feature set")
         # In fp32 under autocast: bf16 resolves cosines near 1 to ~0.004, coarser than the matching needs.
-        with torch.autocast(image_tokens.device.type, enabled=False):
+        with full_precision(image_tokens.device):
             image = F.normalize(image_tokens.float(), dim=-1)  # (T, D)
             points = [F.normalize(f.float(), dim=-1) for f in point_feats]  # K x (M, D)
             initial = torch.stack([image @ p.T for p in points])  # (K, T, M)

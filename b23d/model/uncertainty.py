@@ -47,7 +47,9 @@ def gaussian_entropy(variance: torch.Tensor, dim: int = 1, with_e: bool = True) 
     ``with_e=False`` drops the ``e`` as the released code does.
     """
     constant = math.log(2.0 * math.pi * (math.e if with_e else 1.0))
-    return 0.5 * (constant + variance.float().log()).sum(dim=dim)  # fp32: a sum of D logs
+    if variance.dtype in (torch.float16, torch.bfloat16):  # a sum of D logs: at least fp32
+        variance = variance.float()
+    return 0.5 * (constant + variance.log()).sum(dim=dim)
 
 
 def layer_entropy(variance: torch.Tensor, with_e: bool = True) -> torch.Tensor:
