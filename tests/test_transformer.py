@@ -194,4 +194,3 @@ def test_runs_on_the_inputs_device(transformer: CrossModalTransformer) -> None:
     model = copy.deepcopy(transformer).to("meta")
     img, pts = model(*(x.to("meta") for x in _inputs()))
     assert img.device.type == pts.device.type == "meta"
-
