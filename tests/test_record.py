@@ -14,6 +14,7 @@ import psutil
 import pytest
 
 from b23d.geometry import apply_transform, invert_transform, project
+from tests.support.rrd import at_stage, rgb
 from viz import colors
 from viz.__main__ import main as viz_main
 from viz.record import OVERLAY_ALPHA, STAGES, record_trace, recording_id, recording_name
@@ -25,23 +26,6 @@ pytestmark = pytest.mark.usefixtures("single_thread")
 
 
 # ------------------------------------------------------------------------------------------ reading
-
-
-def at_stage(rows: list[dict], stage: int) -> dict:
-    """The components logged at ``stage`` (partial updates merged)."""
-    merged: dict = {}
-    for row in rows:
-        if row.get("stage") == stage:
-            merged.update({k: v for k, v in row.items() if v is not None})
-    return merged
-
-
-def rgb(packed: list[int]) -> np.ndarray:
-    """Rerun's 0xRRGGBBAA colours -> (N, 3) uint8."""
-    packed = np.asarray(packed, dtype=np.uint64)
-    return np.stack([(packed >> 24) & 255, (packed >> 16) & 255, (packed >> 8) & 255], axis=1).astype(
-        np.uint8
-    )
 
 
 def image_array(row: dict, prefix: str = "Image") -> np.ndarray:

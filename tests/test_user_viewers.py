@@ -16,6 +16,7 @@ import pytest
 
 from app import main as app_main
 from tests.support.app import GOOD, options
+from tests.support.rrd import at_stage, rgb
 from tests.support.user_files import write_ply, write_user_files
 from viz import colors
 from viz.__main__ import main as viz_main
@@ -34,22 +35,6 @@ from viz.user_inputs import (
 
 pytest_plugins = ["tests.support.viz"]
 pytestmark = pytest.mark.usefixtures("single_thread")
-
-
-def at_stage(rows: list[dict], stage: int) -> dict:
-    """The components logged at ``stage`` (partial updates merged)."""
-    merged: dict = {}
-    for row in rows:
-        if row.get("stage") == stage:
-            merged.update({k: v for k, v in row.items() if v is not None})
-    return merged
-
-
-def rgb(packed: list[int]) -> np.ndarray:
-    """Rerun's 0xRRGGBBAA colours -> (N, 3) uint8."""
-    packed = np.asarray(packed, dtype=np.uint64)
-    channels = [(packed >> 24) & 255, (packed >> 16) & 255, (packed >> 8) & 255]
-    return np.stack(channels, axis=1).astype(np.uint8)
 
 
 @pytest.fixture(scope="module")
