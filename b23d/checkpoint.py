@@ -344,6 +344,22 @@ def check_compatible(checkpoint: Checkpoint, config: ModelConfig) -> None:
         )
 
 
+class _SkipMetaRandomInit(torch.overrides.TorchFunctionMode):
+    """Random in-place initialisation of a meta tensor is a no-op (it has no values): without this,
+    ``normal_`` on the meta device imports torch._dynamo for its decomposition, ~6 s at every load.
+    Modes are thread-local, so the app's other threads are untouched."""
+
+    _OPS = frozenset({"normal_", "uniform_"})
+
+    def __torch_function__(self, func, types, args=(), kwargs=None):
+        kwargs = kwargs or {}
+        if getattr(func, "__name__", None) in self._OPS:  # Tensor.normal_ or nn.init.normal_(tensor=...)
+            tensor = args[0] if args else kwargs.get("tensor")
+            if isinstance(tensor, torch.Tensor) and tensor.is_meta:
+                return tensor
+        return func(*args, **kwargs)
+
+
 def expected_state_shapes(config: ModelConfig) -> dict[str, tuple[int, ...]]:
     """Name -> shape of every tensor in the state dict of the model ``config`` describes.
 
@@ -354,7 +370,7 @@ def expected_state_shapes(config: ModelConfig) -> dict[str, tuple[int, ...]]:
     from b23d.model.b23dnet import B23DNet
 
     try:
-        with torch.device("meta"):
+        with torch.device("meta"), _SkipMetaRandomInit():
             return {name: tuple(t.shape) for name, t in B23DNet(config).state_dict().items()}
     except (RuntimeError, NotImplementedError, TypeError):
         return {name: tuple(t.shape) for name, t in B23DNet(config).state_dict().items()}

@@ -33,11 +33,11 @@ _TRAIN = (
     "b23d train --preset synth-small --data {data} --out {run} --ablation {ablation} --seed 0 "
     "--checkpoint-every 500 --precision fp32 --threads 1 --workers 1"
 )
-# How each run was made (docs/RESULTS.md): the reference architecture's first sitting, full and BL side
-# by side with the same budget.
+# How each run was made (docs/RESULTS.md): full and BL side by side with the same budget, one thread
+# each, in two sittings (the second resumed the first's last checkpoint with the same settings).
 TRAIN_COMMANDS = {
-    "full": _TRAIN + " --time-limit 75",
-    "BL": _TRAIN + " --time-limit 75",
+    ablation: _TRAIN + " --time-limit 75; then the same with --resume --time-limit 85"
+    for ablation in ("full", "BL")
 }
 
 

@@ -302,3 +302,22 @@ def test_overrides_are_held_to_the_same_limits(tmp_path):
     assert checkpoint.config.matching.fine_topk == 2
     with pytest.raises(CheckpointError, match=r"--override: config field matching.fine_topk = 5000000"):
         model_from_checkpoint(path, overrides={"matching__fine_topk": 5_000_000})
+
+
+@pytest.mark.parametrize("preset", ["synth-small", "paper-7scenes"])
+def test_the_meta_device_shape_check_matches_a_real_model_without_loading_dynamo(preset: str) -> None:
+    """The shape check behind every load builds the model on the meta device; random initialisation there
+    is skipped, since torch's meta ``normal_`` imports torch._dynamo (~6 s at each program start)."""
+    code = (
+        "import sys, json; from b23d.checkpoint import expected_state_shapes;"
+        "from b23d.config import get_config;"
+        f"shapes = expected_state_shapes(get_config({preset!r}));"
+        "print(json.dumps({'dynamo': 'torch._dynamo' in sys.modules, 'shapes': shapes}))"
+    )
+    done = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, check=True, timeout=300
+    )
+    result = json.loads(done.stdout.strip().splitlines()[-1])
+    assert result["dynamo"] is False
+    real = {name: list(t.shape) for name, t in B23DNet(get_config(preset)).state_dict().items()}
+    assert result["shapes"] == real

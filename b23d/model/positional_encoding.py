@@ -13,10 +13,17 @@ import torch
 from torch import nn
 
 
+def _on_default_device(values: torch.Tensor) -> torch.Tensor:
+    # Constants are computed on the CPU, then moved: arange / linspace on the meta device (the shape check
+    # of b23d.checkpoint.expected_state_shapes) run through Python decompositions that take ~5 s to load.
+    return values.to(torch.get_default_device())
+
+
 def grid_coordinates(rows: int, cols: int) -> torch.Tensor:
     """(rows * cols, 2) row-major (row, col) positions of a token grid, each axis ``linspace(0, 1)``."""
-    r, c = torch.meshgrid(torch.linspace(0, 1, rows), torch.linspace(0, 1, cols), indexing="ij")
-    return torch.stack([r, c], dim=-1).reshape(-1, 2)
+    axes = (torch.linspace(0, 1, rows, device="cpu"), torch.linspace(0, 1, cols, device="cpu"))
+    r, c = torch.meshgrid(*axes, indexing="ij")
+    return _on_default_device(torch.stack([r, c], dim=-1).reshape(-1, 2))
 
 
 class FourierEmbedding(nn.Module):
@@ -26,7 +33,9 @@ class FourierEmbedding(nn.Module):
         super().__init__()
         self.num_frequencies = num_frequencies
         self.register_buffer(
-            "frequencies", 2.0 ** torch.arange(num_frequencies, dtype=torch.float32), persistent=False
+            "frequencies",
+            _on_default_device(2.0 ** torch.arange(num_frequencies, dtype=torch.float32, device="cpu")),
+            persistent=False,
         )
 
     def output_dim(self, input_dim: int) -> int:
