@@ -18,6 +18,7 @@ import time
 from pathlib import Path
 
 import torch
+import torch.nn.functional as F
 
 from b23d.config import get_config, parse_overrides
 from b23d.data.dataset import PairDataset
@@ -40,6 +41,16 @@ def generated_pairs(root: Path, size: tuple[int, int]) -> Path:
     )
     prepare_dataset(PrepareConfig(dataset="7scenes", raw=raw, out=prepared, progress=False))
     return prepared
+
+
+def feature_cosine(features: torch.Tensor, count: int = 256) -> float:
+    """Mean cosine similarity between ``count`` evenly spaced rows of (N, C) ``features``, the diagonal left
+    out: near 1 when the fine features have collapsed onto one direction (every distance the same, the
+    circle loss's balance point), which is where training from scratch first goes."""
+    rows = F.normalize(features.detach()[:: max(len(features) // count, 1)][:count].float(), dim=1)
+    similarity = rows @ rows.T
+    n = len(rows)
+    return float((similarity.sum() - similarity.diagonal().sum()) / max(n * (n - 1), 1))
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -86,7 +97,8 @@ def main(argv: list[str] | None = None) -> int:
     for step in range(1, args.steps + 1):
         model.train()
         optimizer.zero_grad()
-        terms = criterion(model(pair), pair, generator=generator)
+        output = model(pair)
+        terms = criterion(output, pair, generator=generator)
         terms.total.backward()
         optimizer.step()
         if step % args.every == 0 or step == args.steps:
@@ -94,6 +106,8 @@ def main(argv: list[str] | None = None) -> int:
             print(
                 f"step {step:5d}  total {terms.total.item():.3f}  coarse {terms.coarse.item():.3f}  "
                 f"fine {terms.fine.item():.3f}  recall {terms.fine_recall:.3f}  maps {shares}  "
+                f"cos pix/pts {feature_cosine(output.backbone.image_fine[0].flatten(1).T):.2f}/"
+                f"{feature_cosine(output.backbone.point_fine):.2f}  "
                 f"{match_quality()}  [{time.perf_counter() - start:.0f} s]",
                 flush=True,
             )
