@@ -74,6 +74,6 @@ def test_trained_checkpoint_matches_patches_better_than_untrained(manifest, entr
         return result.summary.mean.patch_inlier_ratio
 
     untrained, trained = pir("untrained"), pir("trained")
-    # Measured on the bundled assets: 0.025 untrained, 0.357 trained (reference architecture, full at
-    # step 2993, its first 75-minute sitting).
+    # Measured on the bundled assets: 0.025 untrained, 0.582 trained (reference architecture, full at
+    # step 8008, two sittings).
     assert trained > untrained + 0.2, (untrained, trained)

@@ -335,8 +335,8 @@ def test_transition_of_two_small_models(viz_checkpoints, tiny_prepared, single_t
 
 def test_trained_checkpoint_moves_untrained_coarse_failures_on(single_thread, tmp_path):
     """The bundled untrained and trained checkpoints on two demo pairs: the trained one's coarse matches
-    are right far more often (reference architecture, full at step 2993: PIR under 0.1 against about
-    0.35, both still below the coarse threshold 0.5, so both pairs stay coarse failures)."""
+    are right far more often (reference architecture, full at step 8008: PIR 0.01 / 0.05 against 0.53 /
+    0.74, above the coarse threshold 0.5, so both pairs move on from coarse to fine failures)."""
     atlas = build_atlas(
         [ASSETS / "untrained.safetensors", ASSETS / "trained.safetensors"],
         ASSETS / "demo",
@@ -351,6 +351,7 @@ def test_trained_checkpoint_moves_untrained_coarse_failures_on(single_thread, tm
     for row in trained.rows:
         assert row.patch_inlier_ratio > by_pair[row.index].patch_inlier_ratio + 0.1, (row, by_pair[row.index])
     assert untrained.counts["coarse"] == 2 and atlas.transition.broken == []
+    assert trained.counts["coarse"] < untrained.counts["coarse"], trained.counts
     assert untrained.uncertainty is not None and trained.uncertainty.match_auroc is not None
 
 

@@ -249,8 +249,8 @@ def test_argument_errors_are_one_line(checkpoints, files, tmp_path, capsys):
 def test_trained_checkpoint_matches_the_generated_pair_better_than_untrained(tmp_path, capsys):
     """The bundled synth-small checkpoints on demo pair 1 (a generated test room never trained on), given
     as PNG + PLY + intrinsics with --gt and --depth. The bundled trained weights (the reference
-    architecture's first 75-minute sitting) do not register this pair yet: measured PIR 0.07 untrained
-    (no correspondence) vs 0.40 trained (150 correspondences, IR 0.02, a pose that misses; issue 13's
+    architecture, two sittings, step 8008) do not register this pair yet: measured PIR 0.07 untrained
+    (no correspondence) vs 0.76 trained (363 correspondences, IR 0.05, a pose that misses; issue 13's
     retraining). What they must show is
     learning through the user-file path: more correct patch matches than the untrained weights. Exact
     pose recovery from the same files is tested above with exact correspondences."""
