@@ -60,9 +60,9 @@ class ViewerServer:
     url: str  # open this in a browser
 
     def close(self, timeout: float = 5.0) -> None:
-        # The viewer first, its stdin after: a feeding thread blocked in a write into the pipe holds the
-        # pipe's lock, so closing it first would wait until the viewer read on (under load: seconds to
-        # never). Once the viewer is gone that write fails with EPIPE and lets go.
+        if self.process.stdin is not None:
+            with contextlib.suppress(OSError):
+                self.process.stdin.close()
         if self.process.poll() is None:
             self.process.terminate()
             try:
@@ -70,9 +70,6 @@ class ViewerServer:
             except subprocess.TimeoutExpired:
                 self.process.kill()
                 self.process.wait()
-        if self.process.stdin is not None:
-            with contextlib.suppress(OSError, ValueError):
-                self.process.stdin.close()
 
     def __enter__(self) -> ViewerServer:
         return self
