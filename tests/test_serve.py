@@ -56,7 +56,21 @@ def _start_cli(recordings: list[Path], grpc_port: int, web_port: int) -> subproc
     command = [sys.executable, "-m", "viz", "serve", *map(str, recordings)]
     command += ["--port", str(grpc_port), "--web-port", str(web_port)]
     env = {**os.environ, "PYTHONPATH": str(REPO), "OMP_NUM_THREADS": "1"}
-    return subprocess.Popen(command, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    return subprocess.Popen(
+        command,
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        # A shell without job control starts background jobs (`pytest &`, nohup) with SIGINT ignored, and
+        # children inherit that: the command would then never see the SIGINT this test sends. As from a
+        # terminal, the command starts with SIGINT at its default.
+        preexec_fn=_default_sigint,
+    )
+
+
+def _default_sigint() -> None:
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
 
 
 @pytest.mark.parametrize("parent_signal", [signal.SIGTERM, signal.SIGINT, signal.SIGKILL])
