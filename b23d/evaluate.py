@@ -108,10 +108,12 @@ def evaluate(
     """
     from tqdm import tqdm
 
+    from b23d.allocator import tune_allocator
     from b23d.data import PairDataset
     from b23d.losses.targets import output_patch_targets
     from b23d.precision import resolve_precision
 
+    tune_allocator()
     model, ckpt = model_from_checkpoint(checkpoint, device, overrides)
     resolved = resolve_precision(precision, device)
     resolved.prepare(model)

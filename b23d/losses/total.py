@@ -227,7 +227,9 @@ def _winner_shares(initial_scores: torch.Tensor) -> tuple[float, ...]:
     count = initial_scores.shape[0]
     if initial_scores[0].numel() == 0:
         return (float("nan"),) * count
-    winners = initial_scores.detach().argmax(dim=0).flatten()  # (T * M,)
+    # max().indices, not argmax(): the same first-maximum index, but torch's CPU argmax over a short
+    # leading dim runs ~15x slower (55 ms a step on a (3, 1008, 239) map; benchmarks/profile_step.py).
+    winners = initial_scores.detach().max(dim=0).indices.flatten()  # (T * M,)
     shares = torch.bincount(winners, minlength=count).float() / winners.numel()
     return tuple(float(s) for s in shares)
 

@@ -151,13 +151,14 @@ class KPConv(nn.Module):
         Returns:
             (M, K, H) influences, contiguous; zero for padding neighbours.
         """
-        padded = _pad(s_points, PADDING_DISTANCE)  # (N + 1, 3)
-        offsets = padded[neighbor_indices] - q_points.unsqueeze(1)  # (M, H, 3)
+        neighbors = _gather(s_points, neighbor_indices, PADDING_DISTANCE)  # (M, H, 3)
+        # One contiguous (M, H) plane per axis: broadcasting from the strided (M, H, 3) view cost 3x more.
+        offsets = (neighbors - q_points.unsqueeze(1)).permute(2, 0, 1).contiguous()  # (3, M, H)
         kernel = self.kernel_points.to(offsets.dtype)  # (K, 3)
         with torch.autocast(offsets.device.type, enabled=False):
             # Per axis, straight into the (M, K, H) layout the matmul wants: (dx^2 + dy^2) + dz^2, as the
             # reference sums its (M, H, K, 3) differences, but about 3x faster than reducing that tensor.
-            axes = [offsets[:, None, :, i] - kernel[:, i, None] for i in range(3)]  # 3 x (M, K, H)
+            axes = [offsets[i, :, None, :] - kernel[:, i, None] for i in range(3)]  # 3 x (M, K, H)
             weights = (axes[0].square_() + axes[1].square_()).add_(axes[2].square_())  # squared distances
         # 1 - d / sigma, clamped at 0, in place and with the reference's operations (bit for bit).
         return weights.sqrt_().div_(self.sigma).neg_().add_(1.0).clamp_(min=0.0)  # (M, K, H)
