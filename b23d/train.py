@@ -63,6 +63,7 @@ RESUME_FIXED = (
     "optim.weight_decay",
     "optim.lr_decay",
     "optim.grad_clip",
+    "optim.warmup_steps",
 )
 
 
@@ -75,6 +76,9 @@ class OptimConfig:
     lr_decay: float = 0.95  # StepLR gamma, applied once per epoch
     epochs: int = 20
     grad_clip: float = 0.0  # 0: off (the reference does not clip)
+    # Linear warm-up over the first N optimiser steps of a run (0: off, the reference): lr * (k + 1) / N
+    # at the run's k-th step, then the per-epoch decay as before.
+    warmup_steps: int = 0
 
 
 # Per-preset optimiser defaults. synth-small trains from scratch in about an hour on a CPU, which the
@@ -96,7 +100,8 @@ class TrainConfig:
     resume: bool = False
     # Start a new run from another run's checkpoint (weights, optimiser, schedule, RNG, step), e.g. to
     # continue under another loss; only ``loss`` fields may differ. ``resume`` takes precedence once this
-    # run has checkpoints of its own.
+    # run has checkpoints of its own. A weights-only export (the assets' .safetensors) gives its weights
+    # and step only: the optimiser, the schedule and the RNG start fresh (the schedule at this run's lr).
     init_from: Path | None = None
     seed: int = 0
     checkpoint_every: int = 500
@@ -296,6 +301,7 @@ class Trainer:
         )
         self.step = 0
         self.epoch = 0
+        self.start_step = 0  # where this run's warm-up counts from (a fresh start from --init-from)
         self.bad_steps_total = 0
         self._bad_streak = 0
         resumed = config.resume and self._resume()
@@ -368,9 +374,19 @@ class Trainer:
             raise CheckpointError(
                 f"--init-from {path}: only loss fields may differ; differs in " + "; ".join(other)
             )
+        changed = "; ".join(differences) or "nothing"
+        if checkpoint.is_compact:
+            load_model_state(self.model, checkpoint)
+            self.step = self.start_step = checkpoint.step
+            self.epoch = checkpoint.step // max(len(self.sampler), 1)
+            if self.is_main:
+                print(
+                    f"started from the weights of {path} (step {self.step}, epoch {self.epoch}) with a fresh "
+                    f"optimiser and schedule (lr {self.config.optim.lr:g}); config changed: {changed}"
+                )
+            return
         self._load_state(checkpoint)
         if self.is_main:
-            changed = "; ".join(differences) or "nothing"
             print(f"started from {path} (step {self.step}, epoch {self.epoch}); config changed: {changed}")
 
     def _load_state(self, checkpoint: Checkpoint) -> None:
@@ -390,6 +406,7 @@ class Trainer:
             _set_rng_state(rng)
         self.step = checkpoint.step
         self.epoch = int(checkpoint.extra["epoch"])
+        self.start_step = int(checkpoint.extra.get("start_step", 0))
         self.bad_steps_total = int(checkpoint.extra.get("bad_steps", 0))
 
     def save(self) -> Path | None:
@@ -412,6 +429,7 @@ class Trainer:
             scheduler=self.scheduler.state_dict(),
             rng=rng,
             bad_steps=self.bad_steps_total,
+            start_step=self.start_step,
             train_config=json.loads(json.dumps(asdict(self.config), default=str)),
         )
         prune_checkpoints(self.run_dir, self.config.keep_last, self.config.keep_every)
@@ -428,8 +446,10 @@ class Trainer:
     # ----------------------------------------------------------------------------------------------
     def _setup_compute(self) -> None:
         """Threads and precision of this process, before the model is built."""
+        from b23d.allocator import tune_allocator
         from b23d.precision import resolve_precision
 
+        tune_allocator()  # 7-12 % of a synth-small step was page faults on re-allocated tensors
         config = self.config
         if config.threads is not None:
             if config.threads < 1:
@@ -490,6 +510,7 @@ class Trainer:
             finite = flag[0] > 0
         if not bool(finite):
             return None, output
+        self._warm_up()
         self.optimizer.zero_grad(set_to_none=True)
         total.backward()
         if self.config.optim.grad_clip > 0:
@@ -504,6 +525,16 @@ class Trainer:
                 record[f"mean_variance_{scale}"] = float(variance.detach().mean())
         record["step_time"] = time.perf_counter() - start
         return record, output
+
+    def _warm_up(self) -> None:
+        """During the warm-up, set the lr of this step: the schedule's lr times (k + 1) / N."""
+        warmup = self.config.optim.warmup_steps
+        done = self.step - self.start_step  # optimiser steps this run has taken
+        if warmup <= 0 or done > warmup:
+            return
+        scheduled = self.config.optim.lr * self.config.optim.lr_decay**self.scheduler.last_epoch
+        for group in self.optimizer.param_groups:
+            group["lr"] = scheduled * min(done + 1, warmup) / warmup
 
     def fit(self) -> Path | None:
         """Train until ``max_steps`` or the last epoch; returns the final checkpoint's path."""
@@ -670,6 +701,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--epochs", type=int, default=None, help="override the preset's number of epochs")
     parser.add_argument("--lr", type=float, default=None, help="override the preset's learning rate")
+    parser.add_argument("--lr-decay", type=float, default=None, help="override the preset's per-epoch decay")
+    parser.add_argument(
+        "--warmup", type=int, default=None, metavar="STEPS", help="linear lr warm-up over this many steps"
+    )
+    parser.add_argument("--grad-clip", type=float, default=None, help="gradient norm clip (0: off)")
     parser.add_argument("--resume", action="store_true", help="continue from the newest checkpoint in --out")
     parser.add_argument(
         "--init-from",
@@ -729,8 +765,21 @@ def main(args: argparse.Namespace) -> int:
     optim = OPTIM_PRESETS.get(args.preset, OptimConfig())
     if args.epochs is not None:
         optim = replace(optim, epochs=args.epochs)
-    if args.lr is not None:
-        optim = replace(optim, lr=args.lr)
+    # flag -> (argparse name, OptimConfig field)
+    optim_flags = {
+        "--lr": ("lr", "lr"),
+        "--lr-decay": ("lr_decay", "lr_decay"),
+        "--warmup": ("warmup", "warmup_steps"),
+        "--grad-clip": ("grad_clip", "grad_clip"),
+    }
+    for flag, (dest, name) in optim_flags.items():
+        value = getattr(args, dest)
+        if value is None:
+            continue
+        if value < 0 or (flag == "--lr" and value == 0):
+            kind = "positive" if flag == "--lr" else "non-negative"
+            raise ValueError(f"{flag} must be {kind}, got {value}")
+        optim = replace(optim, **{name: value})
     for name, value in (
         ("--max-steps", args.max_steps),
         ("--checkpoint-every", args.checkpoint_every),

@@ -242,14 +242,50 @@ def test_keep_every_alone_is_a_clear_error(tmp_path, capsys):
     assert "--keep-every needs --keep-last" in capsys.readouterr().err
 
 
-def test_init_from_a_compact_export_is_one_line(tiny_prepared, tmp_path):
-    source = run(_config(tiny_prepared, tmp_path / "source", max_steps=1))
+def test_init_from_a_compact_export_takes_its_weights_and_step_with_a_fresh_optimiser(tiny_prepared, tmp_path):
+    source = run(_config(tiny_prepared, tmp_path / "source", max_steps=2))
     checkpoint = load_checkpoint(source)
     compact = export_compact(
-        tmp_path / "model.safetensors", config=checkpoint.config, model_state=checkpoint.model_state, step=1
+        tmp_path / "model.safetensors", config=checkpoint.config, model_state=checkpoint.model_state, step=2
     )
-    with pytest.raises(CheckpointError, match=r"model\.safetensors: a weights-only export \(no optimizer"):
-        Trainer(_config(tiny_prepared, tmp_path / "new", init_from=compact))
+    out = tmp_path / "new"
+    trainer = Trainer(_config(tiny_prepared, out, max_steps=3, init_from=compact))
+    assert trainer.step == 2 and trainer.start_step == 2  # the curve goes on from the export's step
+    assert not trainer.optimizer.state  # fresh Adam moments
+    state = trainer.model.state_dict()
+    for name, tensor in checkpoint.model_state.items():  # float16 export -> float32 weights, same values
+        assert torch.allclose(state[name].float(), tensor.float(), atol=1e-3, rtol=1e-3), name
+    final = trainer.fit()
+    saved = load_checkpoint(final)
+    assert saved.step == 3 and saved.extra["start_step"] == 2
+    # A resumed run keeps counting its warm-up from where this run started.
+    again = Trainer(_config(tiny_prepared, out, max_steps=4, init_from=compact, resume=True))
+    assert (again.step, again.start_step) == (3, 2)
+
+
+def test_warmup_ramps_the_learning_rate_linearly_then_holds(tiny_prepared, tmp_path):
+    optim = OptimConfig(lr=1e-3, lr_decay=1.0, warmup_steps=4)
+    trainer = Trainer(_config(tiny_prepared, tmp_path / "warm", max_steps=6, optim=optim))
+    rates = []
+
+    class Recorder:
+        def on_step(self, trainer, record, output, sample) -> None:
+            rates.append(trainer.optimizer.param_groups[0]["lr"])
+
+    trainer.callbacks.append(Recorder())
+    trainer.fit()
+    assert rates == pytest.approx([2.5e-4, 5e-4, 7.5e-4, 1e-3, 1e-3, 1e-3])
+
+
+@pytest.mark.parametrize(
+    ("flag", "value", "message"),
+    [("--lr", "0", "--lr must be positive"), ("--warmup", "-1", "--warmup must be non-negative"),
+     ("--lr-decay", "-0.5", "--lr-decay must be non-negative"), ("--grad-clip", "-1", "--grad-clip must be")],
+)  # fmt: skip
+def test_bad_optimiser_flags_are_one_line(tmp_path, capsys, flag, value, message):
+    assert cli.main(_cli(tmp_path, tmp_path / "run", flag, value)) != 0
+    error = capsys.readouterr().err.strip()
+    assert message in error and "\n" not in error
 
 
 def test_stray_files_in_checkpoints_are_ignored_by_name(tiny_prepared, tmp_path, capsys):
