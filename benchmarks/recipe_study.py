@@ -1,0 +1,235 @@
+"""Which training recipe leaves the fine-feature collapse: variants trained side by side, measured on val.
+
+Every variant is a real ``b23d train`` of synth-small (full) from the same seed, on the train split, for
+``--steps`` optimiser steps, two at a time with one thread each (this machine's two cores). Each of
+its checkpoints (every ``--every`` steps) is then measured on the val split (every ``--pair-every``-th
+pair, eval mode, the checkpoint's own settings):
+
+- the collapse meter (:mod:`b23d.collapse`): mean cosine of pixel-pixel, point-point and pixel-point
+  fine features over random pairs, and pixel-point over ground-truth correspondences;
+- fine recall in the patch: the share of ground-truth pixels whose most similar point of their point's
+  patch is a positive (what test-time fine matching faces), next to its chance level;
+- PIR, fine IR and RR (:mod:`b23d.metrics`, macro over scenes).
+
+    .venv/bin/python benchmarks/recipe_study.py --data runs/synth-bench/prepared --out runs/recipes \\
+        [--init-from assets/trained.safetensors] [--steps 800] [--every 400] [--variants a f ...]
+
+``--init-from`` starts every variant from the same weights (a weights-only export starts a fresh
+optimiser, see ``b23d train --init-from``); without it they train from scratch. A variant whose run
+folder already holds its last checkpoint is not retrained, and each checkpoint's measurement is cached
+as JSON beside it, so a rerun only does what is missing. Prints one table; ``--json`` writes it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import subprocess
+import sys
+import time
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@dataclass(frozen=True)
+class Variant:
+    """One recipe: ``b23d train`` flags and model overrides on top of the reference recipe."""
+
+    name: str
+    description: str
+    flags: tuple[str, ...] = ()
+    overrides: tuple[str, ...] = ()
+
+
+# The reference recipe (2D3D-MATR: Adam 1e-4, x0.95 per epoch, no warm-up, no clipping) and departures.
+REFERENCE = ("--lr", "1e-4", "--lr-decay", "0.95", "--grad-clip", "0", "--warmup", "0")
+WARMUP = ("--lr", "5e-4", "--lr-decay", "0.9", "--grad-clip", "0", "--warmup", "200")
+ACTIVE_NEGATIVES = ("loss__fine__negative_margin=2.0", "loss__fine__negative_optimal=2.0")
+HARD_NEGATIVES = ("loss__fine_patch_weight=1.0",)
+MORE_SAMPLES = ("loss__fine_num_correspondences=2048",)
+VARIANTS = {
+    v.name: v
+    for v in (
+        Variant("a", "reference recipe", REFERENCE),
+        Variant("b", "in-patch hard negatives (fine_patch_weight 1)", REFERENCE, HARD_NEGATIVES),
+        Variant("c", "2048 sampled correspondences", REFERENCE, MORE_SAMPLES),
+        Variant("d", "warm-up 200 steps to lr 5e-4, x0.9 per epoch", WARMUP),
+        Variant("e", "gradient clipping at norm 10", (*REFERENCE[:4], "--grad-clip", "10", "--warmup", "0")),
+        Variant("f", "fine negative margin / optimum 2.0 (active at init)", REFERENCE, ACTIVE_NEGATIVES),
+        Variant("bf", "b + f", REFERENCE, (*HARD_NEGATIVES, *ACTIVE_NEGATIVES)),
+        Variant("bc", "b + c", REFERENCE, (*HARD_NEGATIVES, *MORE_SAMPLES)),
+        Variant("bd", "b + d", WARMUP, HARD_NEGATIVES),
+        Variant("df", "d + f", WARMUP, ACTIVE_NEGATIVES),
+        Variant("bdf", "b + d + f", WARMUP, (*HARD_NEGATIVES, *ACTIVE_NEGATIVES)),
+        Variant("bcf", "b + c + f", REFERENCE, (*HARD_NEGATIVES, *MORE_SAMPLES, *ACTIVE_NEGATIVES)),
+    )
+}
+
+
+def train_command(variant: Variant, args: argparse.Namespace, out: Path) -> list[str]:
+    command = [sys.executable, "-m", "b23d.cli", "train", "--preset", "synth-small", "--ablation", "full"]
+    command += ["--data", str(args.data), "--out", str(out), "--seed", "0", "--threads", "1"]
+    command += ["--max-steps", str(args.start_step + args.steps), "--checkpoint-every", str(args.every)]
+    command += ["--no-progress", *variant.flags]
+    if args.init_from is not None:
+        command += ["--init-from", str(args.init_from)]
+    for override in variant.overrides:
+        command += ["--override", override]
+    if (out / "checkpoints").is_dir() and any((out / "checkpoints").glob("step-*.pt")):
+        command.append("--resume")
+    return command
+
+
+def train(variant: Variant, args: argparse.Namespace) -> Path:
+    out = args.out / variant.name
+    last = out / "checkpoints" / f"step-{args.start_step + args.steps:07d}.pt"
+    if last.is_file():
+        return out
+    out.mkdir(parents=True, exist_ok=True)
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONPATH": str(ROOT)}
+    with open(out / "train.log", "a", encoding="utf-8") as log:
+        log.write(" ".join(train_command(variant, args, out)) + "\n")
+        log.flush()
+        done = subprocess.run(train_command(variant, args, out), cwd=ROOT, env=env, stdout=log, stderr=log)
+    if done.returncode != 0:
+        raise RuntimeError(f"variant {variant.name}: b23d train failed, see {out / 'train.log'}")
+    return out
+
+
+def measure(checkpoint: Path, data: Path, split: str, pair_every: int) -> dict[str, Any]:
+    """The study's figures for one checkpoint (cached beside it as ``<name>.<split>.json``)."""
+    cache = checkpoint.with_suffix(f".{split}-{pair_every}.json")
+    if cache.is_file():
+        return json.loads(cache.read_text())
+    import numpy as np
+    import torch
+    import torch.nn.functional as F
+
+    from b23d.checkpoint import model_from_checkpoint
+    from b23d.collapse import collapse_meter, mean_meter
+    from b23d.data import PairDataset
+    from b23d.losses.targets import build_fine_targets, build_patch_candidates, output_patch_targets
+    from b23d.metrics import aggregate, evaluate_output
+
+    torch.set_num_threads(1)
+    model, ckpt = model_from_checkpoint(checkpoint)
+    config = ckpt.config
+    loss = config.loss
+    dataset = PairDataset(
+        data, split, image_size=config.image_size, max_points=config.point_backbone.max_points
+    )
+    meters, recalls, chances, per_pair = [], [], [], []
+    for index in range(0, len(dataset), pair_every):
+        sample = dataset[index]
+        output = model.predict(sample)
+        patch_targets = output_patch_targets(sample, output, loss)
+        per_pair.append((sample.scene_name, evaluate_output(sample, output, patch_targets=patch_targets)))
+        fine = build_fine_targets(sample, output.points, radius_3d=loss.fine_positive_radius_3d)
+        pixel_feats = output.backbone.image_fine[0].flatten(1).T  # (H*W, C)
+        point_feats = output.backbone.point_fine  # (N, C)
+        meters.append(
+            collapse_meter(pixel_feats, point_feats, fine.flat_pixels, fine.point_indices, seed=index)
+        )
+        candidates = build_patch_candidates(sample, output.points, output.point_patches, fine)
+        positive = (
+            candidates.masks
+            & (candidates.dist_3d < loss.fine_positive_radius_3d)
+            & (candidates.dist_2d < loss.fine_positive_radius_2d)
+        )  # (G, K)
+        rows = positive.any(dim=1)
+        if bool(rows.any()):
+            pixels = F.normalize(pixel_feats[fine.flat_pixels[rows]], dim=-1)  # (R, C)
+            index_k = candidates.point_indices[rows].clamp_max(len(point_feats) - 1)  # (R, K)
+            points = F.normalize(point_feats, dim=-1)[index_k]  # (R, K, C)
+            similarity = torch.einsum("rc,rkc->rk", pixels, points).masked_fill(~candidates.masks[rows], -2.0)
+            best = similarity.argmax(dim=1)
+            recalls.append(float(positive[rows][torch.arange(len(best)), best].float().mean()))
+            chances.append(float((positive[rows].sum(1) / candidates.masks[rows].sum(1)).float().mean()))
+    summary = aggregate(per_pair).mean
+    row = {
+        "step": ckpt.step,
+        "pairs": len(per_pair),
+        **{f"cos_{k}": v for k, v in mean_meter(meters).to_dict().items() if k != "pairs"},
+        "patch_recall": float(np.mean(recalls)) if recalls else math.nan,
+        "patch_chance": float(np.mean(chances)) if chances else math.nan,
+        "PIR": summary.patch_inlier_ratio,
+        "IR": summary.inlier_ratio,
+        "RR": summary.registration_recall,
+    }
+    cache.write_text(json.dumps(row))
+    return row
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    parser.add_argument("--data", type=Path, required=True, help="prepared root (train and val splits)")
+    parser.add_argument("--out", type=Path, required=True, help="one run folder per variant under here")
+    parser.add_argument(
+        "--variants", nargs="+", default=["a", "b", "c", "d", "e", "f"], choices=list(VARIANTS)
+    )
+    parser.add_argument(
+        "--init-from", type=Path, default=None, help="every variant starts from these weights"
+    )
+    parser.add_argument("--steps", type=int, default=800, help="optimiser steps per variant")
+    parser.add_argument("--every", type=int, default=400, help="checkpoint (and measure) every N steps")
+    parser.add_argument("--split", default="val")
+    parser.add_argument("--pair-every", type=int, default=2, help="measure every N-th pair of the split")
+    parser.add_argument("--parallel", type=int, default=2, help="variants trained at once (one thread each)")
+    parser.add_argument("--json", type=Path, default=None)
+    args = parser.parse_args()
+    args.data, args.out = args.data.resolve(), args.out.resolve()
+    args.start_step = 0
+    if args.init_from is not None:
+        from b23d.checkpoint import load_checkpoint
+
+        args.init_from = args.init_from.resolve()
+        args.start_step = load_checkpoint(args.init_from).step
+    start = time.monotonic()
+    variants = [VARIANTS[name] for name in args.variants]
+    with ThreadPoolExecutor(args.parallel) as pool:
+        runs = dict(zip(args.variants, pool.map(lambda v: train(v, args), variants), strict=True))
+    print(f"trained {len(runs)} variants in {(time.monotonic() - start) / 60:.1f} min", flush=True)
+
+    jobs = []
+    if args.init_from is not None:
+        jobs.append(("init", args.init_from))
+    for name, out in runs.items():
+        for step in range(args.start_step + args.every, args.start_step + args.steps + 1, args.every):
+            jobs.append((name, out / "checkpoints" / f"step-{step:07d}.pt"))
+    with ThreadPoolExecutor(args.parallel) as pool:
+        rows = list(
+            pool.map(lambda job: (job[0], measure(job[1], args.data, args.split, args.pair_every)), jobs)
+        )
+
+    columns = ["step", "pairs", "cos_pixel_pixel", "cos_point_point", "cos_pixel_point", "cos_pixel_point_gt",
+               "cos_gap", "patch_recall", "patch_chance", "PIR", "IR", "RR"]  # fmt: skip
+    names = {"init": "start", **{name: VARIANTS[name].description for name in runs}}
+    print(f"\nsplit {args.split}, every {args.pair_every}th pair; cosines: random pairs unless _gt")
+    print(f"{'variant':<6} " + " ".join(f"{c.replace('cos_', ''):>15}" for c in columns))
+    for name, row in rows:
+        print(f"{name:<6} " + " ".join(f"{_fmt(row[c]):>15}" for c in columns))
+    print()
+    for name in names:
+        print(f"{name:<6} {names[name]}")
+    if args.json is not None:
+        args.json.write_text(
+            json.dumps({"variants": names, "rows": [{"variant": n, **r} for n, r in rows]}, indent=1)
+        )
+
+
+def _fmt(value: Any) -> str:
+    if value is None or (isinstance(value, float) and math.isnan(value)):
+        return "-"
+    return str(value) if isinstance(value, int) else f"{value:.3f}"
+
+
+if __name__ == "__main__":
+    main()
