@@ -302,11 +302,7 @@ def test_a_cloud_with_too_few_points_is_refused(generated, tmp_path):
     ("name", "content", "message"),
     [
         ("scan.ply", b"", "the point cloud file is empty"),
-        (
-            "scan.ply",
-            b"garbage, not a ply",
-            r"no points read: empty or not a valid \.ply file \(RPly: Wrong magic",
-        ),
+        ("scan.ply", b"garbage, not a ply", r"scan\.ply: not a PLY file \(it does not start with 'ply'\)"),
         ("scan.pcd", b"garbage", r"no points read: empty or not a valid \.pcd file"),
         ("scan.xyz", b"# nothing here\n", r"no points read"),
         ("scan.npy", b"\x93NUMPY garbage", "not a plain .npy array"),

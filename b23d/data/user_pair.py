@@ -42,6 +42,7 @@ import torch
 
 from b23d.config import ModelConfig
 from b23d.data.dataset import model_image, read_depth, resize_view, subsample_points
+from b23d.data.ply_header import check_ply
 from b23d.data.sample import PairSample
 from b23d.geometry import NotRigidError, check_rigid, intrinsics_matrix
 
@@ -387,6 +388,9 @@ def read_cloud(path: Path) -> tuple[np.ndarray, int]:
 def _read_open3d_cloud(path: Path) -> np.ndarray:
     import open3d as o3d
 
+    # A PLY header is checked against the file's size first: Open3D allocates whatever it claims and
+    # zero-fills the vertices a truncated file lacks.
+    header = check_ply(path) if path.suffix.lower() == ".ply" else None
     with (
         o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error),
         _captured_native_stderr() as messages,
@@ -396,6 +400,12 @@ def _read_open3d_cloud(path: Path) -> np.ndarray:
     if len(points) == 0:
         reason = f" ({messages[0].strip()})" if messages else ""
         raise ValueError(f"{path}: no points read: empty or not a valid {path.suffix} file{reason}")
+    errors = [m.strip() for m in messages if "error" in m.lower() or "failed" in m.lower()]
+    if header is not None and (errors or len(points) != header.vertex_count):
+        reason = (
+            errors[0] if errors else f"{len(points)} of the {header.vertex_count} vertices its header claims"
+        )
+        raise ValueError(f"{path}: the PLY file could not be read whole ({reason})")
     return points
 
 
