@@ -114,6 +114,8 @@ def evaluate(
     from b23d.precision import resolve_precision
 
     tune_allocator()
+    if cache is not None:
+        check_cache_folder(Path(cache))  # before the model loads: a bad --cache fails at once, by name
     model, ckpt = model_from_checkpoint(checkpoint, device, overrides)
     resolved = resolve_precision(precision, device)
     resolved.prepare(model)
@@ -123,7 +125,11 @@ def evaluate(
     )
     if len(dataset) == 0:
         raise ValueError(f"{data}: split {split!r} has no pairs")
-    cache_key = file_digest(checkpoint, 16) + (f"-{_overrides_key(overrides)}" if overrides else "")
+    # The checkpoint's content, the data set's (its root and the split's metadata) and the overrides: two
+    # data roots sharing one --cache would otherwise mix their NNNNN.npz files.
+    cache_key = f"{file_digest(checkpoint, 16)}-{_data_key(dataset)}" + (
+        f"-{_overrides_key(overrides)}" if overrides else ""
+    )
     cache_dir = Path(cache) / cache_key if cache is not None else None
     count = len(dataset) if limit is None else min(limit, len(dataset))
     per_pair: list[tuple[str, PairMetrics]] = []
@@ -147,6 +153,28 @@ def evaluate(
     return EvaluationResult(
         aggregate(per_pair), per_pair, str(checkpoint), split, failures, seconds, resolved.name
     )
+
+
+def check_cache_folder(cache: Path) -> None:
+    """ValueError naming ``--cache`` when it is not a folder that can be written (created if missing)."""
+    import tempfile
+
+    if cache.exists() and not cache.is_dir():
+        raise ValueError(f"--cache {cache}: not a folder")
+    try:
+        cache.mkdir(parents=True, exist_ok=True)
+        with tempfile.TemporaryFile(dir=cache):
+            pass
+    except OSError as error:
+        raise ValueError(f"--cache {cache}: cannot write there ({error.strerror or error})") from None
+
+
+def _data_key(dataset) -> str:
+    import hashlib
+
+    digest = hashlib.sha256(str(dataset.root.resolve()).encode())
+    digest.update(Path(dataset.metadata_file).read_bytes())
+    return digest.hexdigest()[:8]
 
 
 def _overrides_key(overrides: dict[str, Any]) -> str:

@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import json
+import os
+import shutil
 
 import numpy as np
 import pytest
@@ -84,3 +86,33 @@ def test_poselib_solver_from_the_command_line(viz_checkpoints, tiny_prepared, tm
         == 0
     )
     assert len(json.loads(out.read_text())["pairs"]) == 2
+
+
+def test_a_bad_cache_is_named_before_the_model_loads(viz_checkpoints, tiny_prepared, tmp_path, capsys):
+    file = tmp_path / "cache.txt"
+    file.write_text("a file, not a folder")
+    args = ["eval", "--checkpoint", str(viz_checkpoints[0]), "--data", str(tiny_prepared), "--no-progress"]
+    assert b23d_main([*args, "--cache", str(file)]) == 1
+    error = capsys.readouterr().err.strip()
+    assert f"--cache {file}: not a folder" in error and "\n" not in error
+    locked = tmp_path / "locked"
+    locked.mkdir()
+    locked.chmod(0o500)
+    try:
+        if os.access(locked, os.W_OK):  # root writes anywhere: a folder under a file cannot be made
+            locked = file / "sub"
+        assert b23d_main([*args, "--cache", str(locked)]) == 1
+        error = capsys.readouterr().err.strip()
+        assert f"--cache {locked}: cannot write there" in error and "\n" not in error
+    finally:
+        (tmp_path / "locked").chmod(0o700)
+
+
+def test_two_data_roots_sharing_a_cache_keep_their_own_files(viz_checkpoints, tiny_prepared, tmp_path):
+    other = tmp_path / "copy"
+    shutil.copytree(tiny_prepared, other)
+    cache = tmp_path / "cache"
+    for root in (tiny_prepared, other):
+        evaluate(viz_checkpoints[0], root, "test", limit=1, progress=False, cache=cache)
+    folders = sorted(path.parent.parent.name for path in cache.glob("*/test/00000.npz"))
+    assert len(folders) == 2 and folders[0] != folders[1]
