@@ -194,7 +194,7 @@ BAD_INPUTS = {
     "five points": (
         "cloud", "c.npy", lambda p: np.save(p, np.ones((5, 3))), "5 usable points, the model needs at least 6"
     ),
-    "unreadable cloud": ("cloud", "c.ply", lambda p: p.write_bytes(b"xx"), "no points read"),
+    "unreadable cloud": ("cloud", "c.ply", lambda p: p.write_bytes(b"xx"), "not a PLY file"),
     "empty image": ("image", "i.png", lambda p: p.write_bytes(b""), "the image file is empty"),
     "unreadable image": ("image", "i.png", lambda p: p.write_bytes(b"xx"), "unreadable image"),
     "huge image": ("image", "i.png", _huge_png, "15000x10000 (150 megapixels), the limit is 100"),

@@ -242,7 +242,7 @@ def test_keep_every_alone_is_a_clear_error(tmp_path, capsys):
     assert "--keep-every needs --keep-last" in capsys.readouterr().err
 
 
-def test_init_from_a_compact_export_takes_its_weights_and_step_with_a_fresh_optimiser(tiny_prepared, tmp_path):
+def test_init_from_a_compact_export_takes_weights_and_step_with_a_fresh_optimiser(tiny_prepared, tmp_path):
     source = run(_config(tiny_prepared, tmp_path / "source", max_steps=2))
     checkpoint = load_checkpoint(source)
     compact = export_compact(

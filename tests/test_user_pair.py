@@ -230,7 +230,7 @@ def _png_header(width: int, height: int) -> bytes:
     ("width", "height", "message"),
     [
         (12000, 10000, "12000x10000 \\(120 megapixels\\), the limit is 100"),
-        (20000, 20000, "more than 179 megapixels"),
+        (20000, 20000, "20000x20000 \\(400 megapixels\\), the limit is 100"),  # past Pillow's own limit
     ],
 )
 def test_a_huge_image_is_refused_from_its_header(tmp_path, width, height, message):
@@ -238,6 +238,18 @@ def test_a_huge_image_is_refused_from_its_header(tmp_path, width, height, messag
     path.write_bytes(_png_header(width, height))  # decoding it would take gigabytes
     with pytest.raises(ValueError, match=message):
         read_image(path)
+
+
+def test_an_image_too_small_for_the_model_is_refused(generated, tmp_path):
+    height, width = CONFIG.image_size
+    tiny = tmp_path / "tiny.png"
+    cv2.imwrite(str(tiny), np.full((1, 1, 3), 128, np.uint8))
+    intrinsics = tmp_path / "K.txt"
+    intrinsics.write_text("1 0 0.5\n0 1 0.5\n0 0 1\n")
+    with pytest.raises(
+        ValueError, match=rf"tiny\.png: image is 1x1, too small for the model's {width}x{height}"
+    ):
+        read_user_pair(tiny, generated["cloud"], intrinsics, CONFIG)
 
 
 def test_the_image_limit_is_a_parameter(tmp_path):

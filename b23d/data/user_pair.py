@@ -49,6 +49,9 @@ from b23d.geometry import NotRigidError, check_rigid, intrinsics_matrix
 # Larger images are refused before decoding: 100 megapixels hold 0.3 GB as 8-bit RGB, 1.6 GB as float RGBA,
 # while the model sees a few hundred thousand pixels.
 MAX_IMAGE_PIXELS = 100_000_000
+# Smaller images are refused: an image upscaled more than this per side to the model's input (a 1x1 photo
+# "stretched to 320x240") has no texture at the model's scale.
+MAX_UPSCALE = 4
 OPEN3D_SUFFIXES = (".ply", ".pcd", ".xyz", ".pts")
 CLOUD_SUFFIXES = (*OPEN3D_SUFFIXES, ".npy")
 _CAMERA_MODEL = re.compile(r"[A-Z][A-Z_]+")  # COLMAP's model names: PINHOLE, SIMPLE_RADIAL, OPENCV, ...
@@ -107,6 +110,13 @@ def read_user_pair(
     if conversion:
         notes.append(f"{image}: {conversion}")
     size = rgb.shape[:2]
+    height, width = config.image_size
+    if size[0] * MAX_UPSCALE < height or size[1] * MAX_UPSCALE < width:
+        raise ValueError(
+            f"{image}: image is {size[1]}x{size[0]}, too small for the model's {width}x{height} input "
+            f"(at least {-(-width // MAX_UPSCALE)}x{-(-height // MAX_UPSCALE)}: more than {MAX_UPSCALE}x "
+            "upscaling per side invents the texture matching needs)"
+        )
     camera = read_intrinsics(intrinsics, size)
     depth_map = None
     if depth is not None:
@@ -130,7 +140,6 @@ def read_user_pair(
             f"(a point patch holds more than {config.matching.node_min_points})"
         )
 
-    height, width = config.image_size
     if abs((width / height) / (size[1] / size[0]) - 1.0) > ASPECT_TOLERANCE:
         notes.append(
             f"{image}: {size[1]}x{size[0]} stretched to the model's {width}x{height} "
@@ -228,12 +237,16 @@ def _header_size(path: Path, max_pixels: int) -> tuple[int, int] | None:
             with Image.open(path) as handle:
                 return int(handle.size[1]), int(handle.size[0])
         except Image.DecompressionBombError:
-            # Pillow refuses headers above twice its own limit; ours is lower, so the image is too large.
-            limit = 2 * (Image.MAX_IMAGE_PIXELS or 0) / 1e6
-            raise ValueError(
-                f"{path}: image of more than {limit:.0f} megapixels, the limit is {max_pixels / 1e6:.0f}; "
-                "downscale it (and its intrinsics) first"
-            ) from None
+            # Pillow refuses headers above twice its own limit, before we could read the size; ours is
+            # lower, so the image is too large: read the header again without Pillow's limit to say how
+            # large (lazily: nothing is decoded).
+            saved, Image.MAX_IMAGE_PIXELS = Image.MAX_IMAGE_PIXELS, None
+            try:
+                with Image.open(path) as handle:
+                    size = int(handle.size[1]), int(handle.size[0])
+            finally:
+                Image.MAX_IMAGE_PIXELS = saved
+            raise ValueError(_too_large(path, size, max_pixels)) from None
         except (UnidentifiedImageError, OSError, ValueError):
             return None
 
