@@ -214,12 +214,19 @@ def register(
         output.fine.pixels, output.pose_estimate, ckpt.config.pose.min_correspondences
     )
     notes = list(pair.notes)
-    if pair.sample.has_ground_truth:
+    overlap = depth_overlap(pair.sample) if pair.sample.has_ground_truth else 0
+    if pair.sample.has_ground_truth and overlap > 0:
         metrics = _full_metrics(pair.sample, output, ckpt.config)
     else:
         metrics = ground_truth_metrics(pair.sample, output.fine.pixels, pose)
-        if metrics is not None:
+        if metrics is not None and pair.sample.depth is None:
             notes.append("IR, FMR and PIR need the image's depth (--depth)")
+        elif metrics is not None:
+            # Scored against no depth at all, every match would count as wrong: not a measurement.
+            notes.append(
+                f"IR, FMR and PIR not computed: the depth {depth} has no valid pixel where the cloud "
+                "projects under the ground truth"
+            )
     return Registration(
         pose=pose,
         failure=failure,
@@ -231,6 +238,24 @@ def register(
         notes=tuple(notes),
         inputs=_inputs(checkpoint, pair, depth, gt, device),
     )
+
+
+def depth_overlap(sample: PairSample) -> int:
+    """Cloud points that the ground truth puts in front of the camera, inside the image, on a pixel with
+    valid depth: what IR, FMR and PIR are measured on (0: they cannot be)."""
+    from b23d.geometry import apply_transform, project
+
+    depth = sample.depth.cpu().numpy()
+    camera = apply_transform(
+        sample.cloud_to_image.cpu().numpy().astype(np.float64), sample.points.cpu().numpy()
+    )
+    uv, z = project(camera, sample.intrinsics.cpu().numpy().astype(np.float64))
+    pixel = np.floor(uv).astype(np.int64)
+    height, width = depth.shape
+    inside = (
+        (z > 0) & (pixel[:, 0] >= 0) & (pixel[:, 0] < width) & (pixel[:, 1] >= 0) & (pixel[:, 1] < height)
+    )
+    return int((depth[pixel[inside, 1], pixel[inside, 0]] > 0).sum())
 
 
 def _full_metrics(sample: PairSample, output: B23DOutput, config: ModelConfig) -> dict[str, Any]:

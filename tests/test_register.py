@@ -11,6 +11,7 @@ import struct
 import zlib
 from pathlib import Path
 
+import cv2
 import numpy as np
 import pytest
 import torch
@@ -112,6 +113,28 @@ def test_gt_adds_the_pose_errors_and_depth_the_correspondence_metrics(checkpoint
     metrics = json.loads(full.read_text())["metrics"]
     assert 0.0 <= metrics["inlier_ratio"] <= 1.0 and 0.0 <= metrics["patch_inlier_ratio"] <= 1.0
     assert metrics["feature_matched"] == (metrics["inlier_ratio"] >= 0.1)
+
+
+def test_a_depth_without_valid_pixels_is_not_scored_and_an_8_bit_depth_is_refused(
+    checkpoints, files, tmp_path, capsys
+):
+    zero = tmp_path / "zero.png"
+    cv2.imwrite(str(zero), np.zeros(cv2.imread(str(files["depth"]), cv2.IMREAD_UNCHANGED).shape, np.uint16))
+    out = tmp_path / "zero.json"
+    extra = ("--gt", str(files["gt"]), "--depth", str(zero), "--json", str(out))
+    assert run_register(files, checkpoints["loose"], *extra) == 0
+    metrics = json.loads(out.read_text())["metrics"]
+    assert metrics["inlier_ratio"] is None and metrics["patch_inlier_ratio"] is None  # not "IR 0"
+    assert metrics["rmse"] is not None or metrics["pose_success"] is False  # the pose is still scored
+    assert "IR, FMR and PIR not computed: the depth" in capsys.readouterr().out
+    eight = tmp_path / "eight.png"
+    depth = cv2.imread(str(files["depth"]), cv2.IMREAD_UNCHANGED)
+    cv2.imwrite(str(eight), np.clip(depth // 20, 0, 255).astype(np.uint8))
+    assert run_register(files, checkpoints["loose"], "--gt", str(files["gt"]), "--depth", str(eight)) == 1
+    error = capsys.readouterr().err.strip()
+    assert (
+        "eight.png: depth image of 8 bits a pixel; expected a 16-bit PNG in millimetres" in error and "\n" not in error
+    )
 
 
 def test_a_failed_registration_is_null_with_the_reason(checkpoints, files, tmp_path, capsys):

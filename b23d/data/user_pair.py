@@ -120,7 +120,7 @@ def read_user_pair(
     camera = read_intrinsics(intrinsics, size)
     depth_map = None
     if depth is not None:
-        depth_map = read_depth(Path(depth))
+        depth_map = read_user_depth(Path(depth))
         if depth_map.shape != size:
             raise ValueError(
                 f"{depth}: depth is {depth_map.shape[1]}x{depth_map.shape[0]}, the image {image} is "
@@ -169,6 +169,18 @@ def read_user_pair(
 
 
 # ----------------------------------------------------------------------------- image
+
+
+def read_user_depth(path: Path) -> np.ndarray:
+    """(H, W) float32 metres of a user's depth PNG; refused unless 16-bit (millimetres, as prepared)."""
+    _check_file(path, "depth")
+    raw = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    if raw is not None and raw.dtype != np.uint16:
+        raise ValueError(
+            f"{path}: depth image of {8 * raw.dtype.itemsize} bits a pixel; expected a 16-bit PNG in millimetres "
+            "(8 bits hold at most 255 mm)"
+        )
+    return read_depth(path)
 
 
 def read_image(path: Path, max_pixels: int = MAX_IMAGE_PIXELS) -> tuple[np.ndarray, str]:
