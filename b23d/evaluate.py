@@ -84,7 +84,7 @@ def _pose_failure(output) -> str:
 
 def _float32_features(output):
     # bf16 autocast leaves features in bf16; the metrics and the cache read them as float32.
-    from b23d.model.outputs import map_tensors
+    from b23d.model.container import map_tensors
 
     return map_tensors(output, lambda t: t.float() if t.dtype in (torch.bfloat16, torch.float16) else t)
 

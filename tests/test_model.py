@@ -15,7 +15,8 @@ from b23d.config import get_config
 from b23d.data.sample import PairSample
 from b23d.geometry import apply_transform, backproject, invert_transform, make_transform, pixel_grid
 from b23d.model.b23dnet import B23DNet, build_model
-from b23d.model.outputs import B23DOutput, CoarseMatches, FineMatches, map_tensors
+from b23d.model.container import map_tensors
+from b23d.model.outputs import B23DOutput, CoarseMatches, FineMatches
 
 # Tiny widths so a forward pass takes well under a second on two cores.
 TINY = dict(

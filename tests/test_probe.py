@@ -11,7 +11,7 @@ import torch
 
 from b23d.data import PairDataset
 from b23d.losses.targets import build_fine_targets, build_patch_targets
-from b23d.model.outputs import map_tensors
+from b23d.model.container import map_tensors
 from viz.correctness import evaluate_matches, fine_correctness
 from viz.probe import Probe
 from viz.stages import MODEL_STAGES

@@ -35,8 +35,9 @@ import torch
 
 from b23d.data.sample import PairSample
 from b23d.fileio import atomic_write
+from b23d.model.container import map_tensors
 from b23d.model.image_patches import ImagePatchLayout
-from b23d.model.outputs import B23DOutput, map_tensors
+from b23d.model.outputs import B23DOutput
 from viz import colors
 
 FORMAT = "b23d-trace"

@@ -32,8 +32,8 @@ import torch
 
 from b23d.data.sample import PairSample
 from b23d.geometry import apply_transform, backproject, project
+from b23d.model.container import TensorContainer
 from b23d.model.image_patches import ImagePatchLayout
-from b23d.model.outputs import TensorContainer
 
 if TYPE_CHECKING:
     from b23d.config import LossConfig

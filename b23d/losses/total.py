@@ -30,8 +30,9 @@ from b23d.losses.targets import (
     build_patch_targets,
 )
 from b23d.model.amam import domain_loss
+from b23d.model.container import map_tensors
 from b23d.model.image_patches import ImagePatchLayout
-from b23d.model.outputs import B23DOutput, map_tensors
+from b23d.model.outputs import B23DOutput
 from b23d.model.uncertainty import uncertainty_loss
 
 

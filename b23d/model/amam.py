@@ -18,7 +18,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from b23d.model.outputs import TensorContainer
+from b23d.model.container import TensorContainer
 
 IMAGE_LABEL = 1
 POINT_LABEL = 0

@@ -9,15 +9,14 @@ finest patch grid (``h_s, w_s`` at scale ``s``); ``T`` image tokens of all scale
 
 from __future__ import annotations
 
-import copy
-import dataclasses
-from collections.abc import Callable
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, TypeVar
+from typing import TYPE_CHECKING
 
 import torch
 
+from b23d.model.container import TensorContainer
 from b23d.model.image_patches import ImagePatchLayout
+from b23d.model.score_maps import patch_distances
 
 if TYPE_CHECKING:
     from b23d.model.amam import AMAMOutput
@@ -25,40 +24,6 @@ if TYPE_CHECKING:
     from b23d.model.point_pyramid import PointPyramid
     from b23d.model.pose import PoseEstimate
     from b23d.model.uhmm import UHMMOutput
-
-T = TypeVar("T")
-
-
-def map_tensors(obj: T, fn: Callable[[torch.Tensor], torch.Tensor]) -> T:
-    """Apply ``fn`` to every tensor inside nested dataclasses, tuples, lists and dicts (copies them)."""
-    if isinstance(obj, torch.Tensor):
-        return fn(obj)
-    if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
-        result = copy.copy(obj)
-        for f in dataclasses.fields(obj):
-            # object.__setattr__ also works on frozen dataclasses (the copy is ours).
-            object.__setattr__(result, f.name, map_tensors(getattr(obj, f.name), fn))
-        return result
-    if isinstance(obj, tuple) and hasattr(obj, "_fields"):  # NamedTuple
-        return type(obj)(*(map_tensors(x, fn) for x in obj))
-    if isinstance(obj, list | tuple):
-        return type(obj)(map_tensors(x, fn) for x in obj)
-    if isinstance(obj, dict):
-        return {key: map_tensors(value, fn) for key, value in obj.items()}
-    return obj
-
-
-class TensorContainer:
-    """``.detach()``, ``.cpu()`` and ``.to(device)`` for output dataclasses, applied recursively."""
-
-    def detach(self: T) -> T:
-        return map_tensors(self, torch.Tensor.detach)
-
-    def cpu(self: T) -> T:
-        return map_tensors(self, torch.Tensor.cpu)
-
-    def to(self: T, device: torch.device | str) -> T:
-        return map_tensors(self, lambda tensor: tensor.to(device))
 
 
 @dataclass
@@ -94,8 +59,6 @@ class CoarseMatches(TensorContainer):
     @property
     def distances(self) -> torch.Tensor:
         """(K,) the matching distance the threshold applies to (:func:`score_maps.patch_distances`)."""
-        from b23d.model.score_maps import patch_distances  # score_maps imports this module
-
         return patch_distances(self.scores)
 
     @classmethod
@@ -197,7 +160,5 @@ __all__ = [
     "BackboneFeatures",
     "CoarseMatches",
     "FineMatches",
-    "TensorContainer",
     "TransformerFeatures",
-    "map_tensors",
 ]

@@ -24,7 +24,7 @@ import torch
 from torch import nn
 
 from b23d.geometry import make_transform
-from b23d.model.outputs import TensorContainer
+from b23d.model.container import TensorContainer
 
 _MINIMAL_SAMPLE = 4  # P3P needs a fourth point to pick among its solutions
 SOLVERS = ("opencv-p3p", "poselib")

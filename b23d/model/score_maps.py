@@ -15,7 +15,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from b23d.model.outputs import TensorContainer
+from b23d.model.container import TensorContainer
 from b23d.precision import full_precision
 
 REDUCTIONS = ("max_similarity", "min_similarity")

@@ -19,9 +19,9 @@ from dataclasses import dataclass
 import torch
 from torch import nn
 
+from b23d.model.container import TensorContainer
 from b23d.model.image_pyramid import ImagePatchPyramid
 from b23d.model.interaction import InteractionStage
-from b23d.model.outputs import TensorContainer
 from b23d.model.score_maps import ScoreMaps
 from b23d.model.uncertainty import ZERO_ENTROPY_VARIANCE, UncertaintyEstimation
 

@@ -33,7 +33,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from b23d.model.outputs import TensorContainer
+from b23d.model.container import TensorContainer
 
 MEAN_MODES = ("patch", "global")
 # A variance of 1 / (2 pi e) has zero entropy per channel: the default start sits at the hinge's knee.
