@@ -1,10 +1,13 @@
-"""Checkpoints that are written atomically and loaded without executing code or trusting their config.
+"""Loading checkpoints without executing code or trusting their config, and building the model from them.
 
-Training checkpoints (``torch.save`` of plain containers and tensors) hold the model, optimiser,
-scheduler and RNG states, the config and the step. They are read back with ``torch.load(...,
-weights_only=True)``, whose unpickler refuses anything but tensors and plain containers, so a
-checkpoint from someone else cannot run code. Compact exports for sharing (the demo assets) are
-safetensors files in float16 with the config as JSON metadata.
+Training checkpoints (``.pt``) are read back with ``torch.load(..., weights_only=True)``, whose
+unpickler refuses anything but tensors and plain containers, so a checkpoint from someone else cannot
+run code; compact exports (``.safetensors``) hold tensors and JSON metadata only. A ``.pt`` that is a
+2D3D-MATR checkpoint is handed to :mod:`b23d.reference_import`, which converts it in memory. The file
+format itself, :class:`Checkpoint`, :class:`CheckpointError` and the writers (``save_checkpoint``,
+``export_compact``) are :mod:`b23d.checkpoint_format`'s, below both this module and the importer, so the
+two do not import each other. The loader's callers find ``Checkpoint`` and ``CheckpointError`` here too
+(what :func:`load_checkpoint` returns and raises).
 
 A checkpoint's config decides how much memory the model and its inputs take, so it is checked before
 anything is built from it (:func:`check_config_limits`, :func:`check_weights_fit`):
@@ -21,26 +24,22 @@ Every failure is one :class:`CheckpointError` line naming the file and the field
 
 from __future__ import annotations
 
-import io
 import json
 import math
 import pickle
 import re
 import warnings
 from collections.abc import Mapping
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import torch
 
+from b23d.checkpoint_format import Checkpoint, CheckpointError, error_line
 from b23d.config import ModelConfig
 from b23d.config import diff as config_diff
 from b23d.config import from_dict as config_from_dict
-from b23d.config import to_dict as config_to_dict
-from b23d.fileio import atomic_write
-
-FORMAT_VERSION = 1
+from b23d.reference_import import checkpoint_from_reference, is_reference_payload
 
 # Upper bounds on a checkpoint's config, by field name (the last component of the dotted path, so a
 # field keeps its limit wherever the config moves it). Generous: several times what the paper's presets
@@ -73,117 +72,6 @@ MAX_INT = 1_000_000  # any other integer field (RANSAC iterations, top-k, ...)
 MAX_LIST_LENGTH = 64  # any list field (stage widths, transformer blocks, ...)
 
 
-class CheckpointError(ValueError):
-    """A checkpoint that cannot be read or does not fit the requested model."""
-
-
-@dataclass
-class Checkpoint:
-    """What a checkpoint file holds, with the config parsed back into its dataclass."""
-
-    path: Path
-    config: ModelConfig
-    model_state: dict[str, torch.Tensor]
-    step: int
-    extra: dict[str, Any]  # optimiser / scheduler / RNG states and anything the trainer stores
-
-    @property
-    def is_compact(self) -> bool:
-        """A weights-only export (no optimiser, scheduler or RNG state to resume from)."""
-        return "optimizer" not in self.extra
-
-
-def save_checkpoint(
-    path: str | Path,
-    *,
-    config: ModelConfig,
-    model_state: dict[str, torch.Tensor],
-    step: int,
-    **extra: Any,
-) -> Path:
-    """Write a training checkpoint atomically; a failed write (full disk) leaves the old files alone."""
-    payload = {
-        "format": FORMAT_VERSION,
-        "config": config_to_dict(config),
-        "model": {name: tensor.detach().cpu() for name, tensor in model_state.items()},
-        "step": int(step),
-        "extra": extra,
-    }
-
-    def write(tmp: Path) -> None:
-        with open(tmp, "wb") as handle:
-            sink = _ErrorKeepingFile(handle)
-            try:
-                torch.save(payload, sink)
-            except RuntimeError:
-                # torch's zip writer reports a failed write as "unexpected pos"; say the OS's reason.
-                if sink.error is not None:
-                    raise sink.error from None
-                raise
-
-    _write_or_explain(path, write)
-    return Path(path)
-
-
-def export_compact(
-    path: str | Path,
-    *,
-    config: ModelConfig,
-    model_state: dict[str, torch.Tensor],
-    step: int,
-    dtype: torch.dtype = torch.float16,
-    metadata: dict[str, str] | None = None,
-) -> Path:
-    """Write a model-only safetensors file (float16 by default) with the config in its metadata."""
-    from safetensors.torch import save_file
-
-    tensors = {
-        name: (t.detach().cpu().to(dtype) if t.is_floating_point() else t.detach().cpu()).contiguous()
-        for name, t in model_state.items()
-    }
-    meta = {"format": str(FORMAT_VERSION), "config": json.dumps(config_to_dict(config)), "step": str(step)}
-    meta.update(metadata or {})
-    _write_or_explain(path, lambda tmp: save_file(tensors, str(tmp), metadata=meta))
-    return Path(path)
-
-
-class _ErrorKeepingFile(io.RawIOBase):
-    """A writable file that remembers the first OSError of its writes (ENOSPC, EIO, ...)."""
-
-    def __init__(self, handle: io.BufferedWriter) -> None:
-        super().__init__()
-        self._handle = handle
-        self.error: OSError | None = None
-
-    def writable(self) -> bool:
-        return True
-
-    def write(self, data) -> int:
-        try:
-            return self._handle.write(data)
-        except OSError as error:
-            self.error = self.error or error
-            raise
-
-    def flush(self) -> None:
-        self._handle.flush()
-
-
-def _write_or_explain(path: str | Path, write) -> None:
-    """``atomic_write`` with fsync; a failure is one OSError line (the temp file is already gone)."""
-    try:
-        atomic_write(path, write, fsync=True)
-    except OSError as error:
-        failure = OSError(
-            f"{path}: checkpoint not written ({error.strerror or error}); earlier files are intact"
-        )
-        failure.errno = error.errno
-        raise failure from None
-    except RuntimeError as error:  # torch's writer, when the OS error did not come through
-        first = _first_line(error)
-        raise OSError(f"{path}: checkpoint not written ({first}); earlier files are intact") from None
-
-
 # ------------------------------------------------------------------------------------------ loading
 def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") -> Checkpoint:
     """Read a training checkpoint (``.pt``) or a compact export (``.safetensors``) without running code.
@@ -199,8 +87,6 @@ def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") 
     if path.suffix == ".safetensors":
         return _load_safetensors(path, map_location)
     payload = _torch_load(path, map_location)
-    from b23d.reference_import import checkpoint_from_reference, is_reference_payload
-
     if is_reference_payload(payload):  # a 2D3D-MATR file: BL, converted in memory
         return checkpoint_from_reference(path, payload)
     if not isinstance(payload, dict) or "model" not in payload or "config" not in payload:
@@ -242,13 +128,7 @@ def _torch_load(path: Path, map_location) -> Any:
             ) from None
         raise CheckpointError(f"{path}: not a readable checkpoint (corrupt pickle data)") from None
     except Exception as error:  # noqa: BLE001 - untrusted bytes: every parser failure is one line
-        raise CheckpointError(f"{path}: not a readable checkpoint ({_first_line(error)})") from None
-
-
-def _first_line(error: BaseException) -> str:
-    lines = [line.strip() for line in str(error).splitlines() if line.strip()]
-    line = next((x for x in lines if "weights_only" not in x), type(error).__name__)
-    return line if len(line) <= 200 else line[:197] + "..."
+        raise CheckpointError(f"{path}: not a readable checkpoint ({error_line(error)})") from None
 
 
 def _load_safetensors(path: Path, map_location) -> Checkpoint:
@@ -259,14 +139,14 @@ def _load_safetensors(path: Path, map_location) -> Checkpoint:
             meta = handle.metadata() or {}
         state = load_file(str(path), device=str(map_location))
     except Exception as error:  # noqa: BLE001 - untrusted bytes: every parser failure is one line
-        reason = _first_line(error)
+        reason = error_line(error)
         raise CheckpointError(f"{path}: not a readable safetensors checkpoint ({reason})") from None
     if "config" not in meta:
         raise CheckpointError(f"{path}: safetensors file has no b23d config in its metadata")
     try:
         config_dict = json.loads(meta["config"])
     except (json.JSONDecodeError, RecursionError) as error:
-        raise CheckpointError(f"{path}: config metadata is not JSON ({_first_line(error)})") from None
+        raise CheckpointError(f"{path}: config metadata is not JSON ({error_line(error)})") from None
     config = _parse_config(path, config_dict)
     return Checkpoint(path, config, state, _parse_step(path, meta.get("step", 0)), {"metadata": meta})
 
@@ -288,7 +168,7 @@ def _parse_config(path: Path, config_dict: Any) -> ModelConfig:
     try:
         return config_from_dict(config_dict)
     except (TypeError, ValueError, KeyError, AttributeError, IndexError, ZeroDivisionError) as error:
-        reason = _first_line(error)
+        reason = error_line(error)
         raise CheckpointError(f"{path}: config in the checkpoint is not valid ({reason})") from None
 
 
@@ -382,7 +262,7 @@ def check_weights_fit(checkpoint: Checkpoint) -> None:
         expected = expected_state_shapes(checkpoint.config)
     except (ValueError, TypeError, RuntimeError, IndexError, KeyError, ZeroDivisionError) as error:
         raise CheckpointError(
-            f"{checkpoint.path}: its config does not build a model ({_first_line(error)})"
+            f"{checkpoint.path}: its config does not build a model ({error_line(error)})"
         ) from None
     _raise_on_mismatch(checkpoint.path, expected, checkpoint.model_state, "its config")
 

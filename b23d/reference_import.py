@@ -26,7 +26,7 @@ from typing import Any
 
 import torch
 
-from b23d.checkpoint import Checkpoint, CheckpointError, export_compact
+from b23d.checkpoint_format import Checkpoint, CheckpointError, export_compact
 from b23d.config import ModelConfig, get_config, parse_overrides, replace_fields
 
 # Reference name -> our name. The backbones and the patch pyramid keep the reference's inner names, so

@@ -45,8 +45,8 @@ from b23d.checkpoint import (
     check_compatible,
     load_checkpoint,
     load_model_state,
-    save_checkpoint,
 )
+from b23d.checkpoint_format import save_checkpoint
 from b23d.config import ModelConfig, config_diff, get_config, parse_overrides
 from b23d.device import pick_device
 from b23d.options import add_device_argument, add_override_argument

@@ -43,7 +43,7 @@ def build_stand_in(folder: Path) -> Path:
     """Demo-like assets: generated data at 320x240 and two random synth-small checkpoints."""
     import torch
 
-    from b23d.checkpoint import export_compact
+    from b23d.checkpoint_format import export_compact
     from b23d.data.prepare import PrepareConfig, prepare_dataset
     from b23d.data.synth import SynthConfig, generate
     from b23d.model.b23dnet import build_model

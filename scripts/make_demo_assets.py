@@ -22,7 +22,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from b23d.checkpoint import export_compact, load_checkpoint
+from b23d.checkpoint import load_checkpoint
+from b23d.checkpoint_format import export_compact
 from b23d.config import replace_fields, to_dict
 from b23d.data.safe_pickle import safe_dump_pickle, safe_load_pickle
 from b23d.fileio import atomic_write_text

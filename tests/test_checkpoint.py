@@ -16,12 +16,11 @@ from b23d.checkpoint import (
     CheckpointError,
     check_compatible,
     check_weights_fit,
-    export_compact,
     load_checkpoint,
     load_model_state,
     model_from_checkpoint,
-    save_checkpoint,
 )
+from b23d.checkpoint_format import export_compact, save_checkpoint
 from b23d.config import get_config, to_dict
 from b23d.model.b23dnet import B23DNet
 from tests.conftest import TINY_MODEL_OVERRIDES

@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 import torch
 
-from b23d.checkpoint import export_compact
+from b23d.checkpoint_format import export_compact
 from b23d.cli import main as b23d_main
 from b23d.config import get_config
 from b23d.data.sample import MissingGroundTruthError

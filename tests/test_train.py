@@ -14,7 +14,8 @@ import pytest
 import torch
 
 from b23d import cli
-from b23d.checkpoint import CheckpointError, export_compact, load_checkpoint
+from b23d.checkpoint import CheckpointError, load_checkpoint
+from b23d.checkpoint_format import export_compact
 from b23d.train import (
     OptimConfig,
     TrainConfig,

@@ -397,7 +397,7 @@ def test_record_says_what_reading_did_to_your_files(files, checkpoint, tmp_path,
 def test_a_pair_with_no_camera_at_all(demo_assets, files, tiny_model_overrides, tmp_path, read_rrd):
     """No ground truth and no pose estimate (a checkpoint that keeps no fine match): the picture has no
     place in 3D, so neither it nor match lines are drawn there; the views still open and say why."""
-    from b23d.checkpoint import export_compact
+    from b23d.checkpoint_format import export_compact
     from tests.support.viz import small_model
 
     model = small_model(tiny_model_overrides, extra={"matching__fine_min_similarity": 1.0})

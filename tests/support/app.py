@@ -18,7 +18,7 @@ APP_OVERRIDES = {"matching__fine_min_similarity": -1.0}
 
 def write_demo_assets(folder: Path, data: Path, overrides: dict) -> Path:
     """A manifest like assets/manifest.json with compact checkpoints; returns the folder."""
-    from b23d.checkpoint import export_compact
+    from b23d.checkpoint_format import export_compact
     from tests.support.viz import small_model
 
     folder.mkdir(parents=True, exist_ok=True)

@@ -62,7 +62,7 @@ def viz_model(tiny_model_overrides):
 
 
 def save_small_checkpoint(path: Path, overrides: dict, seed: int, step: int) -> Path:
-    from b23d.checkpoint import save_checkpoint
+    from b23d.checkpoint_format import save_checkpoint
 
     model = small_model(overrides, seed)
     return save_checkpoint(path, config=model.config, model_state=model.state_dict(), step=step)
