@@ -6,22 +6,36 @@ checkpoint bytes they came from: two checkpoint entries with the same bytes are 
 checkpoint replaced on disk is measured again. On disk they sit under the app's cache (``atlas/``) in the
 format and keys of ``python -m viz atlas``'s cache. Once every pair of a checkpoint has run, its
 :class:`viz.atlas.CheckpointAtlas` is built with the default thresholds (docs/ATLAS.md). Methods run
-under the app's lock, as :class:`viz.app.results.SharedResults`'s do.
+under the app's lock, as :class:`viz.app.results.SharedResults`'s do. The shared results hold the atlas
+and the atlas reads them back through :class:`AtlasHost` (what it needs of them), so this module does not
+import :mod:`viz.app.results`.
 """
 
 from __future__ import annotations
 
+import threading
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any, Protocol
 
-from viz.app.worker import BACKGROUND
+from viz.app.worker import BACKGROUND, Worker, one_line
 from viz.atlas import AtlasThresholds, CheckpointAtlas, CheckpointMeasurements, MeasurementCache, Transition
 
 if TYPE_CHECKING:
     from concurrent.futures import Future
 
-    from viz.app.results import SharedResults
+    from viz.app.jobs import Jobs, PairEntry
     from viz.atlas import PairMeasurement
+
+
+class AtlasHost(Protocol):
+    """What the atlas reads of the results it is part of (:class:`viz.app.results.SharedResults`)."""
+
+    jobs: Jobs
+    worker: Worker
+    names: list[str]  # the checkpoint labels
+    lock: threading.RLock
+    pairs: list[PairEntry]
+    listeners: list[Any]  # each has atlas_changed() (viz.app.results.Listener)
 
 
 @dataclass
@@ -61,7 +75,7 @@ class _Run:
 class SharedAtlas:
     """The atlas of each checkpoint on the app's split, for every session."""
 
-    def __init__(self, results: SharedResults, thresholds: AtlasThresholds | None = None) -> None:
+    def __init__(self, results: AtlasHost, thresholds: AtlasThresholds | None = None) -> None:
         self.results = results
         self.thresholds = thresholds or AtlasThresholds()  # read when a checkpoint's atlas is built
         cache = results.jobs.cache
@@ -142,8 +156,6 @@ class SharedAtlas:
     def _done(self, checkpoint: int, pair: int, future: Future) -> None:
         if future.cancelled():
             return
-        from viz.app.results import one_line
-
         results = self.results
         with results.lock:
             self._requests.pop(("atlas", checkpoint, pair), None)
@@ -184,4 +196,4 @@ class SharedAtlas:
         run.atlas = build_checkpoint_atlas(measured, self.thresholds)
 
 
-__all__ = ["AtlasProgress", "AtlasView", "SharedAtlas"]
+__all__ = ["AtlasHost", "AtlasProgress", "AtlasView", "SharedAtlas"]

@@ -18,7 +18,7 @@ from typing import TYPE_CHECKING, Any, Protocol
 from viz.app.atlas_results import SharedAtlas
 from viz.app.jobs import Jobs, PairEntry
 from viz.app.scene import TraceGeometry
-from viz.app.worker import BACKGROUND, INTERACTIVE, Worker
+from viz.app.worker import BACKGROUND, INTERACTIVE, Worker, one_line
 
 if TYPE_CHECKING:
     from concurrent.futures import Future
@@ -258,9 +258,4 @@ class SharedResults:
             future.add_done_callback(on_done)
 
 
-def one_line(error: BaseException) -> str:
-    text = str(error).strip().splitlines()
-    return text[0] if text else type(error).__name__
-
-
-__all__ = ["GEOMETRIES_KEPT", "USER_PAIRS_GAP", "Listener", "SharedResults", "one_line"]
+__all__ = ["GEOMETRIES_KEPT", "USER_PAIRS_GAP", "Listener", "SharedResults"]

@@ -22,10 +22,11 @@ import numpy as np
 from viz.app import layout
 from viz.app.controls import NEXT, NO_COMPARISON, PREVIOUS, build_gui
 from viz.app.panels import registration_message, stage_markdown
-from viz.app.results import SharedResults, one_line
+from viz.app.results import SharedResults
 from viz.app.scene import CheckpointScene, TraceGeometry
 from viz.app.selection import Selection
 from viz.app.state import SIDE_BY_SIDE, PatchMatches, ViewState
+from viz.app.worker import one_line
 from viz.stages import VIEW_STAGES
 
 if TYPE_CHECKING:

@@ -194,4 +194,10 @@ class Worker:
             self._report(status)
 
 
-__all__ = ["BACKGROUND", "INTERACTIVE", "Progress", "Worker", "WorkerStatus"]
+def one_line(error: BaseException) -> str:
+    """A failed job's error as the one line the GUI shows (its type's name when it says nothing)."""
+    text = str(error).strip().splitlines()
+    return text[0] if text else type(error).__name__
+
+
+__all__ = ["BACKGROUND", "INTERACTIVE", "Progress", "Worker", "WorkerStatus", "one_line"]
