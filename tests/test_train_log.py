@@ -7,9 +7,9 @@ import math
 
 import pytest
 
+from b23d.checkpoint import model_from_checkpoint
 from b23d.data import PairDataset
 from b23d.train import TrainConfig, Trainer
-from viz.checkpoints import load_model
 from viz.gap import pair_indices
 from viz.train_log import RerunTrainLogger, probe_statistics
 
@@ -84,7 +84,7 @@ def test_probe_batch_statistics(run, rows, tiny_prepared):
         assert sorted(_series(rows, f"/probe/variance/s{s}")) == [0, 2, 3]
         assert sorted(_series(rows, f"/probe/entropy/s{s}")) == [0, 2, 3]
     # Recompute the step-3 statistics from the saved final checkpoint on the same probe batch.
-    model, _ = load_model(run.run_dir / "checkpoints" / "step-0000003.pt")
+    model, _ = model_from_checkpoint(run.run_dir / "checkpoints" / "step-0000003.pt")
     config = model.config
     dataset = PairDataset(
         tiny_prepared, "train", image_size=config.image_size, max_points=config.point_backbone.max_points

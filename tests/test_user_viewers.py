@@ -55,9 +55,9 @@ def bare(files: dict[str, Path], **extra: Path) -> UserPairFiles:
 @pytest.fixture(scope="module")
 def traces(files, checkpoint) -> dict[str, Trace]:
     """The probe's trace of the pair without ground truth, with the pose only, and with both."""
-    from viz.checkpoints import load_model
+    from b23d.checkpoint import model_from_checkpoint
 
-    model, _ = load_model(checkpoint)
+    model, _ = model_from_checkpoint(checkpoint)
     cases = {"none": bare(files), "pose": bare(files, gt=files["gt"])}
     cases["full"] = bare(files, gt=files["gt"], depth=files["depth"])
     out = {}

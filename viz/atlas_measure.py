@@ -209,10 +209,10 @@ def measure_checkpoint(
     progress (for a background job; ``progress`` is the terminal's bar)."""
     from tqdm import tqdm
 
-    from b23d.checkpoint import load_checkpoint
+    from b23d.checkpoint import file_digest, load_checkpoint
     from b23d.data import PairDataset
     from b23d.device import pick_device
-    from viz.checkpoints import checkpoint_label, file_sha256
+    from viz.checkpoints import checkpoint_label
 
     checkpoint = Path(checkpoint)
     overrides = dict(overrides or {})
@@ -223,8 +223,8 @@ def measure_checkpoint(
     )
     if len(dataset) == 0:
         raise ValueError(f"--data: {data}: split {split!r} has no pairs")
-    digest = file_sha256(checkpoint)
-    key = run_key(digest, Path(data), split, file_sha256(dataset.metadata_file), overrides)
+    digest = file_digest(checkpoint)
+    key = run_key(digest, Path(data), split, file_digest(dataset.metadata_file), overrides)
     count = len(dataset) if limit is None else min(limit, len(dataset))
     model = None
     pairs: list[PairMeasurement] = []

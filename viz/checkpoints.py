@@ -1,4 +1,9 @@
-"""Loading the weights the viewers show, and naming them so recordings list clearly."""
+"""What the viewers add to :mod:`b23d.checkpoint`: a model and the digest of the very bytes it came from,
+and the label recordings and the app list a checkpoint by.
+
+Loading a model is :func:`b23d.checkpoint.model_from_checkpoint`, a file's SHA-256
+:func:`b23d.checkpoint.file_digest`; only what the viewers' caches and labels need beyond those is here.
+"""
 
 from __future__ import annotations
 
@@ -9,19 +14,15 @@ from pathlib import Path
 
 import torch
 
-from b23d.checkpoint import Checkpoint, CheckpointError, file_digest, model_from_checkpoint
+from b23d.checkpoint import Checkpoint, CheckpointError, model_from_checkpoint
 from b23d.model.b23dnet import B23DNet
-
-
-def load_model(path: str | Path, device: torch.device | str = "cpu") -> tuple[B23DNet, Checkpoint]:
-    """The network a checkpoint (``.pt`` or ``.safetensors``) describes, with its weights, in eval mode."""
-    return model_from_checkpoint(path, device)
 
 
 def load_model_snapshot(
     path: str | Path, device: torch.device | str = "cpu"
 ) -> tuple[B23DNet, Checkpoint, str]:
-    """:func:`load_model` from one read of the file, and the SHA-256 of exactly those bytes.
+    """:func:`b23d.checkpoint.model_from_checkpoint` from one read of the file, and the SHA-256 of exactly
+    those bytes.
 
     The bytes are read once, hashed, and the model is built from a private copy of them, so a file
     replaced meanwhile can never pair one content's digest with another content's weights: whatever
@@ -50,9 +51,4 @@ def checkpoint_label(path: str | Path, step: int) -> str:
     return f"{run} step {step}"
 
 
-def file_sha256(path: str | Path) -> str:
-    """Hex SHA-256 of a file's bytes (what the gap and app caches are keyed by)."""
-    return file_digest(path)
-
-
-__all__ = ["checkpoint_label", "file_sha256", "load_model", "load_model_snapshot"]
+__all__ = ["checkpoint_label", "load_model_snapshot"]

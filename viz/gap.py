@@ -140,14 +140,15 @@ def analyse_checkpoint(
     device: torch.device | str = "cpu",
 ) -> GapResult:
     """The modality gap of one checkpoint on ``settings.pairs`` pairs of ``data``'s split (cached)."""
+    from b23d.checkpoint import file_digest
     from b23d.data import PairDataset
     from b23d.data.dataset import metadata_path
-    from viz.checkpoints import checkpoint_label, file_sha256, load_model_snapshot
+    from viz.checkpoints import checkpoint_label, load_model_snapshot
 
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"--checkpoints: {path} not found")
-    metadata_digest = file_sha256(metadata_path(Path(data), settings.split))
+    metadata_digest = file_digest(metadata_path(Path(data), settings.split))
 
     def cache_file(checkpoint_digest: str) -> Path | None:
         key = hashlib.sha256(
@@ -164,7 +165,7 @@ def analyse_checkpoint(
         ).hexdigest()
         return None if cache_dir is None else Path(cache_dir) / f"{key}.npz"
 
-    hit = None if cache_dir is None else cache_file(file_sha256(path))
+    hit = None if cache_dir is None else cache_file(file_digest(path))
     if hit is not None and hit.is_file():
         cached = _read_cache(hit)
         if cached is not None:

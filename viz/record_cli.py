@@ -86,14 +86,15 @@ def _traces(args: argparse.Namespace):
         for path in args.trace:
             yield Trace.load(path)
         return
+    from b23d.checkpoint import model_from_checkpoint
     from b23d.data import PairDataset
     from b23d.device import pick_device
-    from viz.checkpoints import checkpoint_label, load_model
+    from viz.checkpoints import checkpoint_label
     from viz.probe import Probe
 
     device = pick_device(args.device)
     for checkpoint_path in args.checkpoint:
-        model, checkpoint = load_model(checkpoint_path, device)
+        model, checkpoint = model_from_checkpoint(checkpoint_path, device)
         config = model.config
         label = checkpoint_label(checkpoint_path, checkpoint.step)
         if args.user_pairs:

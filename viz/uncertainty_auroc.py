@@ -72,11 +72,11 @@ def measure(
 ) -> AurocResult:
     import torch
 
+    from b23d.checkpoint import model_from_checkpoint
     from b23d.data import PairDataset
-    from viz.checkpoints import load_model
     from viz.probe import Probe
 
-    model, ckpt = load_model(checkpoint)
+    model, ckpt = model_from_checkpoint(checkpoint)
     if not ckpt.config.uhmm.use_uncertainty:
         raise ValueError(f"{checkpoint}: ablation {ckpt.config.ablation} has no uncertainty layer")
     dataset = PairDataset(

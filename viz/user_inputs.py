@@ -175,35 +175,20 @@ def _relative(folder: Path, value: str) -> Path:
 
 
 def check_user_pair(pair: UserPairFiles) -> list[str]:
-    """Read every file of ``pair`` once, as :func:`b23d.data.user_pair.read_user_pair` will: a missing,
-    unreadable or inconsistent file raises one line naming it. Returns the notes on what reading will do
-    to the files (a conversion, dropped NaN / inf points); nothing else is kept."""
-    from b23d.data.dataset import read_depth
-    from b23d.data.user_pair import read_cloud, read_image, read_intrinsics, read_pose
+    """Read every file of ``pair`` once, as :func:`b23d.data.user_pair.read_user_pair` will
+    (:func:`~b23d.data.user_pair.read_user_files`): a missing, unreadable or inconsistent file raises one
+    line naming it. Returns the notes on what reading will do to the files (a conversion, dropped NaN /
+    inf points); nothing else is kept."""
+    from b23d.data.user_pair import read_user_files
 
+    files = read_user_files(pair.image, pair.cloud, pair.intrinsics, depth=pair.depth, gt=pair.gt)
     notes = []
-    rgb, conversion = read_image(pair.image)
-    if conversion:
-        notes.append(f"{pair.image}: {conversion}")
-    size = rgb.shape[:2]
-    del rgb
-    read_intrinsics(pair.intrinsics, size)
-    if pair.depth is not None:
-        depth = read_depth(pair.depth)
-        if depth.shape != size:
-            raise ValueError(
-                f"{pair.depth}: depth is {depth.shape[1]}x{depth.shape[0]}, the image {pair.image} is "
-                f"{size[1]}x{size[0]}"
-            )
-    if pair.gt is not None:
-        read_pose(pair.gt)
-    points, dropped = read_cloud(pair.cloud)
-    if len(points) == 0:
-        raise ValueError(f"{pair.cloud}: no usable point")
-    if dropped:
+    if files.conversion:
+        notes.append(f"{pair.image}: {files.conversion}")
+    if files.dropped:
         notes.append(
-            f"{pair.cloud}: {dropped} of {dropped + len(points)} points with NaN or infinite coordinates "
-            "will be dropped"
+            f"{pair.cloud}: {files.dropped} of {files.dropped + len(files.points)} points with NaN or "
+            "infinite coordinates will be dropped"
         )
     return notes
 

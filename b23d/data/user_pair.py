@@ -4,7 +4,8 @@
 prepared exactly as :class:`b23d.data.PairDataset` prepares a pair (the same grayscale, resize and point
 subsampling code): the image is resized to the model's input with the intrinsics scaled to match, the
 cloud is randomly subsampled to the model's ``max_points``. Without ``depth`` / ``gt`` the sample's
-``depth`` / ``cloud_to_image`` are None.
+``depth`` / ``cloud_to_image`` are None. :func:`read_user_files` is its first half, the files read and
+checked with nothing that depends on a model (what the viewers check at launch).
 
 Inputs:
 
@@ -99,25 +100,14 @@ def read_user_pair(
     limit = config.point_backbone.max_points
     if max_points is not None and not 0 < max_points <= limit:
         raise ValueError(f"max_points: must be in 1..{limit} (the model's max_points), got {max_points}")
-    image, cloud, intrinsics = Path(image), Path(cloud), Path(intrinsics)
-    notes: list[str] = []
-
-    rgb, conversion = read_image(image, max_image_pixels)  # (H, W, 3)
-    if conversion:
-        notes.append(f"{image}: {conversion}")
+    files = read_user_files(image, cloud, intrinsics, depth=depth, gt=gt, max_image_pixels=max_image_pixels)
+    image, cloud = Path(image), Path(cloud)
+    rgb, camera, depth_map, points = files.rgb, files.intrinsics, files.depth, files.points
     size = rgb.shape[:2]
-    camera = read_intrinsics(intrinsics, size)
-    depth_map = None
-    if depth is not None:
-        depth_map = read_depth(Path(depth))
-        if depth_map.shape != size:
-            raise ValueError(
-                f"{depth}: depth is {depth_map.shape[1]}x{depth_map.shape[0]}, the image {image} is "
-                f"{size[1]}x{size[0]}"
-            )
-    cloud_to_image = read_pose(Path(gt)) if gt is not None else None
-
-    points, dropped = read_cloud(cloud)  # (N, 3) finite
+    notes: list[str] = []
+    if files.conversion:
+        notes.append(f"{image}: {files.conversion}")
+    dropped = files.dropped
     if dropped:
         notes.append(
             f"{cloud}: dropped {dropped} of {dropped + len(points)} points with NaN or infinite coordinates"
@@ -147,8 +137,8 @@ def read_user_pair(
         points=torch.from_numpy(sampled.astype(np.float32)),
         intrinsics=torch.from_numpy(camera_in.astype(np.float32)),
         cloud_to_image=None
-        if cloud_to_image is None
-        else torch.from_numpy(cloud_to_image.astype(np.float32)),
+        if files.cloud_to_image is None
+        else torch.from_numpy(files.cloud_to_image.astype(np.float32)),
         scene_name="user",
         image_file=str(image),
         depth_file="" if depth is None else str(depth),
@@ -156,6 +146,47 @@ def read_user_pair(
         rgb=torch.from_numpy(np.ascontiguousarray(display_rgb(rgb_in))),
     )
     return UserPair(sample, (int(size[0]), int(size[1])), camera, len(points), dropped, tuple(notes))
+
+
+@dataclass(frozen=True)
+class UserFiles:
+    """The files of a user's pair as read, before anything depends on a model."""
+
+    rgb: np.ndarray  # (H, W, 3) of the image file (read_image)
+    conversion: str  # what was done to the image's pixels ("" for 8-bit RGB)
+    intrinsics: np.ndarray  # (3, 3) float64 for the image's size
+    depth: np.ndarray | None  # (H, W) metres, the image's size; None without a depth file
+    cloud_to_image: np.ndarray | None  # (4, 4) ground-truth pose; None without a gt file
+    points: np.ndarray  # (N, 3) float64 finite points of the cloud
+    dropped: int  # points with NaN / infinite coordinates, left out of ``points``
+
+
+def read_user_files(
+    image: PathLike,
+    cloud: PathLike,
+    intrinsics: PathLike,
+    *,
+    depth: PathLike | None = None,
+    gt: PathLike | None = None,
+    max_image_pixels: int = MAX_IMAGE_PIXELS,
+) -> UserFiles:
+    """Read every file of a user's pair once, in this order: image, intrinsics (checked against the
+    image's size), depth (must be the image's size), pose, cloud. The first problem raises one line."""
+    image, cloud, intrinsics = Path(image), Path(cloud), Path(intrinsics)
+    rgb, conversion = read_image(image, max_image_pixels)  # (H, W, 3)
+    size = rgb.shape[:2]
+    camera = read_intrinsics(intrinsics, size)
+    depth_map = None
+    if depth is not None:
+        depth_map = read_depth(Path(depth))
+        if depth_map.shape != size:
+            raise ValueError(
+                f"{depth}: depth is {depth_map.shape[1]}x{depth_map.shape[0]}, the image {image} is "
+                f"{size[1]}x{size[0]}"
+            )
+    cloud_to_image = read_pose(Path(gt)) if gt is not None else None
+    points, dropped = read_cloud(cloud)  # (N, 3) finite
+    return UserFiles(rgb, conversion, camera, depth_map, cloud_to_image, points, dropped)
 
 
 # ----------------------------------------------------------------------------- image
@@ -439,11 +470,13 @@ def _check_file(path: Path, what: str) -> None:
 __all__ = [
     "CLOUD_SUFFIXES",
     "MAX_IMAGE_PIXELS",
+    "UserFiles",
     "UserPair",
     "read_cloud",
     "read_image",
     "read_intrinsics",
     "read_pose",
+    "read_user_files",
     "read_user_pair",
     "required_points",
 ]

@@ -81,14 +81,15 @@ def viz_checkpoints(tiny_model_overrides, tmp_path_factory) -> list[Path]:
 @pytest.fixture(scope="session")
 def viz_trace(viz_checkpoints, tiny_prepared):
     """The probe's trace of test pair 1 under the first checkpoint."""
+    from b23d.checkpoint import model_from_checkpoint
     from b23d.data import PairDataset
-    from viz.checkpoints import checkpoint_label, load_model
+    from viz.checkpoints import checkpoint_label
     from viz.probe import Probe
 
     before = torch.get_num_threads()
     torch.set_num_threads(1)
     try:
-        model, checkpoint = load_model(viz_checkpoints[0])
+        model, checkpoint = model_from_checkpoint(viz_checkpoints[0])
         config = model.config
         dataset = PairDataset(
             tiny_prepared, "test", image_size=config.image_size, max_points=config.point_backbone.max_points

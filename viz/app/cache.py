@@ -77,7 +77,7 @@ class TraceCache:
 
     def file_digest(self, path: str | Path) -> str:
         """SHA-256 of a file's bytes, remembered while its inode, size and modification time stay."""
-        from viz.checkpoints import file_sha256
+        from b23d import checkpoint
 
         path = Path(path)
         stat = path.stat()  # FileNotFoundError names the path
@@ -85,7 +85,7 @@ class TraceCache:
         with self._lock:
             if memo in self._digests:
                 return self._digests[memo]
-        digest = file_sha256(path)
+        digest = checkpoint.file_digest(path)
         with self._lock:
             self._digests[memo] = digest
         return digest
