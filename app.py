@@ -23,7 +23,7 @@ from pathlib import Path
 from b23d.options import add_device_argument, from_args
 from viz.app.assets import DEFAULT_ASSETS, resolve_sources
 from viz.app.server import LOOPBACK, AppOptions, serve
-from viz.user_inputs import add_user_pair_arguments, check_user_pair, user_pairs_from_args
+from viz.trace.user_inputs import add_user_pair_arguments, check_user_pair, user_pairs_from_args
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:

@@ -736,7 +736,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         action="append",
         default=[],
         metavar="MODULE:FACTORY",
-        help="observer called during training, e.g. viz.train_log:RerunTrainLogger",
+        help="observer called during training, e.g. viz.rerun.train_log:RerunTrainLogger",
     )
     add_override_argument(parser, "change one model config field, e.g. loss__overlap_radius_2d=4")
     parser.add_argument("--no-progress", action="store_true")

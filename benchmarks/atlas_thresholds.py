@@ -2,8 +2,8 @@
 
     python benchmarks/atlas_thresholds.py --data runs/bench/prepared --checkpoint assets/*.safetensors
 
-For each checkpoint (measured through :func:`viz.atlas.measure_checkpoint`, so the atlas's cache is
-shared), and pooled over all of them, each stage's figure against what passing that stage must allow,
+For each checkpoint (measured through :func:`viz.analysis.atlas_measure.measure_checkpoint`, so the atlas's
+cache is shared), and pooled over all of them, each stage's figure against what passing that stage must allow,
 the next stage's success under the default thresholds: share of finest patches with a ground-truth
 partner against PIR >= its threshold, PIR against IR >= its threshold, IR and the correct fine matches
 against registration. Printed: the figure's distribution where the next stage passed and where it did
@@ -19,14 +19,8 @@ from pathlib import Path
 
 import numpy as np
 
-from viz.atlas import (
-    STAGES,
-    AtlasThresholds,
-    MeasurementCache,
-    build_checkpoint_atlas,
-    default_cache_dir,
-    measure_checkpoint,
-)
+from viz.analysis.atlas import STAGES, AtlasThresholds, build_checkpoint_atlas
+from viz.analysis.atlas_measure import MeasurementCache, default_cache_dir, measure_checkpoint
 
 # (figure, what passing it must allow: the next stage's success, bin edges)
 FIGURES: dict[str, tuple[Callable, Callable, tuple[float, ...]]] = {

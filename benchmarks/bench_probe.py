@@ -35,7 +35,7 @@ from b23d.geometry import (
 )
 from b23d.model.b23dnet import build_model
 from b23d.options import add_device_argument
-from viz.probe import Probe
+from viz.trace.probe import Probe
 
 
 def corner_pair(height: int, width: int, num_points: int, seed: int = 0) -> PairSample:

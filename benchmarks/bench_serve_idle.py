@@ -37,7 +37,7 @@ def _cpu_share(process: subprocess.Popen, settle: float, seconds: float) -> floa
 
 
 def measure(recordings: list[Path], via_stdin: bool, settle: float, seconds: float) -> float:
-    from viz.serve import rerun_executable
+    from viz.rerun.serve import rerun_executable
 
     command = [rerun_executable(), "--web-viewer", "--bind", "127.0.0.1"]
     command += ["--port", str(_free_port()), "--web-viewer-port", str(_free_port())]

@@ -4,7 +4,7 @@
     .venv/bin/python scripts/take_rerun_screenshot.py --checkpoint BL --pair 0 --out /tmp/shot.jpg
 
 Records the pair with ``python -m viz record``'s code path on a checkpoint of assets/manifest.json,
-serves it with :func:`viz.serve.serve` on loopback (software WebGL: ``renderer=webgl``), and saves the
+serves it with :func:`viz.rerun.serve.serve` on loopback (software WebGL: ``renderer=webgl``), and saves the
 page once the viewer's canvas has stopped changing. Needs ``bash setup.sh --dev`` (Playwright and
 Debian's chromium).
 """
@@ -25,7 +25,7 @@ sys.path.insert(0, str(REPO))
 
 from tests.support.browser import CHROMIUM, CHROMIUM_ARGS, decode, settled_shot  # noqa: E402
 from viz.app.assets import DEFAULT_ASSETS, read_manifest  # noqa: E402
-from viz.serve import LOOPBACK, serve  # noqa: E402
+from viz.rerun.serve import LOOPBACK, serve  # noqa: E402
 
 VIEWPORT = {"width": 1600, "height": 1000}
 

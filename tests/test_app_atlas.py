@@ -2,7 +2,7 @@
 
 One app (module scope, no background work) on the tiny prepared dataset and the small demo checkpoints
 (``tests.support.app``). The atlas the tab shows is checked against ``python -m viz atlas``'s own
-computation (:func:`viz.atlas.build_atlas`, which loads the checkpoint on its own), not against fixed
+computation (:func:`viz.analysis.atlas.build_atlas`, which loads the checkpoint on its own), not against fixed
 numbers.
 """
 
@@ -15,19 +15,13 @@ import numpy as np
 import pytest
 
 from tests.support.app import BROKEN, GOOD, OTHER, options
+from viz.analysis.atlas import STAGES, STEPPER_STAGE, AtlasThresholds, build_checkpoint_atlas, transition
+from viz.analysis.atlas_measure import measure_checkpoint
 from viz.app.assets import read_manifest
 from viz.app.atlas_tab import ALL, CHANGED, CHOOSE, FIXED, SORTS, TABLE_ROWS, row_label
 from viz.app.controls import NO_COMPARISON
 from viz.app.server import App
-from viz.atlas import (
-    STAGES,
-    STEPPER_STAGE,
-    AtlasThresholds,
-    build_checkpoint_atlas,
-    measure_checkpoint,
-    transition,
-)
-from viz.stages import VIEW_STAGES
+from viz.trace.stages import VIEW_STAGES
 
 pytest_plugins = ["tests.support.viz"]
 pytestmark = pytest.mark.usefixtures("single_thread")

@@ -14,13 +14,13 @@ import pytest
 
 from tests.support.app import GOOD, OTHER, options
 from tests.support.browser import CHROMIUM, CHROMIUM_ARGS, VIEWPORT, changed, settled_shot, wait
+from viz.analysis.atlas import STEPPER_STAGE
 from viz.app.assets import read_manifest
 from viz.app.atlas_tab import row_label
 from viz.app.controls import NEXT
 from viz.app.server import App
 from viz.app.state import token_at
-from viz.atlas import STEPPER_STAGE
-from viz.stages import VIEW_STAGES
+from viz.trace.stages import VIEW_STAGES
 
 pytest_plugins = ["tests.support.viz"]
 

@@ -15,7 +15,7 @@ from viz.app.assets import CheckpointSource, Sources, read_manifest
 from viz.app.cache import TraceCache
 from viz.app.jobs import Jobs
 from viz.app.server import App, AppOptions, host_warning
-from viz.checkpoints import load_model_snapshot
+from viz.trace.checkpoints import load_model_snapshot
 
 pytest_plugins = ["tests.support.viz"]
 pytestmark = pytest.mark.usefixtures("single_thread")

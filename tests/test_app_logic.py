@@ -34,7 +34,7 @@ from viz.app.state import (
     ray_to_pixel,
 )
 from viz.app.worker import BACKGROUND, INTERACTIVE, Worker
-from viz.stages import VIEW_STAGES
+from viz.trace.stages import VIEW_STAGES
 
 pytest_plugins = ["tests.support.viz"]
 pytestmark = pytest.mark.usefixtures("single_thread")
@@ -95,7 +95,7 @@ def test_serves_on_loopback_and_draws_the_first_pair(app, view):
 
 
 def test_stage_names_are_the_recordings(app, view):
-    from viz.record import STAGES as RECORDING_STAGES
+    from viz.rerun.record import STAGES as RECORDING_STAGES
 
     assert VIEW_STAGES == RECORDING_STAGES
     assert view.controls.stage.max == len(VIEW_STAGES) - 1

@@ -11,21 +11,23 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from viz.atlas import (
+from viz.analysis.atlas import (
     STAGES,
     STEPPER_STAGE,
     Atlas,
     AtlasThresholds,
-    CheckpointMeasurements,
-    MeasurementCache,
-    PairMeasurement,
     Stage,
     build_atlas,
     build_checkpoint_atlas,
     classify,
+    transition,
+)
+from viz.analysis.atlas_measure import (
+    CheckpointMeasurements,
+    MeasurementCache,
+    PairMeasurement,
     match_variances,
     measure_checkpoint,
-    transition,
 )
 
 pytest_plugins = ["tests.support.viz"]
@@ -123,7 +125,7 @@ def test_the_first_failing_stage_wins():
 
 
 def test_every_class_opens_a_stage_of_the_pipeline_stepper():
-    from viz.record import STAGES as STEPPER
+    from viz.rerun.record import STAGES as STEPPER
 
     assert set(STEPPER_STAGE) == set(STAGES)
     assert all(name in STEPPER for name in STEPPER_STAGE.values())

@@ -11,8 +11,16 @@ import pytest
 from scipy.spatial.distance import pdist
 
 from viz.__main__ import main as viz_main
-from viz.gap import IMAGE_LABEL, POINT_LABEL, GapSettings, analyse, analyse_checkpoint, embed, pair_indices
-from viz.mmd import gaussian_mmd2, median_bandwidth, mmd2_unbiased
+from viz.analysis.gap import (
+    IMAGE_LABEL,
+    POINT_LABEL,
+    GapSettings,
+    analyse,
+    analyse_checkpoint,
+    embed,
+    pair_indices,
+)
+from viz.analysis.mmd import gaussian_mmd2, median_bandwidth, mmd2_unbiased
 
 pytest_plugins = ["tests.support.viz"]
 pytestmark = pytest.mark.usefixtures("single_thread")

@@ -12,9 +12,9 @@ import torch
 from b23d.data import PairDataset
 from b23d.losses.targets import build_fine_targets, build_patch_targets
 from b23d.model.container import map_tensors
-from viz.correctness import evaluate_matches, fine_correctness
-from viz.probe import Probe
-from viz.stages import MODEL_STAGES
+from viz.trace.correctness import evaluate_matches, fine_correctness
+from viz.trace.probe import Probe
+from viz.trace.stages import MODEL_STAGES
 
 pytestmark = pytest.mark.usefixtures("single_thread")
 

@@ -15,11 +15,11 @@ import pytest
 
 from b23d.geometry import apply_transform, invert_transform, project
 from tests.support.rrd import at_stage, rgb
-from viz import colors
 from viz.__main__ import main as viz_main
-from viz.record import OVERLAY_ALPHA, STAGES, record_trace, recording_id, recording_name
-from viz.serve import serve
-from viz.trace import Trace
+from viz.rerun.record import OVERLAY_ALPHA, STAGES, record_trace, recording_id, recording_name
+from viz.rerun.serve import serve
+from viz.trace import colors
+from viz.trace.trace import Trace
 
 pytest_plugins = ["tests.support.viz"]
 pytestmark = pytest.mark.usefixtures("single_thread")

@@ -14,7 +14,7 @@ from pathlib import Path
 import psutil
 import pytest
 
-from viz.serve import ViewerError, rerun_executable, serve
+from viz.rerun.serve import ViewerError, rerun_executable, serve
 
 REPO = Path(__file__).resolve().parents[1]
 

@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from viz.trace import Trace
+from viz.trace.trace import Trace
 
 pytest_plugins = ["tests.support.viz"]
 
@@ -147,6 +147,18 @@ def test_old_and_foreign_files_are_refused_in_one_line(viz_trace, tmp_path):
             Trace.load(bad)
         message = str(error.value)
         assert message.startswith(str(bad)) and says in message and "\n" not in message, message
+
+
+def test_the_header_names_the_trace_classes_as_the_format_always_has(viz_trace, tmp_path):
+    """``viz.trace:<Class>``, where the module stood when the format was made: files written before and
+    after it moved into the viz.trace package are the same, and read the same."""
+    path = viz_trace.save(tmp_path / "ok.npz")
+    with zipfile.ZipFile(path) as archive, archive.open("__header__.npy") as handle:
+        nodes = json.loads(str(np.lib.format.read_array(handle)))["nodes"]
+    types = {node["type"] for node in nodes.values() if node["kind"] == "dataclass"}
+    own = {t for t in types if not t.startswith("b23d.")}
+    assert own == {f"viz.trace:{name}" for name in ("Trace", "TraceInfo", "GroundTruth", "FeatureColors")}
+    _assert_same(viz_trace, Trace.load(path))
 
 
 class _Boom:

@@ -1,4 +1,5 @@
-"""The ``b23d train --callback viz.train_log:RerunTrainLogger`` recording, from a real (tiny) training run."""
+"""The ``b23d train --callback viz.rerun.train_log:RerunTrainLogger`` recording, from a real (tiny) training
+run; the old spec ``viz.train_log:RerunTrainLogger`` still names the same class."""
 
 from __future__ import annotations
 
@@ -10,13 +11,13 @@ import pytest
 from b23d.checkpoint import model_from_checkpoint
 from b23d.data import PairDataset
 from b23d.train import TrainConfig, Trainer
-from viz.gap import pair_indices
-from viz.train_log import RerunTrainLogger, probe_statistics
+from viz.analysis.gap import pair_indices
+from viz.rerun.train_log import RerunTrainLogger, probe_statistics
 
 pytest_plugins = ["tests.support.viz"]
 pytestmark = pytest.mark.usefixtures("single_thread")
 
-CALLBACK = "viz.train_log:RerunTrainLogger"
+CALLBACK = "viz.rerun.train_log:RerunTrainLogger"
 
 
 def _train(data, out, overrides, callbacks=()) -> Trainer:

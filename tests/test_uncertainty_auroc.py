@@ -7,7 +7,7 @@ import dataclasses
 import numpy as np
 import pytest
 
-from viz.uncertainty_auroc import _auroc, match_variances, measure
+from viz.analysis.uncertainty_auroc import _auroc, match_variances, measure
 
 pytest_plugins = ["tests.support.viz"]
 

@@ -18,15 +18,15 @@ from app import main as app_main
 from tests.support.app import GOOD, options
 from tests.support.rrd import at_stage, rgb
 from tests.support.user_files import write_ply, write_user_files
-from viz import colors
 from viz.__main__ import main as viz_main
 from viz.app.assets import resolve_sources
 from viz.app.server import App
-from viz.probe import Probe
-from viz.record import recording_id
-from viz.stages import COARSE, FINE, INPUTS, POSE
-from viz.trace import Trace
-from viz.user_inputs import (
+from viz.rerun.record import recording_id
+from viz.trace import colors
+from viz.trace.probe import Probe
+from viz.trace.stages import COARSE, FINE, INPUTS, POSE
+from viz.trace.trace import Trace
+from viz.trace.user_inputs import (
     UserPairFiles,
     add_user_pair_arguments,
     read_pair_list,

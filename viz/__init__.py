@@ -1,15 +1,22 @@
-"""The visual debugger of B2-3Dnet: forward-hook probe, replayable traces and Rerun recordings.
+"""The visual debugger of B2-3Dnet: from the model's output to pixels, in packages that import downwards.
 
-Submodules (import what you need; this package imports nothing heavy on its own):
+::
 
-- :mod:`viz.probe`: :class:`~viz.probe.Probe`, forward hooks on a model's stages -> a trace.
-- :mod:`viz.trace`: :class:`~viz.trace.Trace`, the typed NumPy record of one run; ``save`` / ``load``.
-- :mod:`viz.correctness`: ground-truth correctness of coarse and fine matches (as far as a pair has it).
-- :mod:`viz.user_inputs`: your own pairs (``--image --cloud --intrinsics``, ``--pairs LIST``) for the viewers.
-- :mod:`viz.record`: one Rerun recording per (pair, checkpoint) with a ``stage`` timeline.
-- :mod:`viz.gap`, :mod:`viz.mmd`: the modality gap across checkpoints (t-SNE + MMD, Figure 1b).
-- :mod:`viz.train_log`: a ``b23d train --callback`` that logs training to Rerun.
-- :mod:`viz.serve`: the browser viewer on 127.0.0.1.
+    b23d            the model, its outputs, checkpoints, data (never imports viz)
+      ^
+    viz.trace       one run as NumPy: probe -> Trace, judged by the ground truth; stages, colours,
+      ^             the checkpoints and user pairs the viewers take
+    viz.analysis    numbers over many pairs or checkpoints: modality gap (MMD, t-SNE), variance AUROC,
+      ^             the failure atlas
+    viz.rerun       Rerun output: per-pair recordings, the gap recording, the training logger, the viewer
+      ^
+    viz.app         the viser browser app (``python app.py``)
+      ^
+    viz.cli         the commands, one module each; ``python -m viz`` (:mod:`viz.__main__`) dispatches
 
-``b23d`` never imports this package; ``python -m viz --help`` lists the commands.
+A package imports only from those below it (and :mod:`b23d`); ``tests/test_imports.py`` checks that
+there are no import circles and that ``b23d`` never imports ``viz``. Two modules at the top keep names
+users type: :mod:`viz.train_log` (``--callback viz.train_log:RerunTrainLogger``) and
+:mod:`viz.uncertainty_auroc` (``python -m viz.uncertainty_auroc``). This package imports nothing heavy on
+its own: import the module you need.
 """

@@ -1,7 +1,8 @@
 """``python -m viz``: the debugger's command line (record, gap, atlas, serve).
 
-Like ``b23d``, each sub-command is a module exposing ``add_arguments(parser)`` and ``main(args) -> int``,
-imported only when chosen.
+Like ``b23d``, each sub-command is a module of :mod:`viz.cli` exposing ``add_arguments(parser)`` and
+``main(args) -> int``, imported only when chosen. A new command (``viz timeline``, watching a training
+run, is the next) gets its module in :mod:`viz.cli` and its line here.
 """
 
 from __future__ import annotations
@@ -11,13 +12,13 @@ import sys
 from b23d.cli import dispatch
 
 COMMANDS: dict[str, tuple[str, str]] = {
-    "record": ("viz.record_cli", "write per-pair Rerun recordings that step through the pipeline"),
-    "gap": ("viz.gap", "modality gap across checkpoints: t-SNE and MMD of image vs point features"),
+    "record": ("viz.cli.record", "write per-pair Rerun recordings that step through the pipeline"),
+    "gap": ("viz.cli.gap", "modality gap across checkpoints: t-SNE and MMD of image vs point features"),
     "atlas": (
-        "viz.atlas_cli",
+        "viz.cli.atlas",
         "failure atlas: where each pair first fails, what a second checkpoint changed",
     ),
-    "serve": ("viz.serve", "open recordings in the browser viewer, on 127.0.0.1 only"),
+    "serve": ("viz.cli.serve", "open recordings in the browser viewer, on 127.0.0.1 only"),
 }
 
 

@@ -83,8 +83,8 @@ def viz_trace(viz_checkpoints, tiny_prepared):
     """The probe's trace of test pair 1 under the first checkpoint."""
     from b23d.checkpoint import model_from_checkpoint
     from b23d.data import PairDataset
-    from viz.checkpoints import checkpoint_label
-    from viz.probe import Probe
+    from viz.trace.checkpoints import checkpoint_label
+    from viz.trace.probe import Probe
 
     before = torch.get_num_threads()
     torch.set_num_threads(1)

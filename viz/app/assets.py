@@ -8,10 +8,10 @@
 
 Paths are relative to the manifest's folder (absolute ones are kept). ``--data`` / ``--checkpoints`` /
 ``--split`` replace the manifest's entries; with both ``--data`` and ``--checkpoints`` no manifest is
-needed. ``--image`` / ``--cloud`` / ``--intrinsics`` or ``--pairs`` (:mod:`viz.user_inputs`) open your own
-pairs instead of prepared data; they need no manifest when ``--checkpoints`` is given. A checkpoint that is
-missing or unreadable is still listed: the app shows its error when it is
-picked, so one bad file never stops the others from opening.
+needed. ``--image`` / ``--cloud`` / ``--intrinsics`` or ``--pairs`` (:mod:`viz.trace.user_inputs`) open your
+own pairs instead of prepared data; they need no manifest when ``--checkpoints`` is given. A checkpoint that
+is missing or unreadable is still listed: the app shows its error when it is picked, so one bad file never
+stops the others from opening.
 """
 
 from __future__ import annotations
@@ -24,7 +24,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 if TYPE_CHECKING:
-    from viz.user_inputs import UserPairFiles
+    from viz.trace.user_inputs import UserPairFiles
 
 MANIFEST = "manifest.json"
 DEFAULT_ASSETS = Path(__file__).resolve().parents[2] / "assets"

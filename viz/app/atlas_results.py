@@ -5,7 +5,7 @@ overtakes the atlas as it does the demo-set metrics. Measurements are kept by th
 checkpoint bytes they came from: two checkpoint entries with the same bytes are measured once, and a
 checkpoint replaced on disk is measured again. On disk they sit under the app's cache (``atlas/``) in the
 format and keys of ``python -m viz atlas``'s cache. Once every pair of a checkpoint has run, its
-:class:`viz.atlas.CheckpointAtlas` is built with the default thresholds (docs/ATLAS.md). Methods run
+:class:`viz.analysis.atlas.CheckpointAtlas` is built with the default thresholds (docs/ATLAS.md). Methods run
 under the app's lock, as :class:`viz.app.results.SharedResults`'s do. The shared results hold the atlas
 and the atlas reads them back through :class:`AtlasHost` (what it needs of them), so this module does not
 import :mod:`viz.app.results`.
@@ -17,14 +17,15 @@ import threading
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any, Protocol
 
+from viz.analysis.atlas import AtlasThresholds, CheckpointAtlas, Transition
+from viz.analysis.atlas_measure import CheckpointMeasurements, MeasurementCache
 from viz.app.worker import BACKGROUND, Worker, one_line
-from viz.atlas import AtlasThresholds, CheckpointAtlas, CheckpointMeasurements, MeasurementCache, Transition
 
 if TYPE_CHECKING:
     from concurrent.futures import Future
 
+    from viz.analysis.atlas_measure import PairMeasurement
     from viz.app.jobs import Jobs, PairEntry
-    from viz.atlas import PairMeasurement
 
 
 class AtlasHost(Protocol):
@@ -132,7 +133,7 @@ class SharedAtlas:
 
     def view(self, checkpoints: tuple[int, ...]) -> AtlasView:
         """The Atlas tab's content for the checkpoints a session shows."""
-        from viz.atlas import transition
+        from viz.analysis.atlas import transition
 
         slots = [self.progress(c) for c in checkpoints]
         atlases = [s.atlas for s in slots]
@@ -178,7 +179,7 @@ class SharedAtlas:
 
     def _build(self, checkpoint: int) -> None:
         """The checkpoint's atlas, once every pair of the split has run (or failed)."""
-        from viz.atlas import build_checkpoint_atlas
+        from viz.analysis.atlas import build_checkpoint_atlas
 
         run, digest = self._run(checkpoint), self.digests.get(checkpoint)
         total = len(self.results.pairs)

@@ -1,9 +1,9 @@
-"""The inspector's Atlas tab: the failure atlas (:mod:`viz.atlas`) of the checkpoints on screen.
+"""The inspector's Atlas tab: the failure atlas (:mod:`viz.analysis.atlas`) of the checkpoints on screen.
 
 Per checkpoint the pairs per class (the first stage that failed) as a bar chart; when comparing, the
 class-to-class transition matrix A -> B; and the per-pair table, sorted and filtered by dropdowns.
 Choosing a row in "Open pair" opens that pair in this tab with the stage stepper at the stage where it
-failed (:data:`viz.atlas.STEPPER_STAGE`). The content comes from :class:`viz.app.atlas_results.
+failed (:data:`viz.analysis.atlas.STEPPER_STAGE`). The content comes from :class:`viz.app.atlas_results.
 SharedAtlas` as an :class:`viz.app.atlas_results.AtlasView`; the tab only renders it.
 """
 
@@ -13,7 +13,7 @@ import math
 from collections.abc import Callable
 from typing import TYPE_CHECKING, Any
 
-from viz.atlas import STAGES, STEPPER_STAGE, AtlasRow, Stage
+from viz.analysis.atlas import STAGES, STEPPER_STAGE, AtlasRow, Stage
 
 if TYPE_CHECKING:
     import viser

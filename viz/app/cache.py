@@ -3,12 +3,12 @@
 An entry is keyed by the SHA-256 of the checkpoint bytes the model was loaded from (a renamed or copied
 checkpoint hits the cache, a retrained or replaced one does not), the SHA-256 of the split's metadata
 file, the prepared root, the split and the pair index. Callers pass the digest of the bytes they loaded
-(:func:`viz.checkpoints.load_model_snapshot`), never one computed from the path afterwards: a result is
+(:func:`viz.trace.checkpoints.load_model_snapshot`), never one computed from the path afterwards: a result is
 filed under the content that produced it. Files are ``<folder>/traces/<key>.npz``
-(:meth:`viz.trace.Trace.save`: arrays only, read back without pickle) and ``<folder>/metrics/<key>.json``,
-written atomically; an unreadable file counts as a miss. Traces beyond ``max_bytes`` in all are removed,
-least recently used first. A folder that cannot be written (read-only, not a folder) is replaced by an
-in-memory cache for the run, with one warning.
+(:meth:`viz.trace.trace.Trace.save`: arrays only, read back without pickle) and
+``<folder>/metrics/<key>.json``, written atomically; an unreadable file counts as a miss. Traces beyond
+``max_bytes`` in all are removed, least recently used first. A folder that cannot be written (read-only, not a
+folder) is replaced by an in-memory cache for the run, with one warning.
 """
 
 from __future__ import annotations
@@ -93,7 +93,7 @@ class TraceCache:
     def key(self, checkpoint_sha256: str, data: str | Path, split: str, pair: int) -> str:
         """The cache key of (checkpoint content, split metadata content, pair)."""
         from b23d.data.dataset import metadata_path
-        from viz.trace import FORMAT_VERSION
+        from viz.trace.trace import FORMAT_VERSION
 
         fields = {
             "version": CACHE_VERSION,
@@ -112,8 +112,8 @@ class TraceCache:
     # ---------------------------------------------------------------------------------- traces
 
     def load(self, key: str):
-        """The cached :class:`viz.trace.Trace`, or None (absent, unreadable or of another format)."""
-        from viz.trace import Trace
+        """The cached :class:`viz.trace.trace.Trace`, or None (absent, unreadable or of another format)."""
+        from viz.trace.trace import Trace
 
         if self._memory is not None:
             with self._lock:

@@ -12,7 +12,7 @@ from typing import TYPE_CHECKING, Any
 from viz.app.atlas_tab import AtlasPanel
 from viz.app.panels import GapPanel, ImagePanel, MetricsPanel, ScorePanel, stage_markdown
 from viz.app.state import COLOR_MODES, COMPARE_LAYOUTS
-from viz.stages import VIEW_MARKS, VIEW_STAGES
+from viz.trace.stages import VIEW_MARKS, VIEW_STAGES
 
 if TYPE_CHECKING:
     import viser

@@ -1,11 +1,11 @@
 """What the app's worker thread runs: traces (cached), the modality gap, Rerun recordings.
 
-Everything here calls the ``viz`` package: :class:`viz.probe.Probe` for a trace, :func:`viz.gap.
-analyse_checkpoint` for the t-SNE and MMD (cached by checkpoint content hash under the app's cache),
-:func:`viz.record.record_trace` for a recording. Models stay loaded for the last few checkpoint contents
-used, keyed by the digest of the bytes they were built from (a file replaced on disk is loaded again),
-so stepping through pairs of one checkpoint loads it once. Methods are meant for one thread (the
-worker's).
+Everything here calls the ``viz`` package: :class:`viz.trace.probe.Probe` for a trace,
+:func:`viz.analysis.gap.analyse_checkpoint` for the t-SNE and MMD (cached by checkpoint content hash under the
+app's cache), :func:`viz.rerun.record.record_trace` for a recording. Models stay loaded for the last few
+checkpoint contents used, keyed by the digest of the bytes they were built from (a file replaced on disk is
+loaded again), so stepping through pairs of one checkpoint loads it once. Methods are meant for one thread
+(the worker's).
 """
 
 from __future__ import annotations
@@ -25,7 +25,7 @@ from viz.app.cache import CACHE_VERSION, TraceCache
 from viz.app.worker import Progress
 
 if TYPE_CHECKING:
-    from viz.atlas import MeasurementCache, PairMeasurement
+    from viz.analysis.atlas_measure import MeasurementCache, PairMeasurement
 
 MODELS_KEPT = 2  # loaded models kept in memory (the two sides of a comparison)
 
@@ -36,7 +36,7 @@ class PairEntry:
     scene: str
     image_file: str
     overlap: float | None  # None: a user's pair (no ground truth to measure it)
-    description: str = ""  # a user pair's label (:attr:`viz.user_inputs.UserPairFiles.label`)
+    description: str = ""  # a user pair's label (:attr:`viz.trace.user_inputs.UserPairFiles.label`)
 
     @property
     def label(self) -> str:
@@ -56,7 +56,7 @@ class Jobs:
         device: ``auto`` | ``cpu`` | ``cuda`` | ``cuda:N``.
         threads: torch intra-op threads (0: torch's default). Small models on a busy machine run far
             faster on one.
-        gap_pairs: pairs whose features the modality gap pools (:class:`viz.gap.GapSettings`).
+        gap_pairs: pairs whose features the modality gap pools (:class:`viz.analysis.gap.GapSettings`).
         gap_points: features per modality in the modality gap's t-SNE and MMD.
     """
 
@@ -107,8 +107,8 @@ class Jobs:
         progress: Progress | None = None,
         defer_save: Callable[[Callable[[], None]], None] | None = None,
     ):
-        """The :class:`viz.trace.Trace` of ``pair`` under ``checkpoint``: from the cache, else computed and
-        cached; ``defer_save`` is handed the cache write instead, to run it after the trace is drawn.
+        """The :class:`viz.trace.trace.Trace` of ``pair`` under ``checkpoint``: from the cache, else computed
+        and cached; ``defer_save`` is handed the cache write instead, to run it after the trace is drawn.
 
         Raises what reading the checkpoint or the pair raises (one line naming the file).
         """
@@ -142,8 +142,8 @@ class Jobs:
     def _run(self, source: CheckpointSource, pair: int, progress: Progress):
         """Probe ``pair`` under ``source``; returns the trace and the key of the bytes it came from."""
         self._configure()
-        from viz.probe import Probe
-        from viz.stages import MODEL_STAGES
+        from viz.trace.probe import Probe
+        from viz.trace.stages import MODEL_STAGES
 
         progress(0.05, f"loading {source.name}")
         model, loaded, digest = self._model(source)
@@ -176,11 +176,12 @@ class Jobs:
         atlas_cache: MeasurementCache | None,
         progress: Progress | None = None,
     ) -> tuple[str, PairMeasurement]:
-        """(digest, :class:`viz.atlas.PairMeasurement`) of ``pair`` under ``checkpoint`` for the Atlas tab:
-        from ``atlas_cache`` (a :class:`viz.atlas.MeasurementCache`, keyed as ``python -m viz atlas``
+        """(digest, :class:`viz.analysis.atlas_measure.PairMeasurement`) of ``pair`` under ``checkpoint`` for
+        the Atlas tab: from ``atlas_cache`` (a :class:`viz.analysis.atlas_measure.MeasurementCache`, keyed as
+        ``python -m viz atlas``
         keys it), else measured with the model kept for the checkpoint's content and cached."""
         progress = progress or _no_progress
-        from viz.atlas import measure_pair
+        from viz.analysis.atlas_measure import measure_pair
 
         source = self.sources.checkpoints[checkpoint]
         digest = self._digest(source)
@@ -202,7 +203,7 @@ class Jobs:
 
     def _atlas_key(self, digest: str) -> str:
         from b23d.data.dataset import metadata_path
-        from viz.atlas import run_key
+        from viz.analysis.atlas_measure import run_key
 
         metadata = self.cache.file_digest(metadata_path(Path(self.sources.data), self.sources.split))
         return run_key(digest, Path(self.sources.data), self.sources.split, metadata, {})
@@ -210,11 +211,12 @@ class Jobs:
     # ------------------------------------------------------------------------------ modality gap
 
     def gap(self, checkpoint: int, progress: Progress | None = None):
-        """:func:`viz.gap.analyse_checkpoint` of one checkpoint on the split (cached by content hash)."""
+        """:func:`viz.analysis.gap.analyse_checkpoint` of one checkpoint on the split (cached by content
+        hash)."""
         progress = progress or _no_progress
         self._configure()
         from b23d.device import pick_device
-        from viz.gap import GapSettings, analyse_checkpoint
+        from viz.analysis.gap import GapSettings, analyse_checkpoint
 
         source = self.sources.checkpoints[checkpoint]
         if self.sources.data is None:
@@ -236,9 +238,9 @@ class Jobs:
     # -------------------------------------------------------------------------------- recordings
 
     def record(self, trace, folder: str | Path, progress: Progress | None = None) -> Path:
-        """Write ``trace``'s Rerun recording (:func:`viz.record.record_trace`) into ``folder``."""
+        """Write ``trace``'s Rerun recording (:func:`viz.rerun.record.record_trace`) into ``folder``."""
         progress = progress or _no_progress
-        from viz.record import record_trace, recording_id
+        from viz.rerun.record import record_trace, recording_id
 
         progress(0.2, "writing the Rerun recording")
         return record_trace(trace, Path(folder) / f"{recording_id(trace)}.rrd")
@@ -254,7 +256,7 @@ class Jobs:
         user_pairs = self.sources.user_pairs
         if not user_pairs:
             return self.cache.key(digest, self.sources.data, self.sources.split, pair)
-        from viz.trace import FORMAT_VERSION
+        from viz.trace.trace import FORMAT_VERSION
 
         # A user's pair is filed under its files' contents (edited files are read again).
         fields = {
@@ -277,7 +279,7 @@ class Jobs:
         """(model, checkpoint, digest of the bytes it was built from), kept by that digest: a file
         replaced on disk has another digest, so its old model is never reused for it."""
         from b23d.device import pick_device
-        from viz.checkpoints import load_model_snapshot
+        from viz.trace.checkpoints import load_model_snapshot
 
         digest = self._digest(source)
         if digest in self._models:

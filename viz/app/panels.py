@@ -13,15 +13,15 @@ from typing import TYPE_CHECKING, Any
 import cv2
 import numpy as np
 
-from viz import colors
 from viz.app.state import PatchMatches
-from viz.stages import COARSE, FINE, INLIERS, INPUTS, POSE, VIEW_STAGES, VIEW_TEXT
+from viz.trace import colors
+from viz.trace.stages import COARSE, FINE, INLIERS, INPUTS, POSE, VIEW_STAGES, VIEW_TEXT
 
 if TYPE_CHECKING:
     import viser
 
     from viz.app.scene import TraceGeometry
-    from viz.trace import Trace
+    from viz.trace.trace import Trace
 
 SCORE_WIDTH = 480  # score-map images are resized to this width (columns: image tokens)
 SCORE_HEIGHT = 160  # and at most this height (rows: point nodes)
@@ -115,7 +115,7 @@ class GapPanel:
         self.mmd = gui.add_plotly(_empty_figure("MMD"), aspect=1.6)
 
     def show(self, results: dict[int, Any], names: list[str], selected: int, errors: dict[int, str]) -> None:
-        """``results`` maps checkpoint index -> :class:`viz.gap.GapResult` (those computed so far)."""
+        """``results``: checkpoint index -> :class:`viz.analysis.gap.GapResult` (those computed so far)."""
         import plotly.graph_objects as go
 
         lines = []
@@ -235,7 +235,7 @@ def score_map_image(scores: np.ndarray, offsets: tuple[int, ...]) -> np.ndarray:
 def pair_metrics_table(rows: list[tuple[str, dict[str, Any], int]]) -> str:
     """Markdown table: one column per checkpoint, the paper's metrics as rows.
 
-    A metric absent from every checkpoint's dict (a pair without ground truth: :attr:`viz.trace.Trace.
+    A metric absent from every checkpoint's dict (a pair without ground truth: :attr:`viz.trace.trace.Trace.
     metrics`) is left out, and a line under the table says which and why; nothing is shown in its place."""
     fields = (
         ("IR, inlier ratio (%)", "inlier_ratio", _pct),

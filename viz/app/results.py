@@ -82,7 +82,7 @@ class SharedResults:
         )
 
     def _pairs_done(self, future: Future) -> None:
-        from viz.gap import pair_indices
+        from viz.analysis.gap import pair_indices
 
         with self.lock:
             try:

@@ -1,7 +1,7 @@
 """The 3D scene of one checkpoint: per-stage geometry computed once per trace, handles updated in place.
 
-:class:`TraceGeometry` turns a :class:`viz.trace.Trace` into what each stage draws (the same stages and
-colours as :mod:`viz.record`): fragment colours, the picture with its overlays, batched match lines,
+:class:`TraceGeometry` turns a :class:`viz.trace.trace.Trace` into what each stage draws (the same stages and
+colours as :mod:`viz.rerun.record`): fragment colours, the picture with its overlays, batched match lines,
 camera poses. :class:`CheckpointScene` owns the viser handles of one checkpoint under one scene-tree
 root, created once; a new trace, a stage change or a patch click only assigns their properties, so
 nothing is rebuilt and a stage change costs a few property updates.
@@ -24,7 +24,6 @@ import cv2
 import numpy as np
 
 from b23d.geometry import apply_transform, backproject, invert_transform
-from viz import colors
 from viz.app import textures
 from viz.app.state import (
     BEST_NODES,
@@ -35,14 +34,15 @@ from viz.app.state import (
     PatchMatches,
     ray_to_pixel,
 )
-from viz.stages import COARSE, FEATURES, FINE, INLIERS, POSE, SCORES, VARIANCE, VIEW_STAGES
+from viz.trace import colors
+from viz.trace.stages import COARSE, FEATURES, FINE, INLIERS, POSE, SCORES, VARIANCE, VIEW_STAGES
 
 if TYPE_CHECKING:
     import viser
 
-    from viz.trace import Trace
+    from viz.trace.trace import Trace
 
-PLANE_FRACTION = 0.25  # image plane at this fraction of the fragment's median depth (as viz.record)
+PLANE_FRACTION = 0.25  # image plane at this fraction of the fragment's median depth (as viz.rerun.record)
 TEXTURE_WIDTH = 640  # textures are upscaled by an integer factor to at least this width
 SELECTED = textures.SELECTED  # the clicked patch and its best point patches
 SIDE_GAP = 0.3  # side-by-side comparison: gap between the two scenes, in scene widths

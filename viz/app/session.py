@@ -27,7 +27,7 @@ from viz.app.scene import CheckpointScene, TraceGeometry
 from viz.app.selection import Selection
 from viz.app.state import SIDE_BY_SIDE, PatchMatches, ViewState
 from viz.app.worker import one_line
-from viz.stages import VIEW_STAGES
+from viz.trace.stages import VIEW_STAGES
 
 if TYPE_CHECKING:
     import viser

@@ -17,7 +17,7 @@ import numpy as np
 from b23d.geometry import apply_transform, project
 
 if TYPE_CHECKING:
-    from viz.trace import Trace
+    from viz.trace.trace import Trace
 
 # How the fragment's points are coloured.
 COLOR_BY_STAGE = "by stage"

@@ -11,10 +11,10 @@ from typing import TYPE_CHECKING
 import cv2
 import numpy as np
 
-from viz import colors
+from viz.trace import colors
 
 if TYPE_CHECKING:
-    from viz.trace import Trace
+    from viz.trace.trace import Trace
 
 OVERLAY_ALPHA = 0.6  # of the variance and score overlays over the picture
 SELECTED = np.array([255, 220, 0], dtype=np.uint8)  # the clicked patch and its best point patches

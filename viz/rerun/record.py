@@ -1,7 +1,7 @@
 """Per-pair Rerun recordings: scrub the ``stage`` timeline to walk through B2-3Dnet on one pair.
 
 ``python -m viz record --checkpoint CK --data DIR --pair I [--out FILE.rrd]`` (or ``--trace FILE``,
-:mod:`viz.record_cli`) writes one recording per (pair, checkpoint). Stages (the ``stage`` sequence timeline):
+:mod:`viz.cli.record`) writes one recording per (pair, checkpoint). Stages (the ``stage`` sequence timeline):
 
 0. inputs: picture, depth, fragment, ground-truth camera frustum with the picture;
 1. backbone: fine image and point features as PCA colours (one PCA for both modalities);
@@ -11,15 +11,16 @@
 3. the initial score maps and the final one (tensors, image tokens x point nodes), and the best final
    similarity of every finest-scale patch over the picture;
 4. coarse matches, 5. fine matches, 6. RANSAC inliers: green = correct, red = wrong under the ground
-   truth (:mod:`viz.correctness`). In 2D each match is a line from its pixel (patch centre) to where the
+   truth (:mod:`viz.trace.correctness`). In 2D each match is a line from its pixel (patch centre) to where the
    ground truth projects its point (node); in 3D a line from the pixel lifted onto the ground-truth
    frustum's image plane to the 3D point. Each set is one batch entity;
 7. the estimated camera frustum next to the ground-truth one, and the pair's metrics.
 
-A pair without ground truth (your own photo and scan, :mod:`viz.user_inputs`) is recorded with what is
-known: matches coloured by score instead of correctness (blue -> yellow, :meth:`viz.trace.Trace.match_colors`,
-the story says so), the picture on the estimated camera when there is no ground-truth pose, 2D lines to
-where that camera projects the point, no depth image, and only the metrics that can be computed.
+A pair without ground truth (your own photo and scan, :mod:`viz.trace.user_inputs`) is recorded with what is
+known: matches coloured by score instead of correctness (blue -> yellow,
+:meth:`viz.trace.trace.Trace.match_colors`, the story says so), the picture on the estimated camera when there
+is no ground-truth pose, 2D lines to where that camera projects the point, no depth image, and only the
+metrics that can be computed.
 
 Frames: the 3D view is the fragment's (cloud) frame; cameras are placed with the inverse of their
 cloud -> camera transforms. Rerun puts pixel centres at half-integers, the project at integers
@@ -35,9 +36,9 @@ import numpy as np
 
 from b23d.fileio import atomic_write
 from b23d.geometry import apply_transform, backproject, invert_transform, project
-from viz import colors
-from viz.stages import VIEW_STAGES as STAGES
-from viz.trace import Trace
+from viz.trace import colors
+from viz.trace.stages import VIEW_STAGES as STAGES
+from viz.trace.trace import Trace
 
 APPLICATION_ID = "b23d"
 OVERLAY_ALPHA = 150  # of the variance maps over the picture (0-255)

@@ -1,4 +1,7 @@
-"""``python -m viz atlas``: the failure atlas of one checkpoint, or of two compared (:mod:`viz.atlas`)."""
+"""``python -m viz atlas``: the failure atlas of one checkpoint, or of two compared.
+
+Classified by :mod:`viz.analysis.atlas`, measured by :mod:`viz.analysis.atlas_measure`.
+"""
 
 from __future__ import annotations
 
@@ -9,8 +12,8 @@ from typing import TYPE_CHECKING
 if TYPE_CHECKING:
     pass
 
-from viz.atlas import AtlasThresholds, build_atlas, format_atlas
-from viz.atlas_measure import CheckpointMeasurements, MeasurementCache, default_cache_dir
+from viz.analysis.atlas import AtlasThresholds, build_atlas, format_atlas
+from viz.analysis.atlas_measure import CheckpointMeasurements, MeasurementCache, default_cache_dir
 
 # ----------------------------------------------------------------------------- command line
 

@@ -15,9 +15,9 @@ measurements behind the default thresholds):
 5. ``registered``: the pair is registered; a registered pair is never a failure, whatever its figures.
 
 The per-pair figures are :func:`b23d.metrics.evaluate_output`'s (what ``b23d eval`` reports) and the
-coarse-match correctness of :func:`viz.correctness.evaluate_matches`. Next to them the atlas keeps the
+coarse-match correctness of :func:`viz.trace.correctness.evaluate_matches`. Next to them the atlas keeps the
 uncertainty layer's variance of every matched image patch, so it can say per class whether the paper's
-uncertainty flags the failing pairs, beside :mod:`viz.uncertainty_auroc`'s match-level AUROC.
+uncertainty flags the failing pairs, beside :mod:`viz.analysis.uncertainty_auroc`'s match-level AUROC.
 
 Measurements are thresholds-free and cached per pair under a content hash (checkpoint bytes, inference
 overrides, split metadata bytes, data root, split, pair): a rerun, or a rerun with other thresholds,
@@ -33,23 +33,16 @@ from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field
 from enum import StrEnum
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 
-if TYPE_CHECKING:
-    pass
-
-from viz.atlas_measure import (  # noqa: F401 -- the measurement half, re-exported
+from viz.analysis.atlas_measure import (
     ATLAS_VERSION,
     CheckpointMeasurements,
     MeasurementCache,
     PairMeasurement,
-    default_cache_dir,
-    match_variances,
     measure_checkpoint,
-    measure_pair,
-    run_key,
 )
 
 
@@ -65,7 +58,7 @@ class Stage(StrEnum):
 
 STAGES: tuple[Stage, ...] = tuple(Stage)  # pipeline order: rows and columns of every table
 
-# The stage of the pipeline stepper (viz.record.STAGES) that shows why a pair of each class failed.
+# The stage of the pipeline stepper (viz.rerun.record.STAGES) that shows why a pair of each class failed.
 STEPPER_STAGE: dict[Stage, str] = {
     Stage.NO_OVERLAP: "inputs",
     Stage.COARSE: "coarse matches",
@@ -147,7 +140,7 @@ class AtlasRow:
 class Uncertainty:
     """The paper's uncertainty claim on this checkpoint: do failing matches and pairs carry more variance?"""
 
-    match_auroc: float | None  # wrong coarse match vs its patch's variance (viz.uncertainty_auroc's pooling)
+    match_auroc: float | None  # wrong coarse match vs its patch's variance (uncertainty_auroc's pooling)
     match_auroc_per_scale: dict[str, float | None]
     coarse_failure_auroc: float | None  # pair failing at the coarse stage vs its normalised mean variance
     mean_variance: dict[str, float | None]  # per class, mean over its pairs of the raw mean variance
@@ -191,7 +184,7 @@ def build_checkpoint_atlas(
     measured: CheckpointMeasurements, thresholds: AtlasThresholds = AtlasThresholds()
 ) -> CheckpointAtlas:
     """Classify every pair and gather the counts, the table and the uncertainty figures."""
-    from viz.uncertainty_auroc import pooled_auroc
+    from viz.analysis.uncertainty_auroc import pooled_auroc
 
     pairs = measured.pairs
     has_variance = any(p.match_variances for p in pairs)
@@ -459,27 +452,18 @@ def format_atlas(atlas: Atlas) -> str:
 
 
 __all__ = [
-    "ATLAS_VERSION",
     "STAGES",
     "STEPPER_STAGE",
     "Atlas",
     "AtlasRow",
     "AtlasThresholds",
     "CheckpointAtlas",
-    "CheckpointMeasurements",
-    "MeasurementCache",
-    "PairMeasurement",
     "Stage",
     "Transition",
     "Uncertainty",
     "build_atlas",
     "build_checkpoint_atlas",
     "classify",
-    "default_cache_dir",
     "format_atlas",
-    "match_variances",
-    "measure_checkpoint",
-    "measure_pair",
-    "run_key",
     "transition",
 ]

@@ -1,7 +1,7 @@
-"""``python -m viz record``: Rerun recordings (:mod:`viz.record`) from checkpoints or saved traces.
+"""``python -m viz record``: Rerun recordings (:mod:`viz.rerun.record`) from checkpoints or saved traces.
 
 The pairs come from a prepared split (``--data --pair``) or are your own (``--image --cloud --intrinsics
-[--depth] [--gt]``, repeatable, or ``--pairs LIST``: :mod:`viz.user_inputs`); every file is read once
+[--depth] [--gt]``, repeatable, or ``--pairs LIST``: :mod:`viz.trace.user_inputs`); every file is read once
 before the first recording is written, so a wrong one stops the command with one line and nothing written.
 """
 
@@ -11,9 +11,9 @@ import argparse
 from pathlib import Path
 
 from b23d.options import add_device_argument
-from viz.record import record_trace, recording_id, recording_name
-from viz.trace import Trace
-from viz.user_inputs import add_user_pair_arguments, check_user_pair, user_pairs_from_args
+from viz.rerun.record import record_trace, recording_id, recording_name
+from viz.trace.trace import Trace
+from viz.trace.user_inputs import add_user_pair_arguments, check_user_pair, user_pairs_from_args
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -89,8 +89,8 @@ def _traces(args: argparse.Namespace):
     from b23d.checkpoint import model_from_checkpoint
     from b23d.data import PairDataset
     from b23d.device import pick_device
-    from viz.checkpoints import checkpoint_label
-    from viz.probe import Probe
+    from viz.trace.checkpoints import checkpoint_label
+    from viz.trace.probe import Probe
 
     device = pick_device(args.device)
     for checkpoint_path in args.checkpoint:

@@ -6,8 +6,9 @@
     rerun --web-viewer --bind 127.0.0.1 --port 9876 --web-viewer-port 9090 -
 
 which serves the viewer's web app (bundled in the wheel, works offline) and a gRPC proxy holding the
-recordings, both on loopback. ``python -m viz serve FILE.rrd [...]`` starts it, prints the URL and
-stops it on Ctrl-C. Without a browser: ``rerun FILE.rrd`` opens the native viewer (see docs/VIEWER.md).
+recordings, both on loopback. ``python -m viz serve FILE.rrd [...]`` (:mod:`viz.cli.serve`) starts it,
+prints the URL and stops it on Ctrl-C. Without a browser: ``rerun FILE.rrd`` opens the native viewer (see
+docs/VIEWER.md).
 
 Three things keep the server from outliving or confusing its owner:
 
@@ -26,7 +27,6 @@ Three things keep the server from outliving or confusing its owner:
 
 from __future__ import annotations
 
-import argparse
 import contextlib
 import errno
 import os
@@ -227,36 +227,6 @@ def _listening(host: str, port: int) -> bool:
     with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as probe:
         probe.settimeout(0.2)
         return probe.connect_ex((host, port)) == 0
-
-
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("recordings", nargs="+", type=Path, metavar="FILE.rrd")
-    parser.add_argument("--port", type=int, default=9876, help="gRPC proxy port")
-    parser.add_argument("--web-port", type=int, default=9090, help="web viewer (HTTP) port")
-    parser.add_argument("--host", default=LOOPBACK, help="address to listen on (default: loopback only)")
-    parser.add_argument("--webgl", action="store_true", help="add ?renderer=webgl (browsers without WebGPU)")
-
-
-def main(args: argparse.Namespace) -> int:
-    # SIGTERM ends the process like Ctrl-C does, through the `with` below that stops the server.
-    signal.signal(signal.SIGTERM, lambda *_: sys.exit(128 + signal.SIGTERM))
-    server = serve(
-        args.recordings,
-        host=args.host,
-        grpc_port=args.port,
-        web_port=args.web_port,
-        renderer="webgl" if args.webgl else None,
-        quiet=True,
-    )
-    with server:
-        print(f"Rerun web viewer for {len(args.recordings)} recording(s): {server.url}", flush=True)
-        print("Ctrl-C to stop.", flush=True)
-        try:
-            code = server.process.wait()
-        except KeyboardInterrupt:
-            return 0
-    print(f"viz serve: error: the rerun viewer exited with code {code}", file=sys.stderr)
-    return 1
 
 
 __all__ = [

@@ -15,8 +15,12 @@ and the ground-truth pose ``truth`` is None and the viewers colour matches by th
 On disk a trace is one ``.npz`` (arrays only, read back with ``allow_pickle=False``, so loading someone
 else's trace runs no code). The conversion and the file walk the dataclass fields recursively: a field
 the model gains is carried without a change here. Each node's kind and, for dataclasses, its class and
-field names go into a JSON header; loading rebuilds only dataclasses of the ``b23d`` / ``viz.trace``
-modules and refuses, in one line, a file of another format version or whose classes no longer match.
+field names go into a JSON header; loading rebuilds only dataclasses of the ``b23d`` modules and of this
+one, and refuses, in one line, a file of another format version or whose classes no longer match. The
+header names this module's classes ``viz.trace:<Class>`` (:data:`FORMAT_MODULE`, where the module stood
+when the format was made), so files are the same bytes whichever package holds it.
+
+Imports :mod:`b23d` and :mod:`viz.trace.colors` only.
 """
 
 from __future__ import annotations
@@ -24,6 +28,7 @@ from __future__ import annotations
 import dataclasses
 import importlib
 import json
+import sys
 import zipfile
 from dataclasses import dataclass, field
 from functools import cached_property
@@ -38,11 +43,12 @@ from b23d.fileio import atomic_write
 from b23d.model.container import map_tensors
 from b23d.model.image_patches import ImagePatchLayout
 from b23d.model.outputs import B23DOutput
-from viz import colors
+from viz.trace import colors
 
 FORMAT = "b23d-trace"
 FORMAT_VERSION = 2  # 2: the model's own output dataclasses (1: mirror classes, refused)
 _HEADER = "__header__"
+FORMAT_MODULE = "viz.trace"  # the module name the header gives this module's dataclasses
 
 
 @dataclass
@@ -57,7 +63,7 @@ class TraceInfo:
 
 @dataclass
 class GroundTruth:
-    """Correctness of the matches under the ground truth (:mod:`viz.correctness`), never the model's."""
+    """Correctness of the matches under the ground truth (:mod:`viz.trace.correctness`), never the model's."""
 
     coarse_correct: np.ndarray  # (K,) bool the matched patches overlap
     coarse_overlaps: np.ndarray  # (K,) float32 their ground-truth overlap
@@ -128,7 +134,7 @@ class Trace:
     def match_colors(self, kind: str) -> np.ndarray:
         """(n, 3) uint8 colours of the ``"coarse"`` or ``"fine"`` matches: green correct / red wrong under
         the ground truth, or without it each match's score, normalised over this pair's matches of that
-        kind (:func:`viz.colors.score_colors`)."""
+        kind (:func:`viz.trace.colors.score_colors`)."""
         if kind not in ("coarse", "fine"):
             raise ValueError(f"match kind must be 'coarse' or 'fine', got {kind!r}")
         if self.truth is not None:
@@ -286,7 +292,8 @@ def _flatten(obj: Any, key: str, arrays: dict[str, np.ndarray], nodes: dict[str,
         arrays[key] = obj
     elif dataclasses.is_dataclass(obj) and not isinstance(obj, type):
         names = [f.name for f in dataclasses.fields(obj) if f.init]
-        nodes[key] = {"kind": "dataclass", "type": f"{type(obj).__module__}:{type(obj).__qualname__}"}
+        module = FORMAT_MODULE if type(obj).__module__ == __name__ else type(obj).__module__
+        nodes[key] = {"kind": "dataclass", "type": f"{module}:{type(obj).__qualname__}"}
         nodes[key]["fields"] = names
         for name in names:
             _flatten(getattr(obj, name), _join(key, name), arrays, nodes)
@@ -339,10 +346,11 @@ def _unflatten(key: str, arrays: dict[str, np.ndarray], nodes: dict[str, Any]) -
 
 def _trusted_class(name: str) -> type:
     module, _, qualname = name.partition(":")
-    if not (module.startswith("b23d.") or module == "viz.trace"):
+    if not (module.startswith("b23d.") or module == FORMAT_MODULE):
         raise _FormatError(f"refused class {name!r} (only b23d's and viz.trace's dataclasses)")
     try:
-        cls = getattr(importlib.import_module(module), qualname)
+        source = sys.modules[__name__] if module == FORMAT_MODULE else importlib.import_module(module)
+        cls = getattr(source, qualname)
     except (ImportError, AttributeError):
         raise _FormatError(f"class {name!r} does not exist in this version") from None
     if not (isinstance(cls, type) and dataclasses.is_dataclass(cls)):

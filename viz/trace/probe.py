@@ -1,4 +1,4 @@
-"""The probe: forward hooks on B2-3Dnet's stages, and one run turned into a :class:`viz.trace.Trace`.
+"""The probe: forward hooks on B2-3Dnet's stages, and one run turned into a :class:`viz.trace.trace.Trace`.
 
 ::
 
@@ -30,9 +30,9 @@ from b23d.config import ModelConfig
 from b23d.data.sample import PairSample
 from b23d.metrics import MetricThresholds
 from b23d.model.outputs import B23DOutput
-from viz.correctness import judge_pair
-from viz.stages import MODEL_STAGES
-from viz.trace import FeatureColors, GroundTruth, Trace, TraceInfo, to_numpy
+from viz.trace.correctness import judge_pair
+from viz.trace.stages import MODEL_STAGES
+from viz.trace.trace import FeatureColors, GroundTruth, Trace, TraceInfo, to_numpy
 
 PCA_FIT_ROWS = 20000  # rows per modality the feature PCA is fitted on
 
@@ -138,7 +138,8 @@ def build_trace(
     thresholds: MetricThresholds | None = None,
 ) -> Trace:
     """``sample`` and the model's ``output`` for it as a trace, with what the viewers add; a pair without
-    ground truth gets no correctness and only the metrics it allows (:func:`viz.correctness.judge_pair`)."""
+    ground truth gets no correctness and only the metrics it allows
+    (:func:`viz.trace.correctness.judge_pair`)."""
     truth, metrics = judge_pair(sample, output, config, thresholds)
     image_colors, point_colors = joint_pca_colors(output.backbone.image_fine[0], output.backbone.point_fine)
     index = int(sample.index)

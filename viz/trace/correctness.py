@@ -84,7 +84,7 @@ def evaluate_matches(
         config: the model's config (the loss's overlap radii define a ground-truth patch pair).
         thresholds: the evaluation's thresholds (default :class:`b23d.metrics.MetricThresholds`).
     """
-    sample.require_ground_truth("viz.correctness.evaluate_matches")
+    sample.require_ground_truth("viz.trace.correctness.evaluate_matches")
     thresholds = thresholds or MetricThresholds()
     targets = output_patch_targets(sample, output, config.loss)
     coarse = output.coarse

@@ -7,20 +7,18 @@ domain classifier sees, are collected on a fixed set of pairs (``pairs`` indices
 split), pooled per modality and subsampled to at most ``max_per_modality`` each (fixed seed). On that
 subsample:
 
-- the MMD between the two sets (:mod:`viz.mmd`: Gaussian kernel, median-heuristic bandwidth on the
+- the MMD between the two sets (:mod:`viz.analysis.mmd`: Gaussian kernel, median-heuristic bandwidth on the
   pooled sample, unbiased estimator), the number the paper prints under each t-SNE plot;
 - a 2D t-SNE embedding of both sets together (``init="pca"``, fixed ``random_state``, one thread:
   deterministic), coloured by modality.
 
-The recording logs them over a ``checkpoint`` sequence timeline (0, 1, ... in the order given), so
-scrubbing compares embeddings while the MMD curve builds up. Results are cached under ``cache_dir``,
-keyed by the SHA-256 of the checkpoint file's bytes plus the data, pairs and settings: re-running with
-one more checkpoint only computes that one.
+Results are cached under ``cache_dir``, keyed by the SHA-256 of the checkpoint file's bytes plus the
+data, pairs and settings: re-running with one more checkpoint only computes that one. The Rerun recording
+of the results is :func:`viz.rerun.gap.record_gap`'s, the command line :mod:`viz.cli.gap`'s.
 """
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import hashlib
 import json
@@ -33,8 +31,7 @@ import numpy as np
 import torch
 
 from b23d.fileio import atomic_write
-from viz import colors
-from viz.mmd import mmd2_unbiased
+from viz.analysis.mmd import mmd2_unbiased
 
 CACHE_VERSION = 1
 IMAGE_LABEL, POINT_LABEL = 1, 0  # AMAM's domain labels
@@ -92,7 +89,7 @@ def pair_indices(num_pairs_in_split: int, pairs: int) -> list[int]:
 @torch.no_grad()
 def collect_features(model: torch.nn.Module, samples) -> tuple[np.ndarray, np.ndarray]:
     """Pooled transformer outputs over ``samples``: image tokens (Ni, D) and point nodes (Np, D)."""
-    from viz.probe import Probe
+    from viz.trace.probe import Probe
 
     image, points = [], []
     with Probe(model, stop_after="transformer") as probe:
@@ -143,7 +140,7 @@ def analyse_checkpoint(
     from b23d.checkpoint import file_digest
     from b23d.data import PairDataset
     from b23d.data.dataset import metadata_path
-    from viz.checkpoints import checkpoint_label, load_model_snapshot
+    from viz.trace.checkpoints import checkpoint_label, load_model_snapshot
 
     path = Path(path)
     if not path.is_file():
@@ -213,71 +210,12 @@ def analyse(
     return [analyse_checkpoint(c, data, settings, cache_dir=cache_dir, device=device) for c in checkpoints]
 
 
-def record_gap(results: list[GapResult], path: str | Path, *, application_id: str = "b23d") -> Path:
-    """One Rerun recording: per checkpoint (``checkpoint`` timeline) the t-SNE plot and the MMD."""
-    import rerun as rr
-    import rerun.blueprint as rrb
-
-    blueprint = rrb.Blueprint(
-        rrb.Horizontal(
-            rrb.Spatial2DView(name="t-SNE of f_i' (orange, image) and f_p' (blue, point)", origin="gap/tsne"),
-            rrb.Vertical(
-                rrb.TimeSeriesView(name="MMD (image vs point features)", origin="gap/mmd"),
-                rrb.TextDocumentView(name="checkpoints", origin="gap/info"),
-            ),
-            column_shares=[3, 2],
-        ),
-        rrb.BlueprintPanel(state="collapsed"),
-        rrb.SelectionPanel(state="collapsed"),
-        rrb.TimePanel(timeline="checkpoint", state="expanded"),
-    )
-
-    def write(tmp: Path) -> None:
-        rec = rr.RecordingStream(application_id, recording_id="modality-gap", send_properties=False)
-        rec.set_log_time_enabled(False)
-        rec.save(tmp, default_blueprint=blueprint)
-        rec.send_recording_name(f"modality gap over {len(results)} checkpoints")
-        try:
-            rec.log(
-                "gap",
-                rr.AnnotationContext(
-                    [
-                        (IMAGE_LABEL, "image feature", colors.IMAGE),
-                        (POINT_LABEL, "point feature", colors.POINT),
-                    ]
-                ),
-                static=True,
-            )
-            rec.log("gap/mmd", rr.SeriesLines(names="MMD"), static=True)
-            for index, result in enumerate(results):
-                rec.set_time("checkpoint", sequence=index)
-                rec.log(
-                    "gap/tsne",
-                    rr.Points2D(result.embedding, class_ids=result.modality, radii=rr.Radius.ui_points(2.0)),
-                )
-                rec.log("gap/mmd", rr.Scalars(result.mmd))
-                rec.log("gap/info", rr.TextDocument(_table(results, index), media_type="text/markdown"))
-        finally:
-            rec.disconnect()
-
-    atomic_write(Path(path), write)
-    return Path(path)
-
-
 def write_json(results: list[GapResult], settings: GapSettings, path: str | Path) -> Path:
     """``{"settings": ..., "checkpoints": [{label, step, mmd, mmd2, bandwidth, sha256, ...}, ...]}``."""
     payload = {"settings": dataclasses.asdict(settings), "checkpoints": [r.summary() for r in results]}
     text = json.dumps(payload, indent=2) + "\n"
     atomic_write(Path(path), lambda tmp: tmp.write_text(text, encoding="utf-8"))
     return Path(path)
-
-
-def _table(results: list[GapResult], current: int) -> str:
-    rows = "\n".join(
-        f"| {f'**{r.label}**' if i == current else r.label} | {r.mmd:.4f} | {r.num_image} / {r.num_point} |"
-        for i, r in enumerate(results)
-    )
-    return f"| checkpoint | MMD | image / point features |\n|---|---|---|\n{rows}\n"
 
 
 def _write_cache(path: Path, result: GapResult) -> None:
@@ -305,48 +243,6 @@ def default_cache_dir() -> Path:
     return Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "b23d" / "gap"
 
 
-# ----------------------------------------------------------------------------- command line
-
-
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    from b23d.options import add_device_argument
-
-    parser.add_argument("--checkpoints", nargs="+", type=Path, required=True, metavar="CK")
-    parser.add_argument("--data", type=Path, required=True, help="prepared data root (metadata/, data/)")
-    parser.add_argument("--split", default="test")
-    parser.add_argument(
-        "--pairs", type=int, default=GapSettings.pairs, help="pairs whose features are pooled"
-    )
-    parser.add_argument("--max-per-modality", type=int, default=GapSettings.max_per_modality)
-    parser.add_argument("--perplexity", type=float, default=GapSettings.perplexity)
-    parser.add_argument("--seed", type=int, default=GapSettings.seed)
-    parser.add_argument("--out", type=Path, default=Path("modality_gap.rrd"), help="the Rerun recording")
-    parser.add_argument("--json", type=Path, default=None, help="also write the MMD per checkpoint here")
-    parser.add_argument(
-        "--cache", type=Path, default=None, help=f"cache folder (default {default_cache_dir()})"
-    )
-    parser.add_argument("--no-cache", action="store_true")
-    add_device_argument(parser)
-
-
-def main(args: argparse.Namespace) -> int:
-    from b23d.device import pick_device
-    from b23d.options import from_args
-
-    settings = from_args(GapSettings, args)
-    cache_dir = None if args.no_cache else (args.cache or default_cache_dir())
-    results = analyse(
-        args.checkpoints, args.data, settings, cache_dir=cache_dir, device=pick_device(args.device)
-    )
-    record_gap(results, args.out)
-    if args.json is not None:
-        write_json(results, settings, args.json)
-    for result in results:
-        print(f"{result.label}: MMD {result.mmd:.4f}{' (cached)' if result.cached else ''}")
-    print(f"wrote {args.out}" + (f" and {args.json}" if args.json else ""))
-    return 0
-
-
 __all__ = [
     "GapResult",
     "GapSettings",
@@ -356,6 +252,5 @@ __all__ = [
     "default_cache_dir",
     "embed",
     "pair_indices",
-    "record_gap",
     "write_json",
 ]

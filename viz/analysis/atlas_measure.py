@@ -1,7 +1,8 @@
-"""Measuring one checkpoint on a split for the failure atlas (:mod:`viz.atlas`): per-pair figures, cached.
+"""Measuring one checkpoint on a split for the failure atlas (:mod:`viz.analysis.atlas`): per-pair figures,
+cached.
 
-Each pair's measurement is thresholds-free (:func:`viz.atlas.classify` draws the class from it) and is
-cached as JSON under a content hash of everything it depends on.
+Each pair's measurement is thresholds-free (:func:`viz.analysis.atlas.classify` draws the class from it) and
+is cached as JSON under a content hash of everything it depends on.
 """
 
 from __future__ import annotations
@@ -96,7 +97,7 @@ def match_variances(output: B23DOutput) -> tuple[np.ndarray, np.ndarray] | None:
 
 def measure_pair(sample: PairSample, output: B23DOutput, config: ModelConfig) -> PairMeasurement:
     """The atlas's measurement of one pair from the model's ``output`` and the sample's ground truth."""
-    from viz.correctness import evaluate_matches
+    from viz.trace.correctness import evaluate_matches
 
     judged = evaluate_matches(sample, output, config)
     metrics = judged.metrics
@@ -212,7 +213,7 @@ def measure_checkpoint(
     from b23d.checkpoint import file_digest, load_checkpoint
     from b23d.data import PairDataset
     from b23d.device import pick_device
-    from viz.checkpoints import checkpoint_label
+    from viz.trace.checkpoints import checkpoint_label
 
     checkpoint = Path(checkpoint)
     overrides = dict(overrides or {})
