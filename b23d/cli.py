@@ -13,7 +13,7 @@ import sys
 COMMANDS: dict[str, tuple[str, str]] = {
     "synth": ("b23d.data.synth.cli", "generate procedural indoor scenes in a real raw layout"),
     "prepare": ("b23d.data.prepare", "turn raw RGB-D sequences into registration pairs"),
-    "train": ("b23d.train", "train B2-3Dnet (also under torchrun)"),
+    "train": ("b23d.train_cli", "train B2-3Dnet (also under torchrun)"),
     "eval": ("b23d.evaluate", "evaluate a checkpoint with the paper's metrics"),
     "compare": ("b23d.compare", "compare two runs' evaluations step by step, with a significance test"),
     "import": ("b23d.reference_import", "convert a 2D3D-MATR checkpoint into a B2-3Dnet one"),

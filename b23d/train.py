@@ -1,4 +1,4 @@
-"""``b23d train``: training on one process or many (``torchrun``), resumable bit-for-bit.
+"""The trainer behind ``b23d train``: training on one process or many (``torchrun``), resumable bit-for-bit.
 
 Reproducibility: the epoch's sample order comes from a seeded ``DistributedSampler`` (one replica when
 not distributed), the dataset's augmentation is seeded per (seed, epoch, index), and the checkpoint keeps
@@ -15,18 +15,21 @@ would silently stay in force); a fresh start into a folder that already holds ch
 ``--keep-last N`` deletes all but the newest N checkpoints after each save, except those whose step is a
 multiple of ``--keep-every K`` (kept for learning curves). Only files named ``step-<number>.pt`` are
 checkpoints; anything else in ``checkpoints/`` is left alone.
+
+This module is the trainer (:class:`Trainer`, :class:`TrainConfig`, :class:`OptimConfig`, :func:`run`);
+the run folder's housekeeping is :mod:`b23d.run_folder`, the pairs with their loss targets built ahead
+:mod:`b23d.train_data`, the command line :mod:`b23d.train_cli`. It imports those two and the rest of
+``b23d`` below it (the data, losses and model when a :class:`Trainer` is built), never the command line.
 """
 
 from __future__ import annotations
 
-import argparse
 import functools
 import importlib
 import json
 import math
 import os
 import random
-import re
 import time
 import warnings
 from collections.abc import Callable
@@ -37,7 +40,7 @@ from typing import Any, Protocol
 import numpy as np
 import torch
 import torch.distributed as dist
-from torch.utils.data import DataLoader, Dataset, DistributedSampler
+from torch.utils.data import DataLoader, DistributedSampler
 
 from b23d.checkpoint import (
     Checkpoint,
@@ -47,12 +50,11 @@ from b23d.checkpoint import (
     load_model_state,
 )
 from b23d.checkpoint_format import save_checkpoint
-from b23d.config import ModelConfig, config_diff, get_config, parse_overrides
+from b23d.config import ModelConfig, config_diff, get_config
 from b23d.device import pick_device
-from b23d.options import add_device_argument, add_override_argument
+from b23d.run_folder import latest_checkpoint, prune_checkpoints, stray_checkpoint_names, truncate_metrics
+from b23d.train_data import PreparedPairs, prepare_targets, single_threaded_worker
 
-CHECKPOINT_GLOB = "step-*.pt"
-CHECKPOINT_NAME = re.compile(r"step-(\d+)\.pt")
 # TrainConfig fields (dotted into ``optim``) that a resumed run takes from its checkpoint whatever the
 # command says: the optimiser's state holds the learning-rate schedule, the data order follows the seed.
 RESUME_FIXED = (
@@ -162,70 +164,6 @@ def _set_rng_state(state: dict[str, Any]) -> None:
     np.random.set_state(("MT19937", keys, state["numpy"]["pos"], 0, 0.0))  # noqa: NPY002
     if "cuda" in state and torch.cuda.is_available():
         torch.cuda.set_rng_state_all(state["cuda"])
-
-
-def checkpoint_files(run_dir: Path) -> list[tuple[int, Path]]:
-    """``(step, path)`` of every ``step-<number>.pt`` in ``run_dir/checkpoints``, by step."""
-    found = []
-    for path in Path(run_dir, "checkpoints").glob(CHECKPOINT_GLOB):
-        match = CHECKPOINT_NAME.fullmatch(path.name)
-        if match and path.is_file():
-            found.append((int(match[1]), path))
-    return sorted(found)
-
-
-def stray_checkpoint_names(run_dir: Path) -> list[Path]:
-    """Files in ``checkpoints/`` that look like checkpoints but are not named ``step-<number>.pt``."""
-    return sorted(
-        path
-        for path in Path(run_dir, "checkpoints").glob(CHECKPOINT_GLOB)
-        if not (CHECKPOINT_NAME.fullmatch(path.name) and path.is_file())
-    )
-
-
-def latest_checkpoint(run_dir: Path) -> Path | None:
-    """The newest ``step-<number>.pt`` in ``run_dir/checkpoints`` (by step number), or None."""
-    files = checkpoint_files(run_dir)
-    return files[-1][1] if files else None
-
-
-def prune_checkpoints(run_dir: Path, keep_last: int | None, keep_every: int | None = None) -> list[Path]:
-    """Delete all but the newest ``keep_last`` checkpoints, sparing every step that is a multiple of
-    ``keep_every``; returns what was deleted. ``keep_last=None`` keeps everything."""
-    if keep_last is None:
-        return []
-    files = checkpoint_files(run_dir)
-    doomed = [
-        path
-        for step, path in files[: max(len(files) - keep_last, 0)]
-        if not (keep_every and step % keep_every == 0)
-    ]
-    for path in doomed:
-        path.unlink(missing_ok=True)
-    return doomed
-
-
-def truncate_metrics(path: Path, step: int) -> int:
-    """Keep the records of ``metrics.jsonl`` up to ``step`` (and drop a line cut by a kill); returns
-    how many records were dropped."""
-    from b23d.fileio import atomic_write_text
-
-    if not path.is_file():
-        return 0
-    kept, dropped = [], 0
-    for line in path.read_text(encoding="utf-8").splitlines():
-        try:
-            record = json.loads(line)
-            keep = isinstance(record, dict) and int(record.get("step", 0)) <= step
-        except (json.JSONDecodeError, TypeError, ValueError):
-            keep = False
-        if keep:
-            kept.append(line)
-        else:
-            dropped += 1
-    if dropped:
-        atomic_write_text(path, "".join(f"{line}\n" for line in kept))
-    return dropped
 
 
 def _resume_conflicts(saved: dict[str, Any], current: dict[str, Any]) -> list[str]:
@@ -479,7 +417,7 @@ class Trainer:
             prepared,
             batch_size=None,  # one pair per step, as the reference trains
             num_workers=self.config.workers,
-            worker_init_fn=_single_threaded_worker,
+            worker_init_fn=single_threaded_worker,
             prefetch_factor=2,
             # Its own generator: drawing the workers' base seed from the global one would shift the
             # model's RNG stream (the uncertainty sampling), and resumed runs would no longer match.
@@ -633,196 +571,10 @@ class Trainer:
             )
 
 
-class PreparedPairs(Dataset):
-    """The pairs at ``indices`` of ``dataset``, each with ``prepare(sample)``: what a DataLoader worker
-    computes ahead of the training step. Item ``i`` is ``(indices[i], sample, prepare(sample))``."""
-
-    def __init__(self, dataset, indices: list[int], prepare: Callable[[Any], Any] | None = None) -> None:
-        self.dataset, self.indices, self.prepare = dataset, list(indices), prepare
-
-    def __len__(self) -> int:
-        return len(self.indices)
-
-    def __getitem__(self, position: int) -> tuple[int, Any, Any]:
-        index = self.indices[position]
-        sample = self.dataset[index]
-        return index, sample, (self.prepare(sample) if self.prepare is not None else None)
-
-
-def prepare_targets(config: ModelConfig, sample) -> tuple[Any, tuple[Any, Any]] | None:
-    """The point pyramid and the loss targets of ``sample`` without a forward pass: the pyramid and
-    point-to-node partition the network would build from the sample's points (it is handed the pyramid),
-    then :meth:`B23DLoss.targets_for`.
-
-    None when the network would subsample the points itself (more than ``max_points``): its targets then
-    depend on that choice and are built after the forward pass.
-    """
-    from b23d.losses.total import B23DLoss
-    from b23d.model.point_patches import point_to_node_partition
-    from b23d.model.point_pyramid import build_point_pyramid
-
-    pb, matching = config.point_backbone, config.matching
-    if len(sample.points) > pb.max_points:
-        return None
-    with torch.no_grad():
-        pyramid = build_point_pyramid(
-            sample.points, pb.num_stages, pb.voxel_size, pb.init_radius, pb.neighbor_limits
-        )
-        patches = point_to_node_partition(
-            sample.points, pyramid.points[-1], matching.node_max_points, matching.node_min_points
-        )
-        return pyramid, B23DLoss(config).targets_for(sample, sample.points, patches, config.layout)
-
-
-def _single_threaded_worker(_worker_id: int) -> None:
-    # The training process owns the cores' intra-op pools; a worker's own pool would only contend.
-    torch.set_num_threads(1)
-
-
 def _model_dict(config: ModelConfig) -> dict[str, Any]:
     from b23d.config import to_dict
 
     return to_dict(config)
-
-
-# --------------------------------------------------------------------------------------------------
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--preset", required=True, help="model preset (b23d.config.PRESETS)")
-    parser.add_argument("--data", required=True, type=Path, help="prepared data root (metadata/, data/)")
-    parser.add_argument("--out", required=True, type=Path, help="run folder: metrics.jsonl, checkpoints/")
-    parser.add_argument("--ablation", default="full", choices=["BL", "M1", "M2", "M3", "full"])
-    parser.add_argument("--max-steps", type=int, default=None, help="stop after this many optimiser steps")
-    parser.add_argument(
-        "--time-limit",
-        type=float,
-        default=None,
-        metavar="MINUTES",
-        help="stop after this much wall time, with a final checkpoint",
-    )
-    parser.add_argument("--epochs", type=int, default=None, help="override the preset's number of epochs")
-    parser.add_argument("--lr", type=float, default=None, help="override the preset's learning rate")
-    parser.add_argument("--lr-decay", type=float, default=None, help="override the preset's per-epoch decay")
-    parser.add_argument(
-        "--warmup", type=int, default=None, metavar="STEPS", help="linear lr warm-up over this many steps"
-    )
-    parser.add_argument("--grad-clip", type=float, default=None, help="gradient norm clip (0: off)")
-    parser.add_argument("--resume", action="store_true", help="continue from the newest checkpoint in --out")
-    parser.add_argument(
-        "--init-from",
-        type=Path,
-        default=None,
-        metavar="CK",
-        help="start from another run's checkpoint (state and step); only loss fields may differ",
-    )
-    parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--checkpoint-every", type=int, default=500, metavar="N")
-    parser.add_argument(
-        "--keep-last",
-        type=int,
-        default=None,
-        metavar="N",
-        help="after each checkpoint delete all but the newest N (default: keep all)",
-    )
-    parser.add_argument(
-        "--keep-every",
-        type=int,
-        default=None,
-        metavar="K",
-        help="with --keep-last, also keep every checkpoint whose step is a multiple of K",
-    )
-    add_device_argument(parser)
-    parser.add_argument(
-        "--callback",
-        action="append",
-        default=[],
-        metavar="MODULE:FACTORY",
-        help="observer called during training, e.g. viz.rerun.train_log:RerunTrainLogger",
-    )
-    add_override_argument(parser, "change one model config field, e.g. loss__overlap_radius_2d=4")
-    parser.add_argument("--no-progress", action="store_true")
-    add_compute_arguments(parser)
-
-
-def add_compute_arguments(parser: argparse.ArgumentParser) -> None:
-    """``--precision``, ``--threads`` and ``--workers`` (see TrainConfig)."""
-    from b23d.precision import add_precision_argument
-
-    add_precision_argument(parser)
-    parser.add_argument(
-        "--threads", type=int, default=None, help="intra-op threads per process (default: torch's)"
-    )
-    parser.add_argument(
-        "--workers",
-        type=int,
-        default=TrainConfig.workers,
-        help="DataLoader workers preparing the next pair during the step (0: in-process)",
-    )
-
-
-def main(args: argparse.Namespace) -> int:
-    from dataclasses import replace
-
-    optim = OPTIM_PRESETS.get(args.preset, OptimConfig())
-    if args.epochs is not None:
-        optim = replace(optim, epochs=args.epochs)
-    # flag -> (argparse name, OptimConfig field)
-    optim_flags = {
-        "--lr": ("lr", "lr"),
-        "--lr-decay": ("lr_decay", "lr_decay"),
-        "--warmup": ("warmup", "warmup_steps"),
-        "--grad-clip": ("grad_clip", "grad_clip"),
-    }
-    for flag, (dest, name) in optim_flags.items():
-        value = getattr(args, dest)
-        if value is None:
-            continue
-        if value < 0 or (flag == "--lr" and value == 0):
-            kind = "positive" if flag == "--lr" else "non-negative"
-            raise ValueError(f"{flag} must be {kind}, got {value}")
-        optim = replace(optim, **{name: value})
-    for name, value in (
-        ("--max-steps", args.max_steps),
-        ("--checkpoint-every", args.checkpoint_every),
-        ("--keep-last", args.keep_last),
-        ("--keep-every", args.keep_every),
-    ):
-        if value is not None and value <= 0:
-            raise ValueError(f"{name} must be positive, got {value}")
-    if args.keep_every is not None and args.keep_last is None:
-        raise ValueError("--keep-every needs --keep-last (without it every checkpoint is kept)")
-    config = TrainConfig(
-        preset=args.preset,
-        data=args.data,
-        out=args.out,
-        ablation=args.ablation,
-        max_steps=args.max_steps,
-        time_limit_minutes=args.time_limit,
-        resume=args.resume,
-        init_from=args.init_from,
-        seed=args.seed,
-        checkpoint_every=args.checkpoint_every,
-        keep_last=args.keep_last,
-        keep_every=args.keep_every,
-        device=args.device,
-        optim=optim,
-        callbacks=tuple(args.callback),
-        progress=not args.no_progress,
-        model_overrides=parse_overrides(args.override),
-        precision=args.precision,
-        threads=args.threads,
-        workers=args.workers,
-    )
-    try:
-        trainer = Trainer(config)
-        final = trainer.fit()
-    except CheckpointError as error:
-        raise ValueError(str(error)) from None
-    finally:
-        if dist.is_initialized():
-            dist.destroy_process_group()
-    if final is not None:
-        print(f"final checkpoint: {final}")
-    return 0
 
 
 def run(config: TrainConfig, on_trainer: Callable[[Trainer], None] | None = None) -> Path | None:
@@ -839,9 +591,5 @@ __all__ = [
     "Trainer",
     "TrainCallback",
     "TrainingError",
-    "checkpoint_files",
-    "latest_checkpoint",
-    "prune_checkpoints",
     "run",
-    "truncate_metrics",
 ]

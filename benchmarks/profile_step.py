@@ -1,9 +1,10 @@
 """Where a training step's time goes: load, point pyramid + targets, forward, loss, backward + Adam.
 
-One process, the trainer's own pieces (``PairDataset`` with augmentation, :func:`b23d.train.prepare_targets`,
-``B23DNet``, ``B23DLoss``, Adam), on a prepared root's split. Prints the median of each phase over the
-timed steps and, with ``--profile``, torch.profiler's table of the ops that cost most (``--shapes``
-groups them by input shape, which is how the slow reductions of docs/SPEED.md were found).
+One process, the trainer's own pieces (``PairDataset`` with augmentation,
+:func:`b23d.train_data.prepare_targets`, ``B23DNet``, ``B23DLoss``, Adam), on a prepared root's split. Prints
+the median of each phase over the timed steps and, with ``--profile``, torch.profiler's table of the ops that
+cost most (``--shapes`` groups them by input shape, which is how the slow reductions of docs/SPEED.md were
+found).
 
     .venv/bin/python benchmarks/profile_step.py --data PREPARED_ROOT [--split train] [--threads 1]
         [--steps 8] [--precision fp32] [--profile] [--shapes]
@@ -53,7 +54,7 @@ def main() -> None:
     from b23d.losses.total import B23DLoss
     from b23d.model.b23dnet import B23DNet
     from b23d.precision import resolve_precision
-    from b23d.train import prepare_targets
+    from b23d.train_data import prepare_targets
 
     if args.allocator == "tuned":
         tune_allocator()

@@ -28,7 +28,7 @@ from b23d.config import replace_fields, to_dict
 from b23d.data.safe_pickle import safe_dump_pickle, safe_load_pickle
 from b23d.fileio import atomic_write_text
 from b23d.model.b23dnet import B23DNet
-from b23d.train import latest_checkpoint
+from b23d.run_folder import latest_checkpoint
 
 _TRAIN = (
     "b23d train --preset synth-small --data {data} --out {run} --ablation {ablation} --seed 0 "

@@ -16,15 +16,8 @@ import torch
 from b23d import cli
 from b23d.checkpoint import CheckpointError, load_checkpoint
 from b23d.checkpoint_format import export_compact
-from b23d.train import (
-    OptimConfig,
-    TrainConfig,
-    Trainer,
-    TrainingError,
-    checkpoint_files,
-    latest_checkpoint,
-    run,
-)
+from b23d.run_folder import checkpoint_files, latest_checkpoint
+from b23d.train import OptimConfig, TrainConfig, Trainer, TrainingError, run
 from tests.conftest import TINY_MODEL_OVERRIDES
 
 REPO = Path(__file__).resolve().parents[1]
@@ -243,7 +236,9 @@ def test_keep_every_alone_is_a_clear_error(tmp_path, capsys):
     assert "--keep-every needs --keep-last" in capsys.readouterr().err
 
 
-def test_init_from_a_compact_export_takes_its_weights_and_step_with_a_fresh_optimiser(tiny_prepared, tmp_path):
+def test_init_from_a_compact_export_takes_its_weights_and_step_with_a_fresh_optimiser(
+    tiny_prepared, tmp_path
+):
     source = run(_config(tiny_prepared, tmp_path / "source", max_steps=2))
     checkpoint = load_checkpoint(source)
     compact = export_compact(

@@ -10,7 +10,8 @@ from b23d.config import get_config
 from b23d.data import PairDataset
 from b23d.losses.total import B23DLoss
 from b23d.model.b23dnet import B23DNet
-from b23d.train import TrainConfig, prepare_targets, run
+from b23d.train import TrainConfig, run
+from b23d.train_data import prepare_targets
 from tests.conftest import TINY_MODEL_OVERRIDES
 
 

@@ -111,7 +111,7 @@ class B23DLoss(nn.Module):
         self, sample: PairSample, points: torch.Tensor, patches: PointPatchesLike, layout: ImagePatchLayout
     ) -> tuple[PatchTargets, FineTargets]:
         """Ground truth of (N0, 3) ``points`` and their point-to-node ``patches``, without a forward pass
-        (what a DataLoader worker computes ahead of the step, see :mod:`b23d.train`)."""
+        (what a DataLoader worker computes ahead of the step, see :mod:`b23d.train_data`)."""
         patch = build_patch_targets(
             sample,
             points,
