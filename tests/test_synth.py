@@ -16,8 +16,8 @@ from b23d import cli
 from b23d.data.synth import SynthConfig, generate, rebuild_scene
 from b23d.data.synth.config import CameraIntrinsics, layout_camera
 from b23d.data.synth.generate import CLOUD_POINTS
+from b23d.data.synth.mesh import Material, MeshBuilder
 from b23d.data.synth.render import Renderer, projector_visibility
-from b23d.data.synth.scene import Material, MeshBuilder
 from b23d.data.synth.sensor_noise import kinect_depth
 from b23d.data.synth.textures import texture_library
 from b23d.data.synth.trajectory import ROOM, TABLETOP, handheld_trajectory
