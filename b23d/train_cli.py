@@ -2,7 +2,8 @@
 
 Every flag is checked before the trainer starts, so a mistake is one line, not a traceback; the trainer
 itself, its run folder and its data are :mod:`b23d.train`, :mod:`b23d.run_folder` and
-:mod:`b23d.train_data`.
+:mod:`b23d.train_data`. Imports :mod:`b23d.train` and the option helpers; nothing imports this module but
+the ``b23d`` dispatcher (:mod:`b23d.cli`, by name).
 """
 
 from __future__ import annotations
