@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 import torch
 
-from b23d.checkpoint import export_compact
+from b23d.checkpoint_format import export_compact
 from b23d.cli import main as b23d_main
 from b23d.config import get_config
 from b23d.data.sample import MissingGroundTruthError
@@ -132,9 +132,7 @@ def test_a_depth_without_valid_pixels_is_not_scored_and_an_8_bit_depth_is_refuse
     cv2.imwrite(str(eight), np.clip(depth // 20, 0, 255).astype(np.uint8))
     assert run_register(files, checkpoints["loose"], "--gt", str(files["gt"]), "--depth", str(eight)) == 1
     error = capsys.readouterr().err.strip()
-    assert (
-        "eight.png: depth image of 8 bits a pixel; expected a 16-bit PNG in millimetres" in error and "\n" not in error
-    )
+    assert "eight.png: depth image of 8 bits a pixel; expected a 16-bit PNG" in error and "\n" not in error
 
 
 def test_a_failed_registration_is_null_with_the_reason(checkpoints, files, tmp_path, capsys):

@@ -14,16 +14,10 @@ import pytest
 import torch
 
 from b23d import cli
-from b23d.checkpoint import CheckpointError, export_compact, load_checkpoint
-from b23d.train import (
-    OptimConfig,
-    TrainConfig,
-    Trainer,
-    TrainingError,
-    checkpoint_files,
-    latest_checkpoint,
-    run,
-)
+from b23d.checkpoint import CheckpointError, load_checkpoint
+from b23d.checkpoint_format import export_compact
+from b23d.run_folder import checkpoint_files, latest_checkpoint
+from b23d.train import OptimConfig, TrainConfig, Trainer, TrainingError, run
 from tests.conftest import TINY_MODEL_OVERRIDES
 
 REPO = Path(__file__).resolve().parents[1]

@@ -1,4 +1,5 @@
-"""The ``b23d train --callback viz.train_log:RerunTrainLogger`` recording, from a real (tiny) training run."""
+"""The ``b23d train --callback viz.rerun.train_log:RerunTrainLogger`` recording, from a real (tiny) training
+run; the old spec ``viz.train_log:RerunTrainLogger`` still names the same class."""
 
 from __future__ import annotations
 
@@ -7,16 +8,16 @@ import math
 
 import pytest
 
+from b23d.checkpoint import model_from_checkpoint
 from b23d.data import PairDataset
 from b23d.train import TrainConfig, Trainer
-from viz.checkpoints import load_model
-from viz.gap import pair_indices
-from viz.train_log import RerunTrainLogger, probe_statistics
+from viz.analysis.gap import pair_indices
+from viz.rerun.train_log import RerunTrainLogger, probe_statistics
 
 pytest_plugins = ["tests.support.viz"]
 pytestmark = pytest.mark.usefixtures("single_thread")
 
-CALLBACK = "viz.train_log:RerunTrainLogger"
+CALLBACK = "viz.rerun.train_log:RerunTrainLogger"
 
 
 def _train(data, out, overrides, callbacks=()) -> Trainer:
@@ -84,7 +85,7 @@ def test_probe_batch_statistics(run, rows, tiny_prepared):
         assert sorted(_series(rows, f"/probe/variance/s{s}")) == [0, 2, 3]
         assert sorted(_series(rows, f"/probe/entropy/s{s}")) == [0, 2, 3]
     # Recompute the step-3 statistics from the saved final checkpoint on the same probe batch.
-    model, _ = load_model(run.run_dir / "checkpoints" / "step-0000003.pt")
+    model, _ = model_from_checkpoint(run.run_dir / "checkpoints" / "step-0000003.pt")
     config = model.config
     dataset = PairDataset(
         tiny_prepared, "train", image_size=config.image_size, max_points=config.point_backbone.max_points

@@ -18,15 +18,15 @@ from app import main as app_main
 from tests.support.app import GOOD, options
 from tests.support.rrd import at_stage, rgb
 from tests.support.user_files import write_ply, write_user_files
-from viz import colors
 from viz.__main__ import main as viz_main
 from viz.app.assets import resolve_sources
 from viz.app.server import App
-from viz.probe import Probe
-from viz.record import recording_id
-from viz.stages import COARSE, FINE, INPUTS, POSE
-from viz.trace import Trace
-from viz.user_inputs import (
+from viz.rerun.record import recording_id
+from viz.trace import colors
+from viz.trace.probe import Probe
+from viz.trace.stages import COARSE, FINE, INPUTS, POSE
+from viz.trace.trace import Trace
+from viz.trace.user_inputs import (
     UserPairFiles,
     add_user_pair_arguments,
     read_pair_list,
@@ -55,9 +55,9 @@ def bare(files: dict[str, Path], **extra: Path) -> UserPairFiles:
 @pytest.fixture(scope="module")
 def traces(files, checkpoint) -> dict[str, Trace]:
     """The probe's trace of the pair without ground truth, with the pose only, and with both."""
-    from viz.checkpoints import load_model
+    from b23d.checkpoint import model_from_checkpoint
 
-    model, _ = load_model(checkpoint)
+    model, _ = model_from_checkpoint(checkpoint)
     cases = {"none": bare(files), "pose": bare(files, gt=files["gt"])}
     cases["full"] = bare(files, gt=files["gt"], depth=files["depth"])
     out = {}
@@ -397,7 +397,7 @@ def test_record_says_what_reading_did_to_your_files(files, checkpoint, tmp_path,
 def test_a_pair_with_no_camera_at_all(demo_assets, files, tiny_model_overrides, tmp_path, read_rrd):
     """No ground truth and no pose estimate (a checkpoint that keeps no fine match): the picture has no
     place in 3D, so neither it nor match lines are drawn there; the views still open and say why."""
-    from b23d.checkpoint import export_compact
+    from b23d.checkpoint_format import export_compact
     from tests.support.viz import small_model
 
     model = small_model(tiny_model_overrides, extra={"matching__fine_min_similarity": 1.0})

@@ -30,8 +30,9 @@ from b23d.losses.targets import (
     build_patch_targets,
 )
 from b23d.model.amam import domain_loss
+from b23d.model.container import map_tensors
 from b23d.model.image_patches import ImagePatchLayout
-from b23d.model.outputs import B23DOutput, map_tensors
+from b23d.model.outputs import B23DOutput
 from b23d.model.uncertainty import uncertainty_loss
 
 
@@ -110,7 +111,7 @@ class B23DLoss(nn.Module):
         self, sample: PairSample, points: torch.Tensor, patches: PointPatchesLike, layout: ImagePatchLayout
     ) -> tuple[PatchTargets, FineTargets]:
         """Ground truth of (N0, 3) ``points`` and their point-to-node ``patches``, without a forward pass
-        (what a DataLoader worker computes ahead of the step, see :mod:`b23d.train`)."""
+        (what a DataLoader worker computes ahead of the step, see :mod:`b23d.train_data`)."""
         patch = build_patch_targets(
             sample,
             points,

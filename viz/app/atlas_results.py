@@ -5,23 +5,38 @@ overtakes the atlas as it does the demo-set metrics. Measurements are kept by th
 checkpoint bytes they came from: two checkpoint entries with the same bytes are measured once, and a
 checkpoint replaced on disk is measured again. On disk they sit under the app's cache (``atlas/``) in the
 format and keys of ``python -m viz atlas``'s cache. Once every pair of a checkpoint has run, its
-:class:`viz.atlas.CheckpointAtlas` is built with the default thresholds (docs/ATLAS.md). Methods run
-under the app's lock, as :class:`viz.app.results.SharedResults`'s do.
+:class:`viz.analysis.atlas.CheckpointAtlas` is built with the default thresholds (docs/ATLAS.md). Methods run
+under the app's lock, as :class:`viz.app.results.SharedResults`'s do. The shared results hold the atlas
+and the atlas reads them back through :class:`AtlasHost` (what it needs of them), so this module does not
+import :mod:`viz.app.results`.
 """
 
 from __future__ import annotations
 
+import threading
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any, Protocol
 
-from viz.app.worker import BACKGROUND
-from viz.atlas import AtlasThresholds, CheckpointAtlas, CheckpointMeasurements, MeasurementCache, Transition
+from viz.analysis.atlas import AtlasThresholds, CheckpointAtlas, Transition
+from viz.analysis.atlas_measure import CheckpointMeasurements, MeasurementCache
+from viz.app.worker import BACKGROUND, Worker, one_line
 
 if TYPE_CHECKING:
     from concurrent.futures import Future
 
-    from viz.app.results import SharedResults
-    from viz.atlas import PairMeasurement
+    from viz.analysis.atlas_measure import PairMeasurement
+    from viz.app.jobs import Jobs, PairEntry
+
+
+class AtlasHost(Protocol):
+    """What the atlas reads of the results it is part of (:class:`viz.app.results.SharedResults`)."""
+
+    jobs: Jobs
+    worker: Worker
+    names: list[str]  # the checkpoint labels
+    lock: threading.RLock
+    pairs: list[PairEntry]
+    listeners: list[Any]  # each has atlas_changed() (viz.app.results.Listener)
 
 
 @dataclass
@@ -61,7 +76,7 @@ class _Run:
 class SharedAtlas:
     """The atlas of each checkpoint on the app's split, for every session."""
 
-    def __init__(self, results: SharedResults, thresholds: AtlasThresholds | None = None) -> None:
+    def __init__(self, results: AtlasHost, thresholds: AtlasThresholds | None = None) -> None:
         self.results = results
         self.thresholds = thresholds or AtlasThresholds()  # read when a checkpoint's atlas is built
         cache = results.jobs.cache
@@ -118,7 +133,7 @@ class SharedAtlas:
 
     def view(self, checkpoints: tuple[int, ...]) -> AtlasView:
         """The Atlas tab's content for the checkpoints a session shows."""
-        from viz.atlas import transition
+        from viz.analysis.atlas import transition
 
         slots = [self.progress(c) for c in checkpoints]
         atlases = [s.atlas for s in slots]
@@ -142,8 +157,6 @@ class SharedAtlas:
     def _done(self, checkpoint: int, pair: int, future: Future) -> None:
         if future.cancelled():
             return
-        from viz.app.results import one_line
-
         results = self.results
         with results.lock:
             self._requests.pop(("atlas", checkpoint, pair), None)
@@ -166,7 +179,7 @@ class SharedAtlas:
 
     def _build(self, checkpoint: int) -> None:
         """The checkpoint's atlas, once every pair of the split has run (or failed)."""
-        from viz.atlas import build_checkpoint_atlas
+        from viz.analysis.atlas import build_checkpoint_atlas
 
         run, digest = self._run(checkpoint), self.digests.get(checkpoint)
         total = len(self.results.pairs)
@@ -184,4 +197,4 @@ class SharedAtlas:
         run.atlas = build_checkpoint_atlas(measured, self.thresholds)
 
 
-__all__ = ["AtlasProgress", "AtlasView", "SharedAtlas"]
+__all__ = ["AtlasHost", "AtlasProgress", "AtlasView", "SharedAtlas"]
