@@ -2,6 +2,12 @@
 
     .venv/bin/python scripts/make_demo_assets.py --bench runs/synth-bench --pairs 8 --in-training-step 1000
 
+A later sitting that continued the runs elsewhere (``--init-from`` the committed assets, on a machine
+without the first runs) re-exports only what it trained and keeps the rest, each command chain extended:
+
+    .venv/bin/python scripts/make_demo_assets.py --bench runs/synth-bench --full-run RUN --bl-run RUN \
+        --keep untrained in-training --then-full "b23d train ..." --then-bl "b23d train ..."
+
 Reads the prepared benchmark (``scripts/make_synth_benchmark.sh``) and the ``full`` and ``BL`` training
 runs inside it; writes ``assets/demo/`` (the chosen test pairs in the prepared layout, self-contained)
 and float16 safetensors of the ``full`` model untrained (its seed-0 initialisation), in training and
@@ -76,6 +82,14 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--assets", type=Path, default=Path("assets"))
     parser.add_argument("--pairs", type=int, default=8)
     parser.add_argument("--in-training-step", type=int, default=1000)
+    parser.add_argument("--full-run", type=Path, help="the full run (default: BENCH/full)")
+    parser.add_argument("--bl-run", type=Path, help="the BL run (default: BENCH/BL)")
+    parser.add_argument(
+        "--keep", nargs="+", default=[], choices=["untrained", "in-training"],
+        help="keep these assets and their manifest entries as they are (their runs are not here)",
+    )  # fmt: skip
+    parser.add_argument("--then-full", help="what the full run's sitting did, appended to its command chain")
+    parser.add_argument("--then-bl", help="what the BL run's sitting did, appended to its command chain")
     parser.add_argument(
         "--fine-min-similarity",
         type=float,
@@ -85,38 +99,49 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     prepared = args.bench / "prepared"
     demo = args.assets / "demo"
+    previous = _previous_entries(args.assets / "manifest.json")
+    missing = [name for name in args.keep if name not in previous]
+    if missing:
+        sys.exit(f"--keep {' '.join(missing)}: not in {args.assets / 'manifest.json'}")
     if demo.exists():
         shutil.rmtree(demo)
     _, pairs = copy_pairs(prepared, demo, args.pairs)
 
     checkpoints = []
-    full_run, bl_run = args.bench / "full", args.bench / "BL"
+    full_run = args.full_run or args.bench / "full"
+    bl_run = args.bl_run or args.bench / "BL"
+    then = {"full": args.then_full, "BL": args.then_bl}
     trained = load_checkpoint(latest_checkpoint(full_run))
     # Untrained: the seed-0 initialisation the full run started from (Trainer seeds torch with --seed).
     torch.manual_seed(0)
     untrained_state = B23DNet(trained.config).state_dict()
+    # (name, its (state, config, step) when exported, ablation, the command note): loaded only when exported
     sources = [
         (
             "untrained",
-            untrained_state,
-            trained.config,
-            0,
+            lambda: (untrained_state, trained.config, 0),
             "full",
             "the seed-0 initialisation of " + str(full_run),
         ),
         (
             "in-training",
-            *_state(full_run / "checkpoints" / f"step-{args.in_training_step:07d}.pt"),
+            lambda: _state(full_run / "checkpoints" / f"step-{args.in_training_step:07d}.pt"),
             "full",
             None,
         ),
-        ("trained", trained.model_state, trained.config, trained.step, "full", None),
-        ("BL", *_state(latest_checkpoint(bl_run)), "BL", None),
+        ("trained", lambda: (trained.model_state, trained.config, trained.step), "full", None),
+        ("BL", lambda: _state(latest_checkpoint(bl_run)), "BL", None),
     ]
-    for name, state, config, step, ablation, note in sources:
+    for name, load, ablation, note in sources:
+        if name in args.keep:
+            checkpoints.append(previous[name])
+            continue
+        state, config, step = load()
         path = args.assets / f"{name}.safetensors"
         run = full_run if ablation == "full" else bl_run
         command = note or TRAIN_COMMANDS[ablation].format(data=prepared, run=run, ablation=ablation)
+        if then[ablation] and name in ("trained", "BL"):
+            command = f"{previous[name]['command'] if name in previous else command}; then {then[ablation]}"
         if args.fine_min_similarity is not None:
             config = replace_fields(config, {"matching.fine_min_similarity": args.fine_min_similarity})
             command += (
@@ -146,6 +171,13 @@ def main(argv: list[str] | None = None) -> int:
     total = sum(p.stat().st_size for p in args.assets.rglob("*") if p.is_file()) / 2**20
     print(f"wrote {args.assets}: {pairs} pairs, {len(checkpoints)} checkpoints, {total:.1f} MB in all")
     return 0
+
+
+def _previous_entries(manifest: Path) -> dict[str, dict]:
+    """The current manifest's checkpoint entries by name ({} without a manifest)."""
+    if not manifest.is_file():
+        return {}
+    return {entry["name"]: entry for entry in json.loads(manifest.read_text())["checkpoints"]}
 
 
 def _state(path: Path) -> tuple[dict, object, int]:
