@@ -103,65 +103,16 @@ def train(variant: Variant, args: argparse.Namespace) -> Path:
 
 
 def measure(checkpoint: Path, data: Path, split: str, pair_every: int) -> dict[str, Any]:
-    """The study's figures for one checkpoint (cached beside it as ``<name>.<split>.json``)."""
-    cache = checkpoint.with_suffix(f".{split}-{pair_every}.json")
+    """:func:`b23d.learning_curve.measure_checkpoint`'s row, cached beside the checkpoint."""
+    cache = checkpoint.with_suffix(f".curve-{split}-{pair_every}.json")
     if cache.is_file():
         return json.loads(cache.read_text())
-    import numpy as np
     import torch
-    import torch.nn.functional as F
 
-    from b23d.checkpoint import model_from_checkpoint
-    from b23d.collapse import collapse_meter, mean_meter
-    from b23d.data import PairDataset
-    from b23d.losses.targets import build_fine_targets, build_patch_candidates, output_patch_targets
-    from b23d.metrics import aggregate, evaluate_output
+    from b23d.learning_curve import measure_checkpoint
 
     torch.set_num_threads(1)
-    model, ckpt = model_from_checkpoint(checkpoint)
-    config = ckpt.config
-    loss = config.loss
-    dataset = PairDataset(
-        data, split, image_size=config.image_size, max_points=config.point_backbone.max_points
-    )
-    meters, recalls, chances, per_pair = [], [], [], []
-    for index in range(0, len(dataset), pair_every):
-        sample = dataset[index]
-        output = model.predict(sample)
-        patch_targets = output_patch_targets(sample, output, loss)
-        per_pair.append((sample.scene_name, evaluate_output(sample, output, patch_targets=patch_targets)))
-        fine = build_fine_targets(sample, output.points, radius_3d=loss.fine_positive_radius_3d)
-        pixel_feats = output.backbone.image_fine[0].flatten(1).T  # (H*W, C)
-        point_feats = output.backbone.point_fine  # (N, C)
-        meters.append(
-            collapse_meter(pixel_feats, point_feats, fine.flat_pixels, fine.point_indices, seed=index)
-        )
-        candidates = build_patch_candidates(sample, output.points, output.point_patches, fine)
-        positive = (
-            candidates.masks
-            & (candidates.dist_3d < loss.fine_positive_radius_3d)
-            & (candidates.dist_2d < loss.fine_positive_radius_2d)
-        )  # (G, K)
-        rows = positive.any(dim=1)
-        if bool(rows.any()):
-            pixels = F.normalize(pixel_feats[fine.flat_pixels[rows]], dim=-1)  # (R, C)
-            index_k = candidates.point_indices[rows].clamp_max(len(point_feats) - 1)  # (R, K)
-            points = F.normalize(point_feats, dim=-1)[index_k]  # (R, K, C)
-            similarity = torch.einsum("rc,rkc->rk", pixels, points).masked_fill(~candidates.masks[rows], -2.0)
-            best = similarity.argmax(dim=1)
-            recalls.append(float(positive[rows][torch.arange(len(best)), best].float().mean()))
-            chances.append(float((positive[rows].sum(1) / candidates.masks[rows].sum(1)).float().mean()))
-    summary = aggregate(per_pair).mean
-    row = {
-        "step": ckpt.step,
-        "pairs": len(per_pair),
-        **{f"cos_{k}": v for k, v in mean_meter(meters).to_dict().items() if k != "pairs"},
-        "patch_recall": float(np.mean(recalls)) if recalls else math.nan,
-        "patch_chance": float(np.mean(chances)) if chances else math.nan,
-        "PIR": summary.patch_inlier_ratio,
-        "IR": summary.inlier_ratio,
-        "RR": summary.registration_recall,
-    }
+    row = measure_checkpoint(checkpoint, data, split, pair_every).to_dict()
     cache.write_text(json.dumps(row))
     return row
 
@@ -210,7 +161,7 @@ def main() -> None:
         )
 
     columns = ["step", "pairs", "cos_pixel_pixel", "cos_point_point", "cos_pixel_point", "cos_pixel_point_gt",
-               "cos_gap", "patch_recall", "patch_chance", "PIR", "IR", "RR"]  # fmt: skip
+               "cos_gap", "patch_recall", "patch_chance", "pir", "ir", "rr"]  # fmt: skip
     names = {"init": "start", **{name: VARIANTS[name].description for name in runs}}
     print(f"\nsplit {args.split}, every {args.pair_every}th pair; cosines: random pairs unless _gt")
     print(f"{'variant':<6} " + " ".join(f"{c.replace('cos_', ''):>15}" for c in columns))
