@@ -14,7 +14,8 @@ pair, eval mode, the checkpoint's own settings):
     .venv/bin/python benchmarks/recipe_study.py --data runs/synth-bench/prepared --out runs/recipes \\
         [--init-from assets/trained.safetensors] [--steps 800] [--every 400] [--variants a f ...]
 
-``--init-from`` starts every variant from the same weights (a weights-only export starts a fresh
+Checkpoints are saved at multiples of ``--every`` (absolute steps) and at the end. ``--init-from`` starts
+every variant from the same weights (a weights-only export starts a fresh
 optimiser, see ``b23d train --init-from``); without it they train from scratch. A variant whose run
 folder already holds its last checkpoint is not retrained, and each checkpoint's measurement is cached
 as JSON beside it, so a rerun only does what is missing. Prints one table; ``--json`` writes it.
@@ -35,6 +36,9 @@ from pathlib import Path
 from typing import Any
 
 ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from b23d.run_folder import checkpoint_files  # noqa: E402
 
 
 @dataclass(frozen=True)
@@ -153,8 +157,8 @@ def main() -> None:
     if args.init_from is not None:
         jobs.append(("init", args.init_from))
     for name, out in runs.items():
-        for step in range(args.start_step + args.every, args.start_step + args.steps + 1, args.every):
-            jobs.append((name, out / "checkpoints" / f"step-{step:07d}.pt"))
+        # Every checkpoint of the run: saved at multiples of --every, and the last one.
+        jobs += [(name, path) for step, path in checkpoint_files(out) if step > args.start_step]
     with ThreadPoolExecutor(args.parallel) as pool:
         rows = list(
             pool.map(lambda job: (job[0], measure(job[1], args.data, args.split, args.pair_every)), jobs)
