@@ -106,9 +106,12 @@ def train(variant: Variant, args: argparse.Namespace) -> Path:
     return out
 
 
-def measure(checkpoint: Path, data: Path, split: str, pair_every: int) -> dict[str, Any]:
-    """:func:`b23d.learning_curve.measure_checkpoint`'s row, cached beside the checkpoint."""
-    cache = checkpoint.with_suffix(f".curve-{split}-{pair_every}.json")
+def measure(
+    checkpoint: Path, data: Path, split: str, pair_every: int, cache: Path | None = None
+) -> dict[str, Any]:
+    """:func:`b23d.learning_curve.measure_checkpoint`'s row, cached in ``cache`` (default: beside the
+    checkpoint)."""
+    cache = cache or checkpoint.with_suffix(f".curve-{split}-{pair_every}.json")
     if cache.is_file():
         return json.loads(cache.read_text())
     import torch
@@ -153,15 +156,17 @@ def main() -> None:
         runs = dict(zip(args.variants, pool.map(lambda v: train(v, args), variants), strict=True))
     print(f"trained {len(runs)} variants in {(time.monotonic() - start) / 60:.1f} min", flush=True)
 
-    jobs = []
-    if args.init_from is not None:
-        jobs.append(("init", args.init_from))
+    jobs: list[tuple[str, Path, Path | None]] = []
+    if args.init_from is not None:  # its figures are kept in --out, not beside the (committed) weights
+        jobs.append(("init", args.init_from, args.out / f"init.curve-{args.split}-{args.pair_every}.json"))
     for name, out in runs.items():
         # Every checkpoint of the run: saved at multiples of --every, and the last one.
-        jobs += [(name, path) for step, path in checkpoint_files(out) if step > args.start_step]
+        jobs += [(name, path, None) for step, path in checkpoint_files(out) if step > args.start_step]
     with ThreadPoolExecutor(args.parallel) as pool:
         rows = list(
-            pool.map(lambda job: (job[0], measure(job[1], args.data, args.split, args.pair_every)), jobs)
+            pool.map(
+                lambda job: (job[0], measure(job[1], args.data, args.split, args.pair_every, job[2])), jobs
+            )
         )
 
     columns = ["step", "pairs", "cos_pixel_pixel", "cos_point_point", "cos_pixel_point", "cos_pixel_point_gt",
