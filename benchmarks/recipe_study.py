@@ -53,6 +53,7 @@ class Variant:
 
 # The reference recipe (2D3D-MATR: Adam 1e-4, x0.95 per epoch, no warm-up, no clipping) and departures.
 REFERENCE = ("--lr", "1e-4", "--lr-decay", "0.95", "--grad-clip", "0", "--warmup", "0")
+CLIP = (*REFERENCE[:4], "--grad-clip", "10", "--warmup", "0")
 WARMUP = ("--lr", "5e-4", "--lr-decay", "0.9", "--grad-clip", "0", "--warmup", "200")
 ACTIVE_NEGATIVES = ("loss__fine__negative_margin=2.0", "loss__fine__negative_optimal=2.0")
 HARD_NEGATIVES = ("loss__fine_patch_weight=1.0",)
@@ -64,7 +65,7 @@ VARIANTS = {
         Variant("b", "in-patch hard negatives (fine_patch_weight 1)", REFERENCE, HARD_NEGATIVES),
         Variant("c", "2048 sampled correspondences", REFERENCE, MORE_SAMPLES),
         Variant("d", "warm-up 200 steps to lr 5e-4, x0.9 per epoch", WARMUP),
-        Variant("e", "gradient clipping at norm 10", (*REFERENCE[:4], "--grad-clip", "10", "--warmup", "0")),
+        Variant("e", "gradient clipping at norm 10", CLIP),
         Variant("f", "fine negative margin / optimum 2.0 (active at init)", REFERENCE, ACTIVE_NEGATIVES),
         Variant("bf", "b + f", REFERENCE, (*HARD_NEGATIVES, *ACTIVE_NEGATIVES)),
         Variant("bc", "b + c", REFERENCE, (*HARD_NEGATIVES, *MORE_SAMPLES)),
@@ -72,6 +73,8 @@ VARIANTS = {
         Variant("df", "d + f", WARMUP, ACTIVE_NEGATIVES),
         Variant("bdf", "b + d + f", WARMUP, (*HARD_NEGATIVES, *ACTIVE_NEGATIVES)),
         Variant("bcf", "b + c + f", REFERENCE, (*HARD_NEGATIVES, *MORE_SAMPLES, *ACTIVE_NEGATIVES)),
+        Variant("ef", "e + f", CLIP, ACTIVE_NEGATIVES),
+        Variant("bef", "b + e + f", CLIP, (*HARD_NEGATIVES, *ACTIVE_NEGATIVES)),
     )
 }
 
