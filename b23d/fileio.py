@@ -7,9 +7,12 @@ then ``os.replace`` it over the target, which is atomic on POSIX file systems.
 
 from __future__ import annotations
 
+import contextlib
 import os
+import signal
 import tempfile
-from collections.abc import Callable
+import threading
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
 
@@ -63,3 +66,27 @@ def atomic_write_bytes(path: str | os.PathLike[str], data: bytes, *, fsync: bool
 
 def atomic_write_text(path: str | os.PathLike[str], text: str, *, fsync: bool = False) -> Path:
     return atomic_write(path, lambda tmp: tmp.write_text(text, encoding="utf-8"), fsync=fsync)
+
+
+def leftover_temporaries(folder: str | os.PathLike[str], name_glob: str) -> list[Path]:
+    """Temporary files :func:`atomic_write` left in ``folder`` for targets matching ``name_glob`` (a kill
+    between its write and its rename): ``.<target>.<random>.tmp``."""
+    return sorted(path for path in Path(folder).glob(f".{name_glob}.*.tmp") if path.is_file())
+
+
+@contextlib.contextmanager
+def terminate_as_interrupt() -> Iterator[None]:
+    """Inside the block SIGTERM raises KeyboardInterrupt, as Ctrl-C does, so that the cleanup that runs
+    for Ctrl-C (staging folders, temporary files) runs for ``kill`` too. A no-op off the main thread."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+
+    def interrupt(signum, frame):
+        raise KeyboardInterrupt(f"signal {signum}")
+
+    previous = signal.signal(signal.SIGTERM, interrupt)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)

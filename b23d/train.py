@@ -52,6 +52,7 @@ from b23d.checkpoint import (
 from b23d.checkpoint_format import save_checkpoint
 from b23d.config import ModelConfig, config_diff, get_config
 from b23d.device import pick_device
+from b23d.fileio import leftover_temporaries
 from b23d.run_folder import latest_checkpoint, prune_checkpoints, stray_checkpoint_names, truncate_metrics
 from b23d.train_data import PreparedPairs, prepare_targets, single_threaded_worker
 
@@ -301,6 +302,10 @@ class Trainer:
             print(f"metrics.jsonl: dropped {dropped} records after step {self.step} (redone from here)")
         for path in stray_checkpoint_names(self.run_dir):
             print(f"ignored {path}: not a checkpoint name (step-<number>.pt)")
+        # A kill during a save leaves its temporary file; only this run writes checkpoints here.
+        for path in leftover_temporaries(self.run_dir / "checkpoints", "step-*.pt"):
+            path.unlink(missing_ok=True)
+            print(f"removed {path}: a checkpoint write that was cut off")
 
     def _init_from(self, path: Path) -> None:
         if not path.is_file():

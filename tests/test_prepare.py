@@ -453,6 +453,34 @@ def test_a_rerun_killed_midway_leaves_the_old_data_set_and_the_next_run_cleans_u
     assert _all_items_load(out) > 0
 
 
+def test_a_rerun_terminated_midway_cleans_its_staging_folder_up_as_ctrl_c_does(prepared_once):
+    # SIGTERM (what `kill` and job schedulers send) through the CLI, in the second sequence.
+    tmp_path, before = prepared_once
+    out = tmp_path / "out"
+    script = f"""
+import os, signal, sys
+import b23d.data.prepare as prepare
+from b23d.cli import main
+calls = {{"n": 0}}
+real = prepare._prepare_sequence
+def hook(*args, **kwargs):
+    calls["n"] += 1
+    if calls["n"] == 2:
+        os.kill(os.getpid(), signal.SIGTERM)
+    return real(*args, **kwargs)
+prepare._prepare_sequence = hook
+sys.exit(main(["prepare", "--dataset", "7scenes", "--raw", {str(tmp_path / "raw")!r}, "--out", {str(out)!r},
+               "--frames-per-fragment", "4", "--min-points", "50", "--no-progress"]))
+"""
+    env = {**os.environ, "PYTHONPATH": str(REPO), "OMP_NUM_THREADS": "1"}
+    done = subprocess.run(
+        [sys.executable, "-c", script], env=env, capture_output=True, text=True, timeout=300
+    )
+    assert done.returncode == 130 and "interrupted" in done.stderr, done.stderr[-2000:]
+    assert _snapshot(out) == before
+    assert sorted(p.name for p in out.iterdir()) == ["data", "metadata"]  # no .prepare-<id>/ left
+
+
 def test_a_run_killed_while_committing_is_refused_then_completed_by_the_next_run(prepared_once, capfd):
     from b23d.data import PairDataset
     from b23d.data.manifest import MetadataError

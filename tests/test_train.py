@@ -282,6 +282,18 @@ def test_bad_optimiser_flags_are_one_line(tmp_path, capsys, flag, value, message
     assert message in error and "\n" not in error
 
 
+def test_a_checkpoint_write_cut_off_by_a_kill_is_removed_at_the_next_start(tiny_prepared, tmp_path, capsys):
+    out = tmp_path / "run"
+    run(_config(tiny_prepared, out, max_steps=1))
+    leftover = out / "checkpoints" / ".step-0000002.pt.k3j9x1.tmp"  # atomic_write's name, killed mid-save
+    leftover.write_bytes(b"half a checkpoint")
+    unrelated = out / "checkpoints" / ".notes.tmp"
+    unrelated.write_text("not ours")
+    run(_config(tiny_prepared, out, max_steps=2, resume=True))
+    assert not leftover.exists() and unrelated.exists()
+    assert f"removed {leftover}: a checkpoint write that was cut off" in capsys.readouterr().out
+
+
 def test_stray_files_in_checkpoints_are_ignored_by_name(tiny_prepared, tmp_path, capsys):
     out = tmp_path / "run"
     run(_config(tiny_prepared, out, max_steps=1))

@@ -591,6 +591,9 @@ def main(args: argparse.Namespace) -> int:
         min_points=args.min_points,
         progress=not args.no_progress,
     )
-    summary = prepare_dataset(config)
+    from b23d.fileio import terminate_as_interrupt
+
+    with terminate_as_interrupt():  # a kill cleans its staging folder up as Ctrl-C does
+        summary = prepare_dataset(config)
     print(summary.table())
     return 0
