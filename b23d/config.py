@@ -372,7 +372,20 @@ def _synth_small() -> ModelConfig:
         amam=AMAMConfig(grl_lambda=0.001),
         matching=MatchingConfig(coarse_topk=3, coarse_max_distance=0.75, fine_topk=1),
         # Pixel radii are the reference's 640x480 values scaled to the half-resolution image.
-        loss=LossConfig(overlap_radius_2d=4.0, fine_positive_radius_2d=4.0, fine_negative_radius_2d=6.0),
+        # Two departures from the reference's fine loss, chosen by benchmarks/recipe_study.py (RESULTS.md,
+        # 600 steps from the collapsed step-8008 weights, val every 2nd pair): (1) in-patch hard negatives,
+        # L_fine_patch at weight 1 (in-patch recall 0.080 -> 0.112 where the reference recipe gave 0.083);
+        # (2) negative margin and optimum 2.0 on the squared distance instead of 1.4: at initialisation
+        # (cosine ~0, squared distance ~2) and in the collapse every negative lay beyond 1.4, so only the
+        # positives pulled (fine IR 0.015 -> 0.035 against 0.019). With the clipping of train.OPTIM_PRESETS,
+        # fine IR 0.061 (b + e + f), the best of the eleven variants measured.
+        loss=LossConfig(
+            overlap_radius_2d=4.0,
+            fine_positive_radius_2d=4.0,
+            fine_negative_radius_2d=6.0,
+            fine=CircleLossConfig(log_scale=24.0, negative_margin=2.0, negative_optimal=2.0),
+            fine_patch_weight=1.0,
+        ),
         # PoseLib's LO-RANSAC: on the generated benchmark's 170 test pairs at 4 px, the reference's RR (21.3 %
         # against OpenCV's 21.6 %) in 1/15 of its time (benchmarks/bench_pnp.py, docs/RESULTS.md).
         pose=PoseConfig(reprojection_error=4.0, solver="poselib"),

@@ -84,12 +84,15 @@ class OptimConfig:
     warmup_steps: int = 0
 
 
-# Per-preset optimiser defaults. synth-small trains from scratch in about an hour on a CPU, which the
-# reference learning rate is too slow for.
+# Per-preset optimiser defaults; the paper presets keep the reference's. synth-small: the reference's lr and
+# decay with gradient clipping at norm 10 (benchmarks/recipe_study.py, docs/RESULTS.md: from the collapsed
+# step-8008 weights, 600 steps, val PIR 0.487 -> 0.522 with clipping, and with it fine IR 0.043 -> 0.061 on
+# top of the loss changes in b23d.config; lr 5e-4 with warm-up lost PIR, 0.433, and fine IR). Its earlier
+# lr 5e-4 was chosen for a from-scratch start, which these figures do not cover.
 OPTIM_PRESETS: dict[str, OptimConfig] = {
     "paper-rgbdv2": OptimConfig(),
     "paper-7scenes": OptimConfig(),
-    "synth-small": OptimConfig(lr=5e-4, lr_decay=0.9, epochs=100, grad_clip=10.0),
+    "synth-small": OptimConfig(lr=1e-4, lr_decay=0.95, epochs=100, grad_clip=10.0),
 }
 
 

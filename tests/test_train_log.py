@@ -95,6 +95,12 @@ def test_probe_batch_statistics(run, rows, tiny_prepared):
     assert mmd[3] == pytest.approx(stats["mmd"], rel=1e-5)
     assert _series(rows, "/probe/variance/s1")[3] == pytest.approx(stats["variance"][1], rel=1e-5)
     assert _series(rows, "/probe/entropy/s0")[3] == pytest.approx(stats["entropy"][0], rel=1e-5, abs=1e-6)
+    # The collapse meter of the fine features, at the same steps and equal to the recomputed one.
+    for name in ("pixel_pixel", "point_point", "pixel_point", "pixel_point_gt", "gap"):
+        logged = _series(rows, f"/probe/collapse/{name}")
+        assert sorted(logged) == [0, 2, 3], name
+        assert all(-1.0 <= v <= 1.0 for v in logged.values()) or name == "gap"
+        assert logged[3] == pytest.approx(stats["collapse"][name], rel=1e-4, abs=1e-5), name
 
 
 def test_callback_does_not_change_training(run, tiny_prepared, overrides, tmp_path):

@@ -6,7 +6,9 @@ Opt in with ``b23d train ... --callback viz.rerun.train_log:RerunTrainLogger``. 
 - on a fixed probe batch (the first pairs of the split, spread evenly, no augmentation) at the start,
   every ``every`` steps, at each checkpoint and at the end: the MMD between the transformer's image and
   point features (``probe/mmd``, :mod:`viz.analysis.mmd`) and each scale's mean patch variance and entropy
-  (``probe/variance/s<s>``, ``probe/entropy/s<s>``).
+  (``probe/variance/s<s>``, ``probe/entropy/s<s>``), and the collapse meter of the fine features
+  (``probe/collapse/<pair>``: mean cosine of pixel-pixel, point-point, pixel-point and ground-truth
+  pixel-point features, :mod:`b23d.collapse`), the sign of the fine-feature collapse.
 
 The probe runs in eval mode without gradients inside ``torch.random.fork_rng``, so training draws the
 same random numbers with or without the callback. The recording streams into a temporary file in the run
@@ -89,6 +91,9 @@ class RerunTrainLogger:
                 rrb.TimeSeriesView(name="modality gap (MMD, probe batch)", origin="probe/mmd"),
                 rrb.TimeSeriesView(name="mean patch variance per scale", origin="probe/variance"),
                 rrb.TimeSeriesView(name="entropy per scale", origin="probe/entropy"),
+                rrb.TimeSeriesView(
+                    name="collapse meter (mean cosine, fine features)", origin="probe/collapse"
+                ),
             ),
             rrb.TimePanel(timeline="step", state="expanded"),
         )
@@ -134,17 +139,25 @@ class RerunTrainLogger:
             if variance is not None:
                 self._rec.log(f"probe/variance/s{s}", rr.Scalars(variance))
             self._rec.log(f"probe/entropy/s{s}", rr.Scalars(entropy))
+        for name, value in stats["collapse"].items():
+            if np.isfinite(value):
+                self._rec.log(f"probe/collapse/{name}", rr.Scalars(value))
 
 
 def probe_statistics(model: torch.nn.Module, samples: list[Any]) -> dict[str, Any]:
-    """MMD of the transformer's image vs point features pooled over ``samples``, and per scale the mean
-    patch variance (None without an uncertainty layer) and mean entropy, from one eval-mode pass each.
+    """MMD of the transformer's image vs point features pooled over ``samples``, per scale the mean patch
+    variance (None without an uncertainty layer) and mean entropy, and the collapse meter of the fine
+    features (over the samples with ground truth), from one eval-mode pass each.
 
     Runs inside ``torch.random.fork_rng``: the caller's random streams are left as they were.
     """
+    from b23d.collapse import collapse_meter, mean_meter
+    from b23d.losses.targets import build_fine_targets
     from viz.trace.probe import Probe
 
     device = next(model.parameters()).device
+    radius = model.config.loss.fine_positive_radius_3d
+    meters = []
     image, points = [], []
     variances: list[list[float]] = []
     entropies: list[np.ndarray] = []
@@ -158,6 +171,14 @@ def probe_statistics(model: torch.nn.Module, samples: list[Any]) -> dict[str, An
             points.append(point_nodes.float().cpu().numpy())
             variances.append([None if v is None else float(v.mean()) for v in uhmm.variance_maps])
             entropies.append(uhmm.entropies.float().cpu().numpy())
+            if sample.has_ground_truth and len(sample.points) <= model.config.point_backbone.max_points:
+                fine = build_fine_targets(sample, sample.points, radius_3d=radius)
+                _, image_fine = probe.captured["image_backbone"]  # (1, C, H, W)
+                pixel_features = image_fine[0].flatten(1).T.cpu()  # (H*W, C)
+                point_features = probe.captured["point_backbone"].fine.cpu()  # (N, C)
+                meters.append(
+                    collapse_meter(pixel_features, point_features, fine.flat_pixels, fine.point_indices)
+                )
     image, points = np.concatenate(image), np.concatenate(points)
     rng = np.random.default_rng(0)
     image, points = (
@@ -171,6 +192,7 @@ def probe_statistics(model: torch.nn.Module, samples: list[Any]) -> dict[str, An
         "mmd": mmd2_unbiased(image, points).mmd,
         "variance": [None if None in values else float(np.mean(values)) for values in per_scale],
         "entropy": [float(e) for e in np.mean(entropies, axis=0)],
+        "collapse": {k: v for k, v in mean_meter(meters).to_dict().items() if k != "pairs"},
     }
 
 
