@@ -529,10 +529,34 @@ def test_a_folder_that_is_not_a_prepared_data_set_is_not_replaced(tmp_path):
     mine = tmp_path / "out" / "data" / "thesis.tex"
     mine.parent.mkdir(parents=True)
     mine.write_text("years of work")
-    with pytest.raises(ValueError, match=r"data exists and is not a prepared data set"):
+    with pytest.raises(ValueError, match=r"data not written by b23d prepare"):
         prepared(tmp_path)
     assert mine.read_text() == "years of work"
     assert sorted(p.name for p in (tmp_path / "out").iterdir()) == ["data"]
+
+
+def test_folders_that_merely_look_prepared_are_not_replaced(tmp_path):
+    # A metadata/ folder no prepare wrote, beside data/ that even has a scene's intrinsics: both kept.
+    write_7scenes(tmp_path / "raw", sequences={1: 5, 2: 5, 3: 5})
+    out = tmp_path / "out"
+    files = {
+        out / "metadata" / "notes.txt": "my pair lists",
+        out / "data" / "chess" / "camera-intrinsics.txt": "585 0 320\n0 585 240\n0 0 1\n",
+        out / "data" / "chess" / "scan.npy": "my scan",
+    }
+    for path, text in files.items():
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(text)
+    with pytest.raises(ValueError, match=r"metadata not written by b23d prepare"):
+        prepared(tmp_path)
+    assert all(path.read_text() == text for path, text in files.items())
+    assert sorted(p.name for p in out.iterdir()) == ["data", "metadata"]
+    # A forged generation file that does not match its manifest counts as not ours either.
+    (out / "metadata" / "manifest.json").write_text('{"generation": "a"}')
+    (out / "data" / "generation.json").write_text('{"generation": "b"}')
+    with pytest.raises(ValueError, match=r"not written by b23d prepare"):
+        prepared(tmp_path)
+    assert all(path.read_text() == text for path, text in files.items())
 
 
 def test_two_runs_into_one_root_at_once_are_refused(tmp_path):

@@ -57,6 +57,13 @@ def _read_json(path: Path) -> dict[str, Any]:
     return data
 
 
+def read_generation(path: Path) -> str:
+    """The generation id of a manifest or generation file b23d prepare wrote (MetadataError if not one)."""
+    if not Path(path).is_file():
+        raise MetadataError(f"{path}: no b23d prepare manifest")
+    return _read_json(Path(path))["generation"]
+
+
 def refuse_interrupted_commit(root: Path) -> None:
     """Raise :class:`MetadataError` while a stopped prepare run is half moved into ``root``."""
     staging = interrupted_commit(root)

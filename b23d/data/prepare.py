@@ -51,8 +51,11 @@ from b23d.data.fragments import fragment_overlap, fuse_fragment
 from b23d.data.manifest import (
     COMMITTED_FILE,
     GENERATION_FILE,
+    MANIFEST_FILE,
     STAGING_PREFIX,
+    MetadataError,
     interrupted_commit,
+    read_generation,
     write_manifests,
 )
 from b23d.data.raw import rgbdv2, sevenscenes
@@ -486,20 +489,25 @@ def _recover(out: Path) -> None:
 
 
 def _check_replaceable(out: Path) -> None:
-    """Refuse to replace a ``data/`` folder that is not a prepared data set (someone else's files)."""
-    data = out / "data"
-    if not data.exists():
+    """Refuse to replace ``data/`` or ``metadata/`` unless b23d prepare wrote them: its own data sets are
+    recognised by the generation id it writes into both (``metadata/manifest.json`` and
+    ``data/generation.json``, :mod:`b23d.data.manifest`), not by what the folders look like."""
+    present = [out / name for name in ("data", "metadata") if (out / name).exists()]
+    if not present:
         return
-    if not data.is_dir():
-        raise ValueError(f"--out: {data} exists and is not a folder")
-    prepared = (
-        (out / "metadata").is_dir()
-        or (data / GENERATION_FILE).is_file()
-        or any(data.glob("*/camera-intrinsics.txt"))
-    )
-    if not prepared:
+    for folder in present:
+        if not folder.is_dir():
+            raise ValueError(f"--out: {folder} exists and is not a folder")
+    try:
+        manifest = read_generation(out / "metadata" / MANIFEST_FILE)
+        data = read_generation(out / "data" / GENERATION_FILE)
+    except (MetadataError, OSError):
+        manifest = data = None
+    if manifest is None or manifest != data:
+        listed = " and ".join(str(folder) for folder in present)
         raise ValueError(
-            f"--out: {data} exists and is not a prepared data set; remove it or choose another --out"
+            f"--out: {listed} not written by b23d prepare (no matching generation id in metadata/"
+            f"{MANIFEST_FILE} and data/{GENERATION_FILE}); remove them yourself or choose another --out"
         )
 
 
