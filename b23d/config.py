@@ -16,9 +16,10 @@ Ablations (the paper's Figure 4a): ``BL`` (2D3D-MATR: no interaction stage, no u
 
 Where the authors' released code departs from the paper (docs/DESIGN.md section 4) a switch reproduces it,
 but the defaults always follow the paper: ``UHMMConfig.score_reduce="min_similarity"`` (the max of
-distances), ``UHMMConfig.uncertainty_scales=(0, 1)``, ``UHMMConfig.mean_mode="global"``,
-``UHMMConfig.entropy_with_e=False`` and ``LossConfig.domain_weight=0.0`` (L_d logged, not
-backpropagated).
+distances), ``UHMMConfig.uncertainty_scales=(0, 1)``, ``UHMMConfig.entropy_with_e=False`` and
+``LossConfig.domain_weight=0.0`` (L_d logged, not backpropagated). ``UHMMConfig.mean_mode="global"`` is
+refused with the paper's score map, which is built from the uncertainty features: every level-0 / level-1
+row would be the level's mean.
 
 Overrides address nested fields as ``section__field`` keyword arguments (``transformer__hidden=64``) or
 dotted keys (``{"transformer.hidden": 64}``), e.g. ``get_config("synth-small", image_size=(120, 160))``.
@@ -121,7 +122,7 @@ class UHMMConfig:
     norm_groups: int = 32  # GroupNorm groups of the patch pyramid CNN
     score_reduce: str = "max_similarity"  # paper; "min_similarity" is the released code's max distance
     uncertainty_scales: tuple[int, ...] = (0, 1, 2)  # paper: every scale; released code: (0, 1)
-    mean_mode: str = "patch"  # paper reading: per patch; "global": one averaged vector (released code)
+    mean_mode: str = "patch"  # paper reading: per patch; "global" (released code) refused, see _validate
     entropy_with_e: bool = True  # q = 0.5 log det(2 pi e Sigma); the released code omits the e
 
 
@@ -287,6 +288,11 @@ def _validate(config: ModelConfig) -> None:
     require(
         uh.mean_mode in ("patch", "global"),
         f"uhmm.mean_mode must be 'patch' or 'global', got {uh.mean_mode!r}",
+    )
+    require(
+        uh.mean_mode == "patch" or not uh.use_uncertainty,
+        "uhmm.mean_mode='global' with the paper's score map (built from the uncertainty features) gives "
+        "every level-0 / level-1 row the scale's mean: 1 distinct row instead of 768 / 192",
     )
     require(
         all(0 <= s < uh.num_scales for s in uh.uncertainty_scales),

@@ -175,6 +175,7 @@ def test_unknown_override_is_named():
         ({"transformer__blocks": ("self", "mlp")}, "blocks"),
         ({"point_backbone__neighbor_limits": (1, 2)}, "neighbor_limits"),
         ({"uhmm__score_reduce": "mean"}, "score_reduce"),
+        ({"uhmm__mean_mode": "global"}, "1 distinct row"),
         ({"pose__confidence": 1.5}, "confidence"),
     ],
 )

@@ -346,3 +346,10 @@ def test_hinge_variance_is_where_l_sig_starts_to_bite(gamma: float, layers: int,
 def test_hinge_variance_rejects_empty_layers() -> None:
     with pytest.raises(ValueError, match="num_layers"):
         hinge_variance(15.0, D, 0)
+
+
+def test_global_mean_is_refused_where_it_feeds_the_score_map() -> None:
+    # It was accepted, and every level-0 / level-1 row of the score map was the same: 1 distinct row.
+    with pytest.raises(ValueError, match="1 distinct row"):
+        _uhmm(mean_mode="global")
+    _uhmm(mean_mode="global", use_uncertainty=False)  # nothing is averaged: allowed

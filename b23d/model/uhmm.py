@@ -57,7 +57,8 @@ class UHMM(nn.Module):
         uncertainty_scales: scales that get an uncertainty estimation layer (paper: all).
         reduce: "max_similarity" (paper) or "min_similarity" (released code), see :mod:`score_maps`.
         mean_mode, mean_kernel, variance_kernel, init_variance, variance_eps, entropy_with_e:
-            passed to each :class:`b23d.model.uncertainty.UncertaintyEstimation`.
+            passed to each :class:`b23d.model.uncertainty.UncertaintyEstimation`; ``mean_mode="global"``
+            is refused here (its features are what the score map compares: one row per scale).
         norm_groups: unused; the patch pyramid follows the reference GroupNorm rule (b23d.model.norm).
     """
 
@@ -78,6 +79,12 @@ class UHMM(nn.Module):
         norm_groups: int = 32,
     ) -> None:
         super().__init__()
+        if mean_mode == "global" and use_uncertainty:
+            raise ValueError(
+                "mean_mode='global' in the paper reading puts one vector per scale into the score map: every "
+                "level-0 / level-1 row would be the scale's mean (1 distinct row of 768 / 192); the released "
+                "code, where the global mean comes from, builds its score map from the raw pyramid tokens"
+            )
         self.pyramid = ImagePatchPyramid(dim)
         num_scales = self.pyramid.num_scales
         bad = [s for s in uncertainty_scales if not 0 <= s < num_scales]
