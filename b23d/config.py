@@ -14,12 +14,30 @@ Ablations (the paper's Figure 4a): ``BL`` (2D3D-MATR: no interaction stage, no u
 ``M1`` (interaction stage), ``M2`` (interaction + uncertainty = UHMM), ``M3`` (interaction + AMAM) and
 ``full``; ``custom`` accepts any combination of the three switches.
 
-Where the authors' released code departs from the paper (docs/DESIGN.md section 4) a switch reproduces it,
-but the defaults always follow the paper: ``UHMMConfig.score_reduce="min_similarity"`` (the max of
-distances), ``UHMMConfig.uncertainty_scales=(0, 1)``, ``UHMMConfig.entropy_with_e=False`` and
-``LossConfig.domain_weight=0.0`` (L_d logged, not backpropagated). ``UHMMConfig.mean_mode="global"`` is
-refused with the paper's score map, which is built from the uncertainty features: every level-0 / level-1
-row would be the level's mean.
+Variants: ``variant="paper"`` (the default, every preset) is our reading of the paper; ``variant="released"``
+is the authors' released code (Czx-ustc/B23Dnet@034054b, docs/REFERENCE.md), forward pass and losses.
+Where the released code departs from the paper, :data:`RELEASED_DEPARTURES` names each departure, the
+line of the paper the paper variant follows, the line of the released code the released variant follows,
+and the field that carries it. ``get_config(..., variant="released")`` (CLI: ``--override variant=released``)
+sets every one of those fields to the released code's value for the preset (:func:`released_updates`);
+validation refuses a released config whose structural switches say otherwise. The switches:
+
+- ``variant``: the released variant builds :class:`b23d.model.released_uhmm.ReleasedUHMM` (one Gaussian
+  per level from a map-sized variance convolution, one shared 6-layer interaction module, the score map on
+  the raw pyramid tokens), gives AMAM the pyramid tokens, and its loss takes one L_sig hinge per level and
+  the coarse loss on every patch with 2D3D-MATR's circle-loss padding;
+- ``UHMMConfig.score_reduce="min_similarity"`` (the max of distances), ``UHMMConfig.uncertainty_scales=(0,
+  1)``, ``UHMMConfig.mean_mode="global"``, ``UHMMConfig.entropy_with_e=False``,
+  ``LossConfig.domain_weight=0.0`` (L_d logged, not backpropagated);
+- ``UHMMConfig.variance_activation="relu"`` and ``UHMMConfig.level2_interaction=True`` (RGB-D V2 folder);
+- ``UHMMConfig.sample_at_eval``: the released code's dropout and sampling at eval time. Off by default in
+  both variants; off, an eval forward is deterministic (dropout is the identity, the sample is the mean:
+  the fixture's "mean" run); on, two eval forwards differ unless torch's generator is seeded the same
+  before each (one seed gives bitwise-equal outputs on one machine; the four draws come in the order
+  dropout 0, sample 0, dropout 1, sample 1).
+
+``UHMMConfig.mean_mode="global"`` is refused in the paper variant, whose score map is built from the
+uncertainty features: every level-0 / level-1 row would be the level's mean.
 
 Overrides address nested fields as ``section__field`` keyword arguments (``transformer__hidden=64``) or
 dotted keys (``{"transformer.hidden": 64}``), e.g. ``get_config("synth-small", image_size=(120, 160))``.
@@ -122,8 +140,12 @@ class UHMMConfig:
     norm_groups: int = 32  # GroupNorm groups of the patch pyramid CNN
     score_reduce: str = "max_similarity"  # paper; "min_similarity" is the released code's max distance
     uncertainty_scales: tuple[int, ...] = (0, 1, 2)  # paper: every scale; released code: (0, 1)
-    mean_mode: str = "patch"  # paper reading: per patch; "global" (released code) refused, see _validate
+    mean_mode: str = "patch"  # paper reading: per patch; "global": the level's mean (variant "released" only)
     entropy_with_e: bool = True  # q = 0.5 log det(2 pi e Sigma); the released code omits the e
+    # Variant "released" only (RELEASED_DEPARTURES):
+    variance_activation: str = "softplus"  # "relu": the RGB-D V2 folder's relu(x) + 1e-6
+    level2_interaction: bool = False  # RGB-D V2 folder: q4 = f(raw level-2 tokens, q3) at test
+    sample_at_eval: bool = False  # dropout and sampling also in eval mode (nondeterministic, see above)
 
 
 @dataclass(frozen=True)
@@ -209,6 +231,147 @@ ABLATIONS: dict[str, tuple[bool, bool, bool]] = {
 }
 
 
+VARIANTS = ("paper", "released")
+
+
+@dataclass(frozen=True)
+class Departure:
+    """One place where the authors' released code departs from the paper."""
+
+    name: str
+    paper: str  # what the paper says, and where: the paper variant follows it
+    released: str  # the released code's line (B23D.7scenes unless named): the released variant follows it
+    fields: tuple[str, ...]  # the config fields that carry it ("variant": the released modules themselves)
+
+
+# Paper: /work/shared/paper/b2-3dnet-paper.tex line numbers; code: Czx-ustc/B23Dnet@034054b model.py /
+# loss.py as docs/REFERENCE.md quotes them.
+RELEASED_DEPARTURES: tuple[Departure, ...] = (
+    Departure(
+        "variance head",
+        "l. 267: 'the variance is normalized through a convolutional layer followed by a softplus "
+        "activation' (read: a 3x3 convolution, one variance vector per patch)",
+        "i0_conv = nn.Conv2d(256, 256, kernel_size=(24, 32)); i1_conv = ... (12, 16); "
+        "i{l}_sig2 = softplus(i{l}_sig.squeeze()) + 1e-6 (B23D.rgbdv2: relu): one variance vector a level",
+        ("variant", "uhmm.variance_activation"),
+    ),
+    Departure(
+        "mean",
+        "l. 267: 'the mean is obtained by averaging the image features at each layer' (read: per patch)",
+        "i{l}_mu1 = map.mean(dim=[1, 2], keepdim=True); i{l}_mu2 = F.dropout(i{l}_mu1, p=0.5, training=True)",
+        ("uhmm.mean_mode", "uhmm.sample_at_eval"),
+    ),
+    Departure(
+        "uncertainty levels",
+        "l. 145: L_sig = max(0, gamma - sum_{x=1}^{3} q^(x)): every level",
+        "levels 0 and 1 only (all_img_feats_c[2] is reshaped and not used)",
+        ("uhmm.uncertainty_scales",),
+    ),
+    Departure(
+        "entropy",
+        "l. 141: q = 1/2 log det(2 pi e Sigma)",
+        "entropy{l} = 0.5 * (C * log(torch.tensor(2 pi)) + sum(log(i{l}_sig2))): no e",
+        ("uhmm.entropy_with_e",),
+    ),
+    Departure(
+        "L_sig",
+        "l. 145: one hinge on the sum of the levels' entropies",
+        "loss.lsig{l} = max(0, gamma - entropy{l}): one hinge per level, both added to the coarse loss",
+        ("variant",),
+    ),
+    Departure(
+        "sampling at eval",
+        "l. 149: the reparameterised sample mu + eps Sigma, for training ('enabling effective "
+        "backpropagation'); our eval uses the mean",
+        "F.dropout(..., training=True) and Gauss.sample((768,)) / ((192,)) run in eval too",
+        ("uhmm.sample_at_eval",),
+    ),
+    Departure(
+        "interaction stage",
+        "l. 158-164: f_p1 cross-attends to the scale-1 patches (Q = f_p1 W_q, K, V from f_i1u) -> f_p2, "
+        "then f_p2 to scale 2 -> f_p3: one point <- image layer per step",
+        "crosstransformer: one module, 6 layers each image <- points then points <- image, shared out_proj; "
+        "q2 = f(all_img_feats_c_0, q1), q3 = f(all_img_feats_c_1, q2) with the same weights",
+        ("variant",),
+    ),
+    Departure(
+        "level-2 interaction",
+        "l. 168: three initial score maps, f_p1..f_p3",
+        "B23D.rgbdv2 only, at test: q4 = crosstransformer(all_img_feats_c[2], q3), a fourth map in the fused "
+        "max; the coarse loss keeps q1..q3",
+        ("uhmm.level2_interaction",),
+    ),
+    Departure(
+        "score-map tokens",
+        "l. 158/168: the uncertainty features f_i1u..f_i3u are the image side of the score maps",
+        "img_feats_c = normalize(cat(all_img_feats_c)): the raw pyramid tokens; the sampled tokens only feed "
+        "the crosstransformer",
+        ("variant",),
+    ),
+    Departure(
+        "score-map reduction",
+        "l. 170: 'we take the maximum value at each corresponding position' (of the similarities)",
+        "the max of the distances sqrt(2 - 2 cos + 1e-8): the minimum similarity",
+        ("uhmm.score_reduce",),
+    ),
+    Departure(
+        "AMAM input",
+        "l. 202: the extracted features f'_i and f'_p (the transformer's outputs)",
+        "classifier(cat(pcd_feats_c, all_img_feats_c)): the 1008 pyramid tokens before normalisation",
+        ("variant",),
+    ),
+    Departure(
+        "L_d",
+        "l. 212-214: L = L_coarse + L_fine + L_sig + L_d",
+        "trainval.py stores classification_loss in the loss dict but backpropagates loss without it",
+        ("loss.domain_weight",),
+    ),
+    Departure(
+        "coarse loss",
+        "not stated (2D3D-MATR, which ours follows: tokens without depth left out)",
+        "circle loss on the fused map over all 1008 x Nc nodes without masks, 2D3D-MATR's logsumexp over "
+        "whole rows, negatives by the max overlap",
+        ("variant",),
+    ),
+    Departure(
+        "coarse threshold",
+        "not stated (2D3D-MATR's RGB-D V2 config: 0.85)",
+        "B23D.rgbdv2: coarse_matching threshold 0.8",
+        ("matching.coarse_max_distance",),
+    ),
+)
+
+# The released code's value of every field RELEASED_DEPARTURES names, for all presets, then per preset.
+_RELEASED_COMMON: dict[str, Any] = {
+    "variant": "released",
+    "uhmm.score_reduce": "min_similarity",
+    "uhmm.uncertainty_scales": (0, 1),
+    "uhmm.mean_mode": "global",
+    "uhmm.entropy_with_e": False,
+    "loss.domain_weight": 0.0,
+}
+_RELEASED_PER_PRESET: dict[str, dict[str, Any]] = {
+    "paper-rgbdv2": {
+        "uhmm.variance_activation": "relu",
+        "uhmm.level2_interaction": True,
+        "matching.coarse_max_distance": 0.8,
+    },
+}
+# Fields the released modules implement one way only: a released config must hold these values.
+_RELEASED_STRUCTURE = (
+    "uhmm.score_reduce",
+    "uhmm.uncertainty_scales",
+    "uhmm.mean_mode",
+    "uhmm.entropy_with_e",
+)
+
+
+def released_updates(preset: str) -> dict[str, Any]:
+    """Dotted field -> the released code's value, for ``preset`` (gamma and the GRL lambda of the paper
+    presets are the released values already)."""
+    return _RELEASED_COMMON | _RELEASED_PER_PRESET.get(preset, {})
+
+
 @dataclass(frozen=True)
 class ModelConfig:
     """Everything that defines a B2-3Dnet network, its losses and its test-time matching."""
@@ -216,6 +379,7 @@ class ModelConfig:
     name: str = "paper-rgbdv2"
     image_size: tuple[int, int] = (480, 640)  # (H, W)
     ablation: str = "full"  # a key of ABLATIONS, or "custom"
+    variant: str = "paper"  # a key of VARIANTS: our reading of the paper, or the authors' released code
     image_backbone: ImageBackboneConfig = field(default_factory=ImageBackboneConfig)
     point_backbone: PointBackboneConfig = field(default_factory=PointBackboneConfig)
     transformer: TransformerConfig = field(default_factory=TransformerConfig)
@@ -290,10 +454,38 @@ def _validate(config: ModelConfig) -> None:
         f"uhmm.mean_mode must be 'patch' or 'global', got {uh.mean_mode!r}",
     )
     require(
-        uh.mean_mode == "patch" or not uh.use_uncertainty,
-        "uhmm.mean_mode='global' with the paper's score map (built from the uncertainty features) gives "
-        "every level-0 / level-1 row the scale's mean: 1 distinct row instead of 768 / 192",
+        config.variant in VARIANTS, f"variant must be one of {', '.join(VARIANTS)}, got {config.variant!r}"
     )
+    require(
+        uh.variance_activation in ("softplus", "relu"),
+        f"uhmm.variance_activation must be 'softplus' or 'relu', got {uh.variance_activation!r}",
+    )
+    if config.variant == "paper":
+        require(
+            uh.mean_mode == "patch" or not uh.use_uncertainty,
+            "uhmm.mean_mode='global' with the paper's score map (built from the uncertainty features) gives "
+            "every level-0 / level-1 row the scale's mean: 1 distinct row instead of 768 / 192; the "
+            "released code's score map takes the raw tokens: variant='released'",
+        )
+        for name, default in (
+            ("variance_activation", "softplus"),
+            ("level2_interaction", False),
+            ("sample_at_eval", False),
+        ):
+            require(
+                getattr(uh, name) == default,
+                f"uhmm.{name}={getattr(uh, name)!r} is the released code's: only with variant='released'",
+            )
+    else:
+        flat = _flatten(to_dict(config))
+        for path in _RELEASED_STRUCTURE:
+            wanted = _RELEASED_COMMON[path]
+            value = tuple(flat[path]) if isinstance(flat[path], list) else flat[path]
+            require(
+                value == wanted,
+                f"variant 'released' implements {path}={wanted!r} only, got {value!r} (get_config(..., "
+                "variant='released') sets it)",
+            )
     require(
         all(0 <= s < uh.num_scales for s in uh.uncertainty_scales),
         f"uhmm.uncertainty_scales {uh.uncertainty_scales} outside 0..{uh.num_scales - 1}",
@@ -392,17 +584,22 @@ PRESETS: dict[str, typing.Callable[[], ModelConfig]] = {
 }
 
 
-def get_config(preset: str, ablation: str = "full", **overrides: Any) -> ModelConfig:
-    """The named preset with an ablation applied, then ``overrides`` (``section__field=value``).
+def get_config(preset: str, ablation: str = "full", variant: str = "paper", **overrides: Any) -> ModelConfig:
+    """The named preset with an ablation and a variant applied, then ``overrides`` (``section__field=value``).
 
-    Raises ValueError naming the valid presets / ablations / fields when one is unknown.
+    ``variant="released"`` applies :func:`released_updates` before the overrides. Raises ValueError naming
+    the valid presets / ablations / variants / fields when one is unknown.
     """
     if preset not in PRESETS:
         raise ValueError(f"unknown preset {preset!r}; valid: {', '.join(PRESETS)}")
     if ablation not in ABLATIONS and ablation != "custom":
         raise ValueError(f"unknown ablation {ablation!r}; valid: {', '.join([*ABLATIONS, 'custom'])}")
+    if variant not in VARIANTS:
+        raise ValueError(f"unknown variant {variant!r}; valid: {', '.join(VARIANTS)}")
     config = PRESETS[preset]()
     updates: dict[str, Any] = {"ablation": ablation}
+    if variant == "released":
+        updates |= released_updates(preset)
     if ablation in ABLATIONS:
         interaction, uncertainty, amam = ABLATIONS[ablation]
         updates |= {
@@ -509,8 +706,11 @@ config_diff = diff
 __all__ = [
     "ABLATIONS",
     "PRESETS",
+    "RELEASED_DEPARTURES",
+    "VARIANTS",
     "AMAMConfig",
     "CircleLossConfig",
+    "Departure",
     "ImageBackboneConfig",
     "LossConfig",
     "MatchingConfig",
@@ -525,6 +725,7 @@ __all__ = [
     "diff",
     "from_dict",
     "get_config",
+    "released_updates",
     "replace_fields",
     "to_dict",
 ]

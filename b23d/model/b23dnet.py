@@ -14,6 +14,9 @@ Ground truth is never read here; :mod:`b23d.losses` combines the output with the
 a named submodule (``image_backbone``, ``point_backbone``, ``transformer``, ``amam``, ``uhmm``,
 ``coarse_matching``, ``fine_matching``, ``pose_estimator``), and :class:`B23DOutput` holds exactly what each
 returns, so forward hooks see the same objects as the output.
+
+``config.variant == "released"`` builds the released code's UHMM (:mod:`b23d.model.released_uhmm`) and
+gives AMAM the pyramid tokens (:meth:`B23DNet.amam_inputs`); everything else is shared.
 """
 
 from __future__ import annotations
@@ -36,8 +39,9 @@ from b23d.model.point_patches import point_to_node_partition
 from b23d.model.point_pyramid import PointPyramid, build_point_pyramid
 from b23d.model.pose import PnPRansac
 from b23d.model.positional_encoding import grid_coordinates
+from b23d.model.released_uhmm import ReleasedUHMM
 from b23d.model.transformer import CrossModalTransformer
-from b23d.model.uhmm import UHMM
+from b23d.model.uhmm import UHMM, UHMMOutput
 from b23d.model.uncertainty import hinge_variance
 
 # The named submodules of the pipeline's stages, in order; each one's forward output is the matching
@@ -64,7 +68,7 @@ class B23DNet(nn.Module):
         super().__init__()
         self.config = config
         layout = config.layout
-        ib, pb, tr, uh = config.image_backbone, config.point_backbone, config.transformer, config.uhmm
+        ib, pb, tr = config.image_backbone, config.point_backbone, config.transformer
         self.image_backbone = ImageBackbone(
             in_channels=ib.in_channels,
             base_channels=ib.base_channels,
@@ -96,24 +100,7 @@ class B23DNet(nn.Module):
             if config.amam.enabled
             else None
         )
-        self.uhmm = UHMM(
-            tr.hidden,
-            num_heads=uh.heads,
-            use_interaction=uh.use_interaction,
-            use_uncertainty=uh.use_uncertainty,
-            uncertainty_scales=uh.uncertainty_scales,
-            reduce=uh.score_reduce,
-            mean_mode=uh.mean_mode,
-            mean_kernel=uh.mean_kernel,
-            variance_kernel=uh.variance_kernel,
-            # Start at L_sig's hinge: below it the hinge's gradient is large and Adam overshoots it.
-            init_variance=hinge_variance(
-                uh.gamma, tr.hidden, max(len(set(uh.uncertainty_scales)), 1), uh.entropy_with_e
-            ),
-            variance_eps=uh.variance_eps,
-            entropy_with_e=uh.entropy_with_e,
-            norm_groups=uh.norm_groups,
-        )
+        self.uhmm = _released_uhmm(config) if config.variant == "released" else _paper_uhmm(config)
         self.coarse_matching = CoarseMatching(config.matching)
         self.fine_matching = FineMatching(config.matching, layout)
         self.pose_estimator = PnPRansac.from_config(config.pose)
@@ -124,6 +111,16 @@ class B23DNet(nn.Module):
     @property
     def device(self) -> torch.device:
         return self.token_scales.device
+
+    def amam_inputs(
+        self, transformer: TransformerFeatures, uhmm: UHMMOutput
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """AMAM's (image, point) features: the transformer's (h * w, D) image tokens and (M, D) nodes
+        (paper, f'_i and f'_p); released variant: the (T, D) pyramid tokens before normalisation instead
+        of the transformer's image tokens (``cat(pcd_feats_c, all_img_feats_c)`` in the released code)."""
+        if self.config.variant == "released":
+            return torch.cat([level[0].flatten(1).T for level in uhmm.pyramid]), transformer.points
+        return transformer.image, transformer.points
 
     def forward(self, sample: PairSample, pyramid: PointPyramid | None = None) -> B23DOutput:
         """Register one pair.
@@ -171,11 +168,17 @@ class B23DNet(nn.Module):
         )  # (h*w, D), (M, D)
         transformer = TransformerFeatures(image_t, points_t)
 
-        # 3. AMAM (training only: inference does not need it).
-        amam = self.amam(image_t, points_t) if self.amam is not None and self.training else None
+        # 3. AMAM (training only: inference does not need it). The released variant's AMAM reads the patch
+        # pyramid, so it runs after step 4 (its released code also runs it at eval, feeding nothing).
+        amam = None
+        released_amam = self.amam is not None and self.training and config.variant == "released"
+        if self.amam is not None and self.training and not released_amam:
+            amam = self.amam(image_t, points_t)
 
         # 4. UHMM: patch pyramid, uncertainty, interaction, score maps.
         uhmm = self.uhmm(image_t, points_t, grid_shape=config.coarse_shape)  # scores (T, M)
+        if released_amam:
+            amam = self.amam(*self.amam_inputs(transformer, uhmm))
 
         # 5. Coarse matching, over the image patches with depth and the nodes with enough points.
         token_masks = token_depth_masks(layout, sample.depth)  # (T,)
@@ -249,6 +252,55 @@ class B23DNet(nn.Module):
         generator = torch.Generator().manual_seed(0)
         keep = torch.randperm(len(points), generator=generator)[:limit].sort().values.to(points.device)
         return points[keep], keep
+
+
+def _paper_uhmm(config: ModelConfig) -> UHMM:
+    """Our reading of the paper's UHMM for ``config`` (variant "paper")."""
+    tr, uh = config.transformer, config.uhmm
+    return UHMM(
+        tr.hidden,
+        num_heads=uh.heads,
+        use_interaction=uh.use_interaction,
+        use_uncertainty=uh.use_uncertainty,
+        uncertainty_scales=uh.uncertainty_scales,
+        reduce=uh.score_reduce,
+        mean_mode=uh.mean_mode,
+        mean_kernel=uh.mean_kernel,
+        variance_kernel=uh.variance_kernel,
+        # Start at L_sig's hinge: below it the hinge's gradient is large and Adam overshoots it.
+        init_variance=hinge_variance(
+            uh.gamma, tr.hidden, max(len(set(uh.uncertainty_scales)), 1), uh.entropy_with_e
+        ),
+        variance_eps=uh.variance_eps,
+        entropy_with_e=uh.entropy_with_e,
+        norm_groups=uh.norm_groups,
+    )
+
+
+def _released_uhmm(config: ModelConfig) -> ReleasedUHMM:
+    """The released code's UHMM for ``config`` (variant "released"); its interaction module is built from
+    the fusion transformer's settings, as the released code builds its ``crosstransformer``."""
+    ib, pb, tr, uh = config.image_backbone, config.point_backbone, config.transformer, config.uhmm
+    return ReleasedUHMM(
+        tr.hidden,
+        config.layout.grid_shapes,
+        {
+            "image_input_dim": ib.coarse_channels,
+            "point_input_dim": pb.coarse_channels,
+            "num_heads": tr.heads,
+            "blocks": tr.blocks,
+            "ffn_ratio": tr.ffn_ratio,
+            "dropout": tr.dropout,
+            "num_frequencies": tr.pe_frequencies,
+        },
+        use_interaction=uh.use_interaction,
+        use_uncertainty=uh.use_uncertainty,
+        variance_activation=uh.variance_activation,
+        variance_eps=uh.variance_eps,
+        sample_at_eval=uh.sample_at_eval,
+        level2_interaction=uh.level2_interaction,
+        reduce=uh.score_reduce,
+    )
 
 
 def build_model(preset: str = "synth-small", ablation: str = "full", **overrides: Any) -> B23DNet:

@@ -26,6 +26,13 @@ def patch_distances(similarity: torch.Tensor) -> torch.Tensor:
     return torch.sqrt((2.0 - 2.0 * similarity).clamp_min(0.0) + 1e-8)
 
 
+def reduce_maps(initial: torch.Tensor, reduce: str) -> torch.Tensor:
+    """(K, T, M) initial maps -> (T, M) final map: their element-wise max (``"max_similarity"``) or min."""
+    if reduce not in REDUCTIONS:
+        raise ValueError(f"reduce: expected one of {REDUCTIONS}, got {reduce!r}")
+    return initial.amax(dim=0) if reduce == "max_similarity" else initial.amin(dim=0)
+
+
 @dataclass
 class ScoreMapOutput(TensorContainer):
     image_tokens: torch.Tensor  # (T, D) L2-normalised image pyramid tokens, all scales
@@ -60,8 +67,5 @@ class ScoreMaps(nn.Module):
             image = F.normalize(image_tokens.float(), dim=-1)  # (T, D)
             points = [F.normalize(f.float(), dim=-1) for f in point_feats]  # K x (M, D)
             initial = torch.stack([image @ p.T for p in points])  # (K, T, M)
-        if self.reduce == "max_similarity":
-            final = initial.amax(dim=0)  # (T, M)
-        else:
-            final = initial.amin(dim=0)  # = max of the distances sqrt(2 - 2 s)
+        final = reduce_maps(initial, self.reduce)  # (T, M); "min_similarity" = max of sqrt(2 - 2 s)
         return ScoreMapOutput(image, points, initial, final)

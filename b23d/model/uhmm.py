@@ -36,14 +36,26 @@ class UHMMOutput(TensorContainer):
     """
 
     pyramid: list[torch.Tensor]  # S x (1, D, h_s, w_s) patch pyramid maps, before uncertainty modelling
+    # Released variant: (1, D, 1, 1) and (1, 1): one Gaussian per level (b23d.model.released_uhmm).
     means: list[torch.Tensor | None]  # S x (1, D, h_s, w_s) per-patch Gaussian means
     variances: list[torch.Tensor | None]  # S x (1, D, h_s, w_s) per-patch diagonal variances
     variance_maps: list[torch.Tensor | None]  # S x (h_s, w_s) channel-mean variance, for the viewers
     entropies: torch.Tensor  # (S,) per-layer entropy q^(x); 0 at scales without uncertainty
-    image_tokens: torch.Tensor  # (T, D) L2-normalised pyramid tokens (sampled in training, mean in eval)
-    point_feats: list[torch.Tensor]  # K x (M, D) L2-normalised f_p1, f_p2, f_p3
+    # (T, D) L2-normalised tokens the score map compares: the uncertainty features (sampled in training,
+    # the mean in eval); released variant: the raw pyramid tokens.
+    image_tokens: torch.Tensor
+    point_feats: list[torch.Tensor]  # K x (M, D) L2-normalised f_p1, f_p2, f_p3 (released RGB-D V2: f_p4)
     initial_scores: torch.Tensor  # (K, T, M) initial score maps (cosine similarities)
     scores: torch.Tensor  # (T, M) final score map (element-wise max of the initial maps)
+    # Released variant: the image tokens each interaction call attended to, (n_s, D) per call.
+    interaction_tokens: list[torch.Tensor] | None = None
+    # (T, M) the map the coarse loss takes where it is not ``scores`` (released RGB-D V2 at test: q1..q3).
+    loss_scores: torch.Tensor | None = None
+
+    @property
+    def coarse_loss_scores(self) -> torch.Tensor:
+        """(T, M) the score map L_coarse is computed on."""
+        return self.scores if self.loss_scores is None else self.loss_scores
 
 
 class UHMM(nn.Module):
@@ -83,7 +95,8 @@ class UHMM(nn.Module):
             raise ValueError(
                 "mean_mode='global' in the paper reading puts one vector per scale into the score map: every "
                 "level-0 / level-1 row would be the scale's mean (1 distinct row of 768 / 192); the released "
-                "code, where the global mean comes from, builds its score map from the raw pyramid tokens"
+                "code, where the global mean comes from, builds its score map from the raw pyramid tokens "
+                "(b23d.model.released_uhmm)"
             )
         self.pyramid = ImagePatchPyramid(dim)
         num_scales = self.pyramid.num_scales
@@ -120,7 +133,7 @@ class UHMM(nn.Module):
         Returns:
             :class:`UHMMOutput`.
         """
-        image_map = _as_map(image_tokens, grid_shape)  # (1, D, h, w)
+        image_map = as_token_map(image_tokens, grid_shape)  # (1, D, h, w)
         # 1. Three-scale image patch pyramid.
         pyramid = self.pyramid(image_map)  # S x (1, D, h_s, w_s)
         # 2. Uncertainty estimation per scale.
@@ -156,7 +169,8 @@ class UHMM(nn.Module):
         )
 
 
-def _as_map(image_tokens: torch.Tensor, grid_shape: tuple[int, int] | None) -> torch.Tensor:
+def as_token_map(image_tokens: torch.Tensor, grid_shape: tuple[int, int] | None) -> torch.Tensor:
+    """(1, D, h, w) as it is, or (h * w, D) row-major tokens on the (h, w) ``grid_shape`` -> (1, D, h, w)."""
     if image_tokens.dim() == 4:
         return image_tokens
     if image_tokens.dim() != 2 or grid_shape is None:
