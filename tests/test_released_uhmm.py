@@ -17,6 +17,7 @@ from b23d.config import (
     get_config,
     parse_overrides,
     released_updates,
+    replace_fields,
     to_dict,
 )
 from b23d.model.b23dnet import B23DNet
@@ -26,6 +27,7 @@ from b23d.model.released_uhmm import ReleasedUHMM
 from b23d.model.released_uncertainty import MapUncertainty, ReleasedDraws
 from b23d.model.transformer import CrossModalTransformer
 from b23d.model.uhmm import UHMM
+from b23d.model.uncertainty import per_level_uncertainty_loss
 
 D = 16
 LAYOUT = ImagePatchLayout(80, 160, patch_size=20)  # grids 4x8, 2x4, 1x2: 32 + 8 + 2 = 42 tokens
@@ -234,6 +236,12 @@ def test_gradients_reach_the_variance_convolutions_through_the_interaction():
         assert layer.variance_conv.weight.grad.abs().sum() > 0
 
 
+def test_per_level_hinge():
+    entropies = torch.tensor([3.0, 12.0, 0.0])
+    assert per_level_uncertainty_loss(entropies, 10.0, [0, 1]).item() == 7.0  # 7 + 0, not max(0, 10 - 15)
+    assert per_level_uncertainty_loss(entropies, 10.0, []).item() == 0.0
+
+
 def test_the_model_builds_the_released_uhmm_only_when_asked():
     paper = B23DNet(get_config("synth-small"))
     released = B23DNet(get_config("synth-small", variant="released"))
@@ -242,3 +250,33 @@ def test_the_model_builds_the_released_uhmm_only_when_asked():
     assert tuple(names["uhmm.uncertainty.0.variance_conv.weight"].shape) == (64, 64, 24, 32)
     assert "uhmm.interaction.layers.5.feed_forward.norm.weight" in names
     assert "uhmm.uncertainty.2.variance_conv.weight" not in names
+
+
+@pytest.mark.parametrize("preset", ["paper-7scenes", "paper-rgbdv2"])
+def test_the_released_model_end_to_end(preset):
+    from b23d.losses.total import B23DLoss
+    from tests.test_model import TINY, plane_pair
+
+    config = get_config(preset, variant="released", **TINY)
+    torch.manual_seed(0)
+    model = B23DNet(config)
+    sample = plane_pair()
+    out = model.train()(sample)
+    layout = config.layout
+    assert out.amam.logits.shape == (layout.num_tokens + len(out.point_patches.node_masks), 2)  # pyramid
+    terms = B23DLoss(config)(out, sample)
+    levels = [0, 1]
+    expected = sum(max(0.0, config.uhmm.gamma - float(out.entropies[s].detach())) for s in levels)
+    assert math.isclose(float(terms.sigma), expected, rel_tol=1e-5)
+    assert float(terms.domain) > 0 and config.loss.domain_weight == 0.0
+    terms.total.backward()
+    model.eval()
+    with torch.no_grad():
+        first, second = model(sample), model(sample)
+    assert torch.equal(first.scores, second.scores) and first.amam is None
+    assert first.uhmm.initial_scores.shape[0] == (4 if preset == "paper-rgbdv2" else 3)
+    noisy = B23DNet(replace_fields(config, {"uhmm.sample_at_eval": True}))
+    noisy.load_state_dict(model.state_dict())
+    noisy.eval()
+    with torch.no_grad():
+        assert not torch.equal(noisy(sample).uhmm.point_feats[1], noisy(sample).uhmm.point_feats[1])

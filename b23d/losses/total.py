@@ -33,7 +33,7 @@ from b23d.model.amam import domain_loss
 from b23d.model.container import map_tensors
 from b23d.model.image_patches import ImagePatchLayout
 from b23d.model.outputs import B23DOutput
-from b23d.model.uncertainty import uncertainty_loss
+from b23d.model.uncertainty import per_level_uncertainty_loss, uncertainty_loss
 
 
 @dataclass
@@ -85,6 +85,11 @@ class B23DLoss(nn.Module):
     pixel_stride: pixel grid of the patch-overlap ground truth (see :mod:`b23d.losses.targets`); None
         takes the model's (its patch layout's), the reference's stride 2.
     negatives_from_min, reference_padding: 2D3D-MATR's code behaviour, see the coarse / circle losses.
+
+    ``config.variant == "released"`` computes the released code's losses: L_coarse on the fused map of
+    q1..q3 (:attr:`b23d.model.uhmm.UHMMOutput.coarse_loss_scores`) over every patch (no depth mask) with
+    2D3D-MATR's circle-loss padding (``reference_padding`` forced on), and L_sig as one hinge per
+    level (:func:`b23d.model.uncertainty.per_level_uncertainty_loss`).
     """
 
     def __init__(
@@ -100,7 +105,8 @@ class B23DLoss(nn.Module):
         self.gamma = config.uhmm.gamma
         self.pixel_stride = config.layout.pixel_stride if pixel_stride is None else pixel_stride
         self.negatives_from_min = negatives_from_min
-        self.reference_padding = reference_padding
+        self.released = config.variant == "released"
+        self.reference_padding = reference_padding or self.released
 
     def targets(self, output: B23DOutput, sample: PairSample) -> tuple[PatchTargets, FineTargets]:
         """Ground truth of the points the network saw (``output.points``) and its patches."""
@@ -153,14 +159,14 @@ class B23DLoss(nn.Module):
         patch_targets, fine_targets = self.targets(output, sample) if targets is None else targets
         zero = output.scores.new_zeros(())
 
-        # 1. L_coarse on the final (T, M) score map.
+        # 1. L_coarse on the final (T, M) score map (released: every patch, q1..q3 only).
         coarse = coarse_loss(
-            output.scores,
+            output.uhmm.coarse_loss_scores,
             patch_targets,
             config,
             negatives_from_min=self.negatives_from_min,
             reference_padding=self.reference_padding,
-            token_masks=output.token_masks,
+            token_masks=None if self.released else output.token_masks,
         )
         # 2. L_fine on the full-resolution features of sampled ground-truth correspondences.
         fine = fine_loss(
@@ -184,9 +190,13 @@ class B23DLoss(nn.Module):
                 config,
                 torch.arange(len(sampled), device=sampled.pixels.device),
             )
-        # 3. L_sig = max(0, gamma - sum_x q^(x)) over the scales with an uncertainty layer, if any.
-        with_uncertainty = any(v is not None for v in output.uhmm.variances)
-        sigma = uncertainty_loss(output.uhmm.entropies, self.gamma) if with_uncertainty else zero
+        # 3. L_sig = max(0, gamma - sum_x q^(x)) over the scales with an uncertainty layer, if any
+        # (released: sum_x max(0, gamma - q^(x))).
+        levels = [s for s, v in enumerate(output.uhmm.variances) if v is not None]
+        if self.released:
+            sigma = per_level_uncertainty_loss(output.uhmm.entropies, self.gamma, levels)
+        else:
+            sigma = uncertainty_loss(output.uhmm.entropies, self.gamma) if levels else zero
         # 4. L_d, training mode with AMAM only.
         domain, accuracy = zero, float("nan")
         if output.amam is not None:

@@ -18,9 +18,11 @@ that noise on after the matches were learned undid them; a floor of std 0.1 lear
 baseline without uncertainty. Nothing in L_sig bounds the variance from above: at that plateau the
 matching loss itself raises it (noise shrinks every similarity, and negatives outnumber positives).
 
-Released-code switches (docs/DESIGN.md section 4): ``mean_mode="global"`` (one averaged vector per layer) and
-``entropy_with_e=False`` (the ``e`` dropped). Its dropout at inference and map-sized variance conv are
-not reproduced.
+Released-code switches (docs/DESIGN.md section 4): ``entropy_with_e=False`` (the ``e`` dropped) and
+:func:`per_level_uncertainty_loss` (one hinge per level). The released layer itself (the global mean with
+dropout, the map-sized variance convolution, sampling at eval) is
+:class:`b23d.model.released_uncertainty.MapUncertainty`; ``mean_mode="global"`` here averages the map
+but is refused where its features feed the score map (:class:`b23d.model.uhmm.UHMM`).
 """
 
 from __future__ import annotations
@@ -75,6 +77,14 @@ def uncertainty_loss(entropies: torch.Tensor | Sequence[torch.Tensor], gamma: fl
     if not isinstance(entropies, torch.Tensor):
         entropies = torch.stack(list(entropies))
     return F.relu(gamma - entropies.sum())
+
+
+def per_level_uncertainty_loss(entropies: torch.Tensor, gamma: float, levels: Sequence[int]) -> torch.Tensor:
+    """The released code's L_sig: ``sum_l max(0, gamma - q_l)`` over ``levels`` of the (S,) entropies, one
+    hinge per level (``loss.lsig{l} = max(0, gamma - entropy{l})``) -> scalar."""
+    if not levels:
+        return entropies.new_zeros(())
+    return F.relu(gamma - entropies[list(levels)]).sum()
 
 
 @dataclass
