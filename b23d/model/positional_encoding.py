@@ -15,7 +15,7 @@ from torch import nn
 
 def _on_default_device(values: torch.Tensor) -> torch.Tensor:
     # Constants are computed on the CPU, then moved: arange / linspace on the meta device (the shape check
-    # of b23d.checkpoint.expected_state_shapes) run through Python decompositions that take ~5 s to load.
+    # of b23d.state_shapes.expected_state_shapes) run through Python decompositions that take ~5 s to load.
     return values.to(torch.get_default_device())
 
 
