@@ -3,11 +3,12 @@
 Training checkpoints (``.pt``) are read back with ``torch.load(..., weights_only=True)``, whose
 unpickler refuses anything but tensors and plain containers, so a checkpoint from someone else cannot
 run code; compact exports (``.safetensors``) hold tensors and JSON metadata only. A ``.pt`` that is a
-2D3D-MATR checkpoint is handed to :mod:`b23d.reference_import`, which converts it in memory. The file
-format itself, :class:`Checkpoint`, :class:`CheckpointError` and the writers (``save_checkpoint``,
-``export_compact``) are :mod:`b23d.checkpoint_format`'s, below both this module and the importer, so the
-two do not import each other. The loader's callers find ``Checkpoint`` and ``CheckpointError`` here too
-(what :func:`load_checkpoint` returns and raises).
+2D3D-MATR checkpoint is handed to :mod:`b23d.reference_import`, one of the authors' released B2-3Dnet to
+:mod:`b23d.released_import` (told apart by its own tensors, ``i0_conv.weight``); both convert it in
+memory. The file format itself, :class:`Checkpoint`, :class:`CheckpointError` and the writers
+(``save_checkpoint``, ``export_compact``) are :mod:`b23d.checkpoint_format`'s, below this module and the
+importers, so they do not import each other. The loader's callers find ``Checkpoint`` and
+``CheckpointError`` here too (what :func:`load_checkpoint` returns and raises).
 
 A checkpoint's config decides how much memory the model and its inputs take, so it is checked before
 anything is built from it (:func:`check_config_limits`, :func:`check_weights_fit`):
@@ -39,7 +40,8 @@ from b23d.checkpoint_format import Checkpoint, CheckpointError, error_line
 from b23d.config import ModelConfig
 from b23d.config import diff as config_diff
 from b23d.config import from_dict as config_from_dict
-from b23d.reference_import import checkpoint_from_reference, is_reference_payload
+from b23d.reference_import import checkpoint_from_reference, is_b23dnet_payload, is_reference_payload
+from b23d.released_import import checkpoint_from_b23dnet
 from b23d.state_shapes import expected_state_shapes
 
 # Upper bounds on a checkpoint's config, by field name (the last component of the dotted path, so a
@@ -88,6 +90,8 @@ def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") 
     if path.suffix == ".safetensors":
         return _load_safetensors(path, map_location)
     payload = _torch_load(path, map_location)
+    if is_b23dnet_payload(payload):  # a released B2-3Dnet file: variant "released", converted in memory
+        return checkpoint_from_b23dnet(path, payload)
     if is_reference_payload(payload):  # a 2D3D-MATR file: BL, converted in memory
         return checkpoint_from_reference(path, payload)
     if not isinstance(payload, dict) or "model" not in payload or "config" not in payload:

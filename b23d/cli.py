@@ -16,7 +16,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "train": ("b23d.train_cli", "train B2-3Dnet (also under torchrun)"),
     "eval": ("b23d.evaluate", "evaluate a checkpoint with the paper's metrics"),
     "compare": ("b23d.compare", "compare two runs' evaluations step by step, with a significance test"),
-    "import": ("b23d.reference_import", "convert a 2D3D-MATR checkpoint into a B2-3Dnet one"),
+    "import": ("b23d.import_cli", "convert a 2D3D-MATR or released B2-3Dnet checkpoint into a B2-3Dnet one"),
     "register": ("b23d.register", "register your own photo and scan (ground truth optional)"),
 }
 

@@ -15,19 +15,19 @@ between 7-Scenes and RGB-D Scenes V2, so a preset that contradicts the file name
 
 from __future__ import annotations
 
-import argparse
 import pickle
 import re
 import sys
 import zipfile
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import torch
 
-from b23d.checkpoint_format import Checkpoint, CheckpointError, export_compact
-from b23d.config import ModelConfig, get_config, parse_overrides, replace_fields
+from b23d.checkpoint_format import Checkpoint, CheckpointError
+from b23d.config import ModelConfig, get_config, replace_fields
 
 # Reference name -> our name. The backbones and the patch pyramid keep the reference's inner names, so
 # only their prefix changes; the transformer's inner names are ours.
@@ -61,6 +61,9 @@ RULES: tuple[tuple[re.Pattern[str], str], ...] = tuple(
 )
 # Tensors every 2D3D-MATR checkpoint holds: how a file is recognised.
 SIGNATURE = ("img_backbone.encoder1.conv.weight", "pcd_backbone.encoder1_1.conv.kernel_points")
+# A tensor only B2-3Dnet's released model holds (its level-0 variance convolution): a file that has it is
+# a B2-3Dnet checkpoint built on 2D3D-MATR, read by b23d.released_import.
+B23DNET_SIGNATURE = "i0_conv.weight"
 # File-name tokens of the data set a checkpoint was trained on (the authors name them by data set).
 DATASET_TOKENS = {"7scenes": ("7scenes", "7-scenes", "sevenscenes"), "rgbdv2": ("rgbdv2", "rgbd-v2", "rgbd")}
 PRESET_DATASETS = {"paper-7scenes": "7scenes", "paper-rgbdv2": "rgbdv2"}
@@ -88,8 +91,8 @@ def our_name(reference_name: str) -> str | None:
     return None
 
 
-def is_reference_payload(payload: Any) -> bool:
-    """True for a loaded 2D3D-MATR checkpoint (``{"model": state_dict, ...}`` without a b23d config)."""
+def _is_vision3d_payload(payload: Any) -> bool:
+    """A loaded ``{"model": state_dict, ...}`` file of the vision3d code base, without a b23d config."""
     return (
         isinstance(payload, dict)
         and "config" not in payload
@@ -98,13 +101,24 @@ def is_reference_payload(payload: Any) -> bool:
     )
 
 
-def read_reference_state(path: str | Path) -> tuple[dict[str, torch.Tensor], dict[str, Any]]:
-    """The state dict and metadata of a 2D3D-MATR checkpoint, loaded without running code."""
+def is_reference_payload(payload: Any) -> bool:
+    """True for a loaded 2D3D-MATR checkpoint (``{"model": state_dict, ...}`` without a b23d config); a
+    B2-3Dnet file, which holds every 2D3D-MATR tensor too, is told apart by its own tensors."""
+    return _is_vision3d_payload(payload) and B23DNET_SIGNATURE not in payload["model"]
+
+
+def is_b23dnet_payload(payload: Any) -> bool:
+    """True for a loaded checkpoint of the authors' released B2-3Dnet (it holds ``i0_conv.weight``)."""
+    return _is_vision3d_payload(payload) and B23DNET_SIGNATURE in payload["model"]
+
+
+def load_plain_payload(path: str | Path) -> Any:
+    """``torch.load(weights_only=True)`` of a file, every failure one :class:`ReferenceImportError` line."""
     path = Path(path)
     if not path.is_file():
         raise ReferenceImportError(f"{path}: {'is a directory' if path.is_dir() else 'not found'}")
     try:
-        payload = torch.load(path, map_location="cpu", weights_only=True)
+        return torch.load(path, map_location="cpu", weights_only=True)
     except pickle.UnpicklingError:
         raise ReferenceImportError(
             f"{path}: refused: the file holds more than tensors and plain containers"
@@ -112,18 +126,37 @@ def read_reference_state(path: str | Path) -> tuple[dict[str, torch.Tensor], dic
     except (RuntimeError, EOFError, zipfile.BadZipFile, OSError, ValueError) as error:
         reason = str(error).strip().splitlines()[0] if str(error).strip() else type(error).__name__
         raise ReferenceImportError(f"{path}: not a readable PyTorch checkpoint ({reason})") from None
-    if not is_reference_payload(payload):
-        keys = list(payload.get("model", payload))[:1] if isinstance(payload, dict) else []
-        hint = f"; its first tensor is {keys[0]!r}" if keys else ""
-        raise ReferenceImportError(
-            f"{path}: not a 2D3D-MATR checkpoint (expected a 'model' state dict holding {SIGNATURE[0]}{hint})"
-        )
+
+
+def state_of_payload(path: str | Path, payload: Any) -> tuple[dict[str, torch.Tensor], dict[str, Any]]:
+    """The state dict and metadata of a loaded vision3d file whose entries must all be tensors."""
     state = payload["model"]
     for name, tensor in state.items():
         if not isinstance(tensor, torch.Tensor):
             raise ReferenceImportError(f"{path}: entry {name!r} of the state dict is not a tensor")
     metadata = payload.get("metadata", {})
     return state, metadata if isinstance(metadata, dict) else {}
+
+
+def first_tensor_hint(payload: Any) -> str:
+    """``"; its first tensor is 'x'"`` for an error line about a file that is not what was asked."""
+    keys = list(payload.get("model", payload))[:1] if isinstance(payload, dict) else []
+    return f"; its first tensor is {keys[0]!r}" if keys else ""
+
+
+def read_reference_state(path: str | Path) -> tuple[dict[str, torch.Tensor], dict[str, Any]]:
+    """The state dict and metadata of a 2D3D-MATR checkpoint, loaded without running code."""
+    payload = load_plain_payload(path)
+    if is_b23dnet_payload(payload):
+        raise ReferenceImportError(
+            f"{path}: a B2-3Dnet checkpoint (it holds {B23DNET_SIGNATURE}), not 2D3D-MATR: use --from b23dnet"
+        )
+    if not is_reference_payload(payload):
+        raise ReferenceImportError(
+            f"{path}: not a 2D3D-MATR checkpoint (expected a 'model' state dict holding {SIGNATURE[0]}"
+            f"{first_tensor_hint(payload)})"
+        )
+    return state_of_payload(path, payload)
 
 
 def dataset_of(path: str | Path) -> str | None:
@@ -160,13 +193,35 @@ def convert_state(
         own = B23DNet(config).state_dict()
     with torch.device("meta"):  # names only: nothing is allocated
         baseline = B23DNet(replace_fields(config, _bl_updates())).state_dict().keys()
+    shapes = {name: tuple(tensor.shape) for name, tensor in own.items()}
+    mapped = place_tensors(reference_state, our_name, shapes, config, source, "B2-3Dnet's BL")
+    missing = [name for name in baseline if name not in mapped]
+    if missing:
+        raise ReferenceImportError(
+            f"{source}: no tensor for {missing[0]!r} (and {len(missing) - 1} more): the file lacks part of "
+            f"2D3D-MATR's state dict"
+        )
+    return {name: mapped.get(name, tensor) for name, tensor in own.items()}
+
+
+def place_tensors(
+    state: dict[str, torch.Tensor],
+    rename: Callable[[str], str | None],
+    shapes: dict[str, tuple[int, ...]],
+    config: ModelConfig,
+    source: str | Path,
+    model: str,
+) -> dict[str, torch.Tensor]:
+    """Our name -> float32 copy of every tensor of ``state``, renamed by ``rename``; raise on the first
+    tensor without a place in ``shapes`` (the model's name -> shape), taken twice, not float, or of the
+    wrong shape. ``model`` names the target in the error ("B2-3Dnet's BL")."""
     mapped: dict[str, torch.Tensor] = {}
     sources: dict[str, str] = {}
-    for name, tensor in reference_state.items():
-        target = our_name(name)
-        if target is None or target not in own:
+    for name, tensor in state.items():
+        target = rename(name)
+        if target is None or target not in shapes:
             raise ReferenceImportError(
-                f"{source}: tensor {name!r} has no place in B2-3Dnet's BL"
+                f"{source}: tensor {name!r} has no place in {model}"
                 + (f" (would be {target!r})" if target else "")
             )
         if target in sources:
@@ -175,19 +230,13 @@ def convert_state(
             )
         if not tensor.is_floating_point():
             raise ReferenceImportError(f"{source}: tensor {name!r} is {tensor.dtype}, expected float32")
-        if tuple(tensor.shape) != tuple(own[target].shape):
+        if tuple(tensor.shape) != shapes[target]:
             raise ReferenceImportError(
                 f"{source}: tensor {name!r} has shape {tuple(tensor.shape)}, but preset {config.name!r} "
-                f"expects {tuple(own[target].shape)} at {target!r}"
+                f"expects {shapes[target]} at {target!r}"
             )
         mapped[target], sources[target] = tensor.detach().to(torch.float32).contiguous().clone(), name
-    missing = [name for name in baseline if name not in mapped]
-    if missing:
-        raise ReferenceImportError(
-            f"{source}: no tensor for {missing[0]!r} (and {len(missing) - 1} more): the file lacks part of "
-            f"2D3D-MATR's state dict"
-        )
-    return {name: mapped.get(name, tensor) for name, tensor in own.items()}
+    return mapped
 
 
 def _bl_updates() -> dict[str, Any]:
@@ -259,84 +308,8 @@ def _has_split(root: Path, split: str) -> bool:
     return (root / "metadata" / f"{split}.pkl").is_file()
 
 
-# ----------------------------------------------------------------------------- CLI: b23d import
-
-
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument(
-        "--from",
-        dest="source_format",
-        choices=["2d3dmatr"],
-        required=True,
-        help="format of the input checkpoint",
-    )
-    parser.add_argument("checkpoint", type=Path, help="the 2D3D-MATR .pth (e.g. 2d3dmatr-7scenes.pth)")
-    parser.add_argument(
-        "--preset",
-        required=True,
-        choices=sorted(PRESET_DATASETS),
-        help="paper preset of the file's data set (its matching settings)",
-    )
-    parser.add_argument("--out", type=Path, required=True, help="output .safetensors")
-    parser.add_argument("--ablation", default="BL", help="BL (2D3D-MATR itself) or a B2-3Dnet ablation")
-    parser.add_argument(
-        "--calibrate-on",
-        type=Path,
-        metavar="PREPARED_ROOT",
-        help="calibrate the neighbour limits on this prepared data (else the preset's)",
-    )
-    parser.add_argument("--seed", type=int, default=0, help="initialisation of the modules BL lacks")
-    parser.add_argument(
-        "--override",
-        action="append",
-        default=[],
-        metavar="SECTION__FIELD=VALUE",
-        help="change a preset field, e.g. for a checkpoint of other widths (repeatable)",
-    )
-
-
-def main(args: argparse.Namespace) -> int:
-    if args.out.suffix != ".safetensors":
-        raise ValueError(f"--out {args.out}: expected a .safetensors path")
-    check_preset_fits_file(args.checkpoint, args.preset)
-    overrides = parse_overrides(args.override)
-    limits = None
-    if args.calibrate_on is not None:
-        limits = calibrate_on(args.calibrate_on, get_config(args.preset, args.ablation, **overrides))
-        print(f"neighbour limits calibrated on {args.calibrate_on}: {limits}", file=sys.stderr)
-    imported = import_reference(
-        args.checkpoint,
-        args.preset,
-        ablation=args.ablation,
-        neighbor_limits=limits,
-        overrides=overrides,
-        seed=args.seed,
-    )
-    if dataset_of(args.checkpoint) is None:
-        print(
-            f"{args.checkpoint}: the file name does not say its data set; using {args.preset}'s matching "
-            "settings as given",
-            file=sys.stderr,
-        )
-    step = int(imported.metadata.get("total_steps", 0) or 0)
-    meta = {"source": f"2d3dmatr:{args.checkpoint.name}", "source_metadata": repr(imported.metadata)}
-    export_compact(
-        args.out,
-        config=imported.config,
-        model_state=imported.model_state,
-        step=step,
-        dtype=torch.float32,
-        metadata=meta,
-    )
-    config = imported.config
-    print(
-        f"wrote {args.out}: {len(imported.model_state)} tensors ({config.name}, ablation {config.ablation}, "
-        f"neighbour limits {config.point_backbone.neighbor_limits})"
-    )
-    return 0
-
-
 __all__ = [
+    "B23DNET_SIGNATURE",
     "RULES",
     "ImportedModel",
     "ReferenceImportError",
@@ -345,7 +318,11 @@ __all__ = [
     "convert_state",
     "dataset_of",
     "import_reference",
+    "is_b23dnet_payload",
     "is_reference_payload",
+    "load_plain_payload",
     "our_name",
+    "place_tensors",
     "read_reference_state",
+    "state_of_payload",
 ]
