@@ -179,3 +179,80 @@ def test_load_never_unpickles(viz_trace, tmp_path):
     assert b"pickle ran code" in evil.read_bytes()  # the payload is in the file, stored uncompressed
     with pytest.raises(ValueError, match="evil.npz"):
         Trace.load(evil)
+
+
+# ----------------------------------------------------------------------------- a released checkpoint
+
+
+@pytest.fixture(scope="module")
+def released_trace(tiny_model_overrides, tiny_prepared, tmp_path_factory):
+    """The probe's trace of test pair 1 under a small variant-"released" checkpoint, loaded like any."""
+    import torch
+
+    from b23d.checkpoint import model_from_checkpoint
+    from b23d.data import PairDataset
+    from tests.support.viz import save_small_checkpoint
+    from viz.trace.probe import Probe
+
+    path = tmp_path_factory.mktemp("released") / "released.pt"
+    save_small_checkpoint(path, tiny_model_overrides | {"variant": "released"}, seed=0, step=7)
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        model, checkpoint = model_from_checkpoint(path)
+        assert checkpoint.config.variant == "released"
+        config = model.config
+        dataset = PairDataset(
+            tiny_prepared, "test", image_size=config.image_size, max_points=config.point_backbone.max_points
+        )
+        with Probe(model) as probe:
+            probe.run(dataset[1])
+            return probe.trace(checkpoint="released step 7", step=7)
+    finally:
+        torch.set_num_threads(before)
+
+
+def test_a_released_checkpoints_trace_has_one_variance_per_level(released_trace, tmp_path):
+    from viz.trace.stages import PER_LEVEL_VARIANCE
+
+    trace = Trace.load(released_trace.save(tmp_path / "released.npz"))
+    _assert_same(released_trace, trace)
+    assert [trace.variance_kind(s) for s in range(3)] == ["per level", "per level", "none"]
+    assert trace.output.uhmm.variance_maps[0].shape == (1, 1) and trace.patch_variance(0) is None
+    assert trace.level_variance_text(0).startswith(PER_LEVEL_VARIANCE)
+    assert trace.level_variance_text(2) == "no uncertainty layer"
+    assert len(trace.output.uhmm.interaction_tokens) == 2
+    # No per-patch variance to colour the points by: every node neutral, nothing indexed out of range.
+    assert np.isnan(trace.node_variance()).all()
+    assert trace.point_variance_colors().shape == (len(trace.output.points), 3)
+
+
+def test_the_viewers_say_one_variance_per_level_instead_of_a_flat_map(released_trace, tmp_path):
+    from viz.app.panels import patch_markdown, stage_legend, variance_strip
+    from viz.app.scene import TraceGeometry
+    from viz.app.state import patch_matches
+    from viz.rerun.record import record_trace
+    from viz.trace.stages import PER_LEVEL_VARIANCE, VARIANCE
+
+    geometry = TraceGeometry.from_trace(released_trace)
+    assert geometry.variance_textures == [None, None, None]  # no flat map is drawn
+    _, ranges = variance_strip(geometry)
+    assert all(PER_LEVEL_VARIANCE in r for r in ranges[:2]) and "no uncertainty layer" in ranges[2]
+    assert PER_LEVEL_VARIANCE in stage_legend(released_trace, VARIANCE)
+    matches = patch_matches(released_trace, released_trace.layout.offsets[1] + 3)  # a level-1 patch
+    assert PER_LEVEL_VARIANCE in patch_markdown(released_trace, matches, "released")
+    record_trace(released_trace, tmp_path / "released.rrd")
+
+
+def test_an_older_trace_without_the_new_output_fields_still_loads(viz_trace, tmp_path):
+    # Traces saved before UHMMOutput had interaction_tokens / loss_scores: those take their defaults.
+    def older(header):
+        uhmm = header["nodes"]["output.uhmm"]
+        for name in ("interaction_tokens", "loss_scores"):
+            uhmm["fields"].remove(name)
+            del header["nodes"][f"output.uhmm.{name}"]
+
+    path = _rewrite(viz_trace.save(tmp_path / "new.npz"), tmp_path / "old.npz", header=older)
+    loaded = Trace.load(path)
+    assert loaded.output.uhmm.interaction_tokens is None and loaded.output.uhmm.loss_scores is None
+    np.testing.assert_array_equal(loaded.output.uhmm.scores, viz_trace.output.uhmm.scores)

@@ -80,13 +80,16 @@ def _finite_or_none(value: float) -> float | None:
 
 def match_variances(output: B23DOutput) -> tuple[np.ndarray, np.ndarray] | None:
     """(K,) variance of each coarse match's image patch on its scale's map and (K,) that scale, or None
-    when a matched scale has no uncertainty layer (the BL and M1 ablations have none at all)."""
+    when a matched scale has no per-patch variance: no uncertainty layer (the BL and M1 ablations have
+    none at all), or one variance for the whole level (variant "released")."""
     coarse, layout = output.coarse, output.layout
     scales = coarse.scales.cpu().numpy()
     tokens = coarse.image_indices.cpu().numpy()
     variance = np.full(len(tokens), np.nan)
     for scale, maps in enumerate(output.variance_maps):
         at = scales == scale
+        if maps is not None and maps.numel() == 1 and tuple(layout.grid_shapes[scale]) != (1, 1):
+            maps = None  # one value for the level: nothing to tell its patches apart
         if maps is None:
             if at.any():
                 return None

@@ -17,6 +17,8 @@ from pathlib import Path
 
 import numpy as np
 
+from viz.trace.stages import PER_LEVEL_VARIANCE
+
 
 @dataclass
 class AurocResult:
@@ -57,7 +59,8 @@ def match_variances(trace) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(K,) variance of each coarse match's image patch, (K,) its scale, (K,) bool wrong."""
     layout, coarse = trace.layout, trace.output.coarse
     variance = np.full(len(coarse.image_indices), np.nan)
-    for scale, maps in enumerate(trace.output.uhmm.variance_maps):
+    for scale in range(layout.num_scales):
+        maps = trace.patch_variance(scale)  # None: no layer, or one variance per level
         if maps is None:
             continue
         at = coarse.scales == scale
@@ -77,6 +80,8 @@ def measure(
     model, ckpt = model_from_checkpoint(checkpoint)
     if not ckpt.config.uhmm.use_uncertainty:
         raise ValueError(f"{checkpoint}: ablation {ckpt.config.ablation} has no uncertainty layer")
+    if ckpt.config.variant == "released":
+        raise ValueError(f"{checkpoint}: {PER_LEVEL_VARIANCE}: no per-patch variance to rank matches by")
     dataset = PairDataset(
         data, split, image_size=ckpt.config.image_size, max_points=ckpt.config.point_backbone.max_points
     )

@@ -15,7 +15,17 @@ import numpy as np
 
 from viz.app.state import PatchMatches
 from viz.trace import colors
-from viz.trace.stages import COARSE, FINE, INLIERS, INPUTS, POSE, VIEW_STAGES, VIEW_TEXT
+from viz.trace.stages import (
+    COARSE,
+    FINE,
+    INLIERS,
+    INPUTS,
+    PER_LEVEL_VARIANCE,
+    POSE,
+    VARIANCE,
+    VIEW_STAGES,
+    VIEW_TEXT,
+)
 
 if TYPE_CHECKING:
     import viser
@@ -207,9 +217,9 @@ def variance_strip(geometry: TraceGeometry, gap: int = 6) -> tuple[np.ndarray, l
     textures, ranges = [], []
     for s, texture in enumerate(geometry.variance_textures):
         variance = geometry.trace.output.uhmm.variance_maps[s]
-        if texture is None:
+        if texture is None:  # no layer, or one variance for the level: nothing per patch to draw
             texture = np.full_like(geometry.stage_textures[0], 255)
-            ranges.append(f"scale {s}: no uncertainty layer")
+            ranges.append(f"scale {s}: {geometry.trace.level_variance_text(s)}")
         else:
             ranges.append(f"scale {s}: {variance.min():.3g} .. {variance.max():.3g}")
         height, width = texture.shape[:2]
@@ -269,8 +279,8 @@ def patch_markdown(trace, matches: PatchMatches, name: str) -> str:
     s = matches.scale
     local = matches.token - layout.offsets[s]
     cols = layout.grid_shapes[s][1]
-    variance = trace.output.uhmm.variance_maps[s]
-    var_text = "no uncertainty layer" if variance is None else f"variance {variance.ravel()[local]:.4g}"
+    variance = trace.patch_variance(s)
+    var_text = trace.level_variance_text(s) if variance is None else f"variance {variance.ravel()[local]:.4g}"
     lines = [
         f"**{name}: patch {matches.token}** (scale {s}, row {local // cols}, column {local % cols}; "
         f"{var_text})",
@@ -327,6 +337,10 @@ def stage_legend(trace: Trace, stage: int) -> str:
     truth shows scores instead of correctness."""
     if stage in _MATCH_KINDS:
         return f"**Match colours:** {trace.match_legend(_MATCH_KINDS[stage])}."
+    per_level = [s for s in range(trace.layout.num_scales) if trace.variance_kind(s) == "per level"]
+    if stage == VARIANCE and per_level:
+        scales = ", ".join(str(s) for s in per_level)
+        return f"**Variance, scale {scales}:** {PER_LEVEL_VARIANCE}, no per-patch map to draw."
     if not trace.has_ground_truth:
         missing = "no depth" if trace.gt_pose is not None else "no ground truth"
         return f"**This pair has {missing}:** matches are coloured by score, not correctness."

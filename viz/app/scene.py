@@ -78,7 +78,7 @@ class TraceGeometry:
     points: np.ndarray  # (N, 3) float32 cloud frame
     point_colors: dict[str, np.ndarray]  # colour mode / stage name -> (N, 3) uint8
     stage_textures: list[np.ndarray]  # per stage (Hs, Ws, 3) uint8; the variance stage at scale 0
-    variance_textures: list[np.ndarray | None]  # per scale (Hs, Ws, 3) uint8, None: no uncertainty
+    variance_textures: list[np.ndarray | None]  # per scale (Hs, Ws, 3) uint8, None: no per-patch variance
     texture_scale: int
     plane_distance: float
     gt_camera: CameraPose | None  # None: the pair has no ground-truth pose
@@ -130,9 +130,11 @@ class TraceGeometry:
 
         picture = textures.upscale(trace.picture, scale, smooth=True)
         grids = [textures.draw_grid(picture, layout, s, scale) for s in range(layout.num_scales)]
+        # Per-patch maps only: one variance for a whole level (the released code's) has no map to draw.
+        patch_maps = [trace.patch_variance(s) for s in range(layout.num_scales)]
         variance = [
             None if v is None else textures.blend(grids[s], textures.patch_colors(v, layout, s, scale))
-            for s, v in enumerate(output.uhmm.variance_maps)
+            for s, v in enumerate(patch_maps)
         ]
         stage_textures = [
             picture,

@@ -307,9 +307,10 @@ def _variance(rec, scene: _Scene) -> str:
         "to its own range:",
         "",
     ]
-    for s, variance in enumerate(trace.output.uhmm.variance_maps):
-        if variance is None:
-            lines.append(f"- scale {s}: no uncertainty layer")
+    for s in range(layout.num_scales):
+        variance = trace.patch_variance(s)
+        if variance is None:  # no layer, or one variance for the whole level: no map to draw
+            lines.append(f"- scale {s}: {trace.level_variance_text(s)}")
             continue
         size = layout.patch_pixels(s)
         rgba = np.empty((*variance.shape, 4), dtype=np.uint8)

@@ -19,6 +19,10 @@ VIEW_STAGES = (
 )
 INPUTS, FEATURES, VARIANCE, SCORES, COARSE, FINE, INLIERS, POSE = range(len(VIEW_STAGES))
 
+# What the viewers say where a model has one variance for a whole pyramid level instead of one per patch
+# (variant "released", b23d.model.released_uhmm): there is no per-patch map to draw.
+PER_LEVEL_VARIANCE = "one variance per level (released code)"
+
 # The short names under the app's stage slider.
 VIEW_MARKS = ("in", "feat", "var", "score", "coarse", "fine", "inl", "pose")
 
@@ -54,6 +58,7 @@ __all__ = [
     "INLIERS",
     "INPUTS",
     "MODEL_STAGES",  # noqa: F822 - provided by __getattr__
+    "PER_LEVEL_VARIANCE",
     "POSE",
     "SCORES",
     "VARIANCE",

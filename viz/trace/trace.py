@@ -44,6 +44,7 @@ from b23d.model.container import map_tensors
 from b23d.model.image_patches import ImagePatchLayout
 from b23d.model.outputs import B23DOutput
 from viz.trace import colors
+from viz.trace.stages import PER_LEVEL_VARIANCE
 
 FORMAT = "b23d-trace"
 FORMAT_VERSION = 2  # 2: the model's own output dataclasses (1: mirror classes, refused)
@@ -174,13 +175,32 @@ class Trace:
             return np.zeros(len(self.output.fine.pixels), dtype=bool)
         return np.asarray(estimate.inliers, dtype=bool)
 
+    def variance_kind(self, scale: int) -> str:
+        """How the model models uncertainty at ``scale``: "per patch" (a (h_s, w_s) map), "per level" (one
+        Gaussian for the whole level: the released code's, :data:`PER_LEVEL_VARIANCE`) or "none"."""
+        variance = self.output.uhmm.variance_maps[scale]
+        if variance is None:
+            return "none"
+        one_patch = tuple(self.layout.grid_shapes[scale]) == (1, 1)
+        return "per level" if np.size(variance) == 1 and not one_patch else "per patch"
+
+    def patch_variance(self, scale: int) -> np.ndarray | None:
+        """(h_s, w_s) per-patch channel-mean variance at ``scale``; None without a per-patch map."""
+        return self.output.uhmm.variance_maps[scale] if self.variance_kind(scale) == "per patch" else None
+
+    def level_variance_text(self, scale: int) -> str:
+        """One line on ``scale``'s variance for a viewer that has no per-patch map to draw there."""
+        kind = self.variance_kind(scale)
+        if kind == "per level":
+            return f"{PER_LEVEL_VARIANCE}: {float(np.ravel(self.output.uhmm.variance_maps[scale])[0]):.4g}"
+        return "no uncertainty layer" if kind == "none" else "per-patch variance"
+
     def node_variance(self) -> np.ndarray:
         """(M,) per-scale normalised variance in [0, 1] of the image patch each node's best coarse match
-        points to; NaN for nodes without a match (or whose patch's scale has no uncertainty layer)."""
+        points to; NaN for nodes without a match (or whose patch's scale has no per-patch variance)."""
         layout, coarse = self.layout, self.output.coarse
-        normalised = [
-            None if v is None else colors.normalize(v).ravel() for v in self.output.uhmm.variance_maps
-        ]
+        maps = [self.patch_variance(s) for s in range(layout.num_scales)]
+        normalised = [None if v is None else colors.normalize(v).ravel() for v in maps]
         values = np.full(len(self.nodes), np.nan)
         # Matches are sorted by decreasing score: walking them backwards leaves each node's best one.
         best_first = zip(coarse.image_indices, coarse.node_indices, coarse.scales, strict=True)
@@ -327,16 +347,24 @@ def _unflatten(key: str, arrays: dict[str, np.ndarray], nodes: dict[str, Any]) -
         return items if kind == "list" else tuple(items)
     if kind == "dataclass":
         cls = _trusted_class(str(node.get("type")))
-        expected = [f.name for f in dataclasses.fields(cls) if f.init]
+        fields = [f for f in dataclasses.fields(cls) if f.init]
+        expected = [f.name for f in fields]
+        # A field added since the trace was saved takes its default (older traces stay readable).
+        defaulted = {
+            f.name
+            for f in fields
+            if f.default is not dataclasses.MISSING or f.default_factory is not dataclasses.MISSING
+        }
         stored = list(node.get("fields", []))
-        if set(stored) != set(expected):
-            missing, extra = sorted(set(expected) - set(stored)), sorted(set(stored) - set(expected))
+        if not set(expected) - defaulted <= set(stored) <= set(expected):
+            missing = sorted(set(expected) - defaulted - set(stored))
+            extra = sorted(set(stored) - set(expected))
             raise _FormatError(
                 f"{key or 'trace'} ({cls.__name__}) does not match this version: "
                 + "; ".join(p for p in (_names("lacks", missing), _names("has unknown", extra)) if p)
                 + " (record it again)"
             )
-        kwargs = {name: _unflatten(_join(key, name), arrays, nodes) for name in expected}
+        kwargs = {name: _unflatten(_join(key, name), arrays, nodes) for name in expected if name in stored}
         try:
             return cls(**kwargs)
         except (TypeError, ValueError) as error:
@@ -372,6 +400,7 @@ def _get(header: Any, name: str) -> Any:
 
 __all__ = [
     "FORMAT_VERSION",
+    "PER_LEVEL_VARIANCE",
     "FeatureColors",
     "GroundTruth",
     "Trace",
