@@ -29,12 +29,13 @@ validation refuses a released config whose structural switches say otherwise. Th
 - ``UHMMConfig.score_reduce="min_similarity"`` (the max of distances), ``UHMMConfig.uncertainty_scales=(0,
   1)``, ``UHMMConfig.mean_mode="global"``, ``UHMMConfig.entropy_with_e=False``,
   ``LossConfig.domain_weight=0.0`` (L_d logged, not backpropagated);
-- ``UHMMConfig.variance_activation="relu"`` and ``UHMMConfig.level2_interaction=True`` (RGB-D V2 folder);
-- ``UHMMConfig.sample_at_eval``: the released code's dropout and sampling at eval time. Off by default in
-  both variants; off, an eval forward is deterministic (dropout is the identity, the sample is the mean:
-  the fixture's "mean" run); on, two eval forwards differ unless torch's generator is seeded the same
-  before each (one seed gives bitwise-equal outputs on one machine; the four draws come in the order
-  dropout 0, sample 0, dropout 1, sample 1).
+- ``UHMMConfig.variance_activation="relu"``, ``UHMMConfig.level2_interaction=True`` and
+  ``MatchingConfig.coarse_max_distance=0.8`` (the RGB-D V2 folder);
+- ``UHMMConfig.sample_at_eval``: the released code's dropout and sampling at eval time. Off by default
+  (only the released variant accepts it on); off, an eval forward is deterministic (dropout is the
+  identity, the sample is the mean: the fixture's "mean" run); on, two eval forwards differ unless torch's
+  generator is seeded the same before each (one seed gives bitwise-equal outputs on one machine; the
+  four draws come in the order dropout 0, sample 0, dropout 1, sample 1). Training always draws.
 
 ``UHMMConfig.mean_mode="global"`` is refused in the paper variant, whose score map is built from the
 uncertainty features: every level-0 / level-1 row would be the level's mean.
