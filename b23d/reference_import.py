@@ -19,7 +19,7 @@ import pickle
 import re
 import sys
 import zipfile
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -144,19 +144,30 @@ def first_tensor_hint(payload: Any) -> str:
     return f"; its first tensor is {keys[0]!r}" if keys else ""
 
 
-def read_reference_state(path: str | Path) -> tuple[dict[str, torch.Tensor], dict[str, Any]]:
-    """The state dict and metadata of a 2D3D-MATR checkpoint, loaded without running code."""
+def read_vision3d_state(path: str | Path, kind: str) -> tuple[dict[str, torch.Tensor], dict[str, Any]]:
+    """The state dict and metadata of a ``kind`` ("2d3dmatr" / "b23dnet") checkpoint, loaded without
+    running code; a file of the other kind is sent to its ``--from``."""
     payload = load_plain_payload(path)
-    if is_b23dnet_payload(payload):
+    b23dnet = kind == "b23dnet"
+    name, other = ("B2-3Dnet", "2D3D-MATR") if b23dnet else ("2D3D-MATR", "B2-3Dnet")
+    if (is_reference_payload if b23dnet else is_b23dnet_payload)(payload):
+        holds = "no" if b23dnet else "it holds"
         raise ReferenceImportError(
-            f"{path}: a B2-3Dnet checkpoint (it holds {B23DNET_SIGNATURE}), not 2D3D-MATR: use --from b23dnet"
+            f"{path}: a {other} checkpoint ({holds} {B23DNET_SIGNATURE}), not {name}: use --from "
+            f"{'2d3dmatr' if b23dnet else 'b23dnet'}"
         )
-    if not is_reference_payload(payload):
+    if not (is_b23dnet_payload if b23dnet else is_reference_payload)(payload):
+        signature = B23DNET_SIGNATURE if b23dnet else SIGNATURE[0]
         raise ReferenceImportError(
-            f"{path}: not a 2D3D-MATR checkpoint (expected a 'model' state dict holding {SIGNATURE[0]}"
+            f"{path}: not a {name} checkpoint (expected a 'model' state dict holding {signature}"
             f"{first_tensor_hint(payload)})"
         )
     return state_of_payload(path, payload)
+
+
+def read_reference_state(path: str | Path) -> tuple[dict[str, torch.Tensor], dict[str, Any]]:
+    """The state dict and metadata of a 2D3D-MATR checkpoint, loaded without running code."""
+    return read_vision3d_state(path, "2d3dmatr")
 
 
 def dataset_of(path: str | Path) -> str | None:
@@ -194,13 +205,9 @@ def convert_state(
     with torch.device("meta"):  # names only: nothing is allocated
         baseline = B23DNet(replace_fields(config, _bl_updates())).state_dict().keys()
     shapes = {name: tuple(tensor.shape) for name, tensor in own.items()}
-    mapped = place_tensors(reference_state, our_name, shapes, config, source, "B2-3Dnet's BL")
-    missing = [name for name in baseline if name not in mapped]
-    if missing:
-        raise ReferenceImportError(
-            f"{source}: no tensor for {missing[0]!r} (and {len(missing) - 1} more): the file lacks part of "
-            f"2D3D-MATR's state dict"
-        )
+    mapped = place_tensors(
+        reference_state, our_name, shapes, config, source, "B2-3Dnet's BL", baseline, "2D3D-MATR's state dict"
+    )
     return {name: mapped.get(name, tensor) for name, tensor in own.items()}
 
 
@@ -211,10 +218,15 @@ def place_tensors(
     config: ModelConfig,
     source: str | Path,
     model: str,
+    required: Iterable[str],
+    whole: str,
+    origin: Callable[[str], str] | None = None,
 ) -> dict[str, torch.Tensor]:
     """Our name -> float32 copy of every tensor of ``state``, renamed by ``rename``; raise on the first
     tensor without a place in ``shapes`` (the model's name -> shape), taken twice, not float, or of the
-    wrong shape. ``model`` names the target in the error ("B2-3Dnet's BL")."""
+    wrong shape, then on the first of ``required`` (our names) left unfilled. ``model`` names the target
+    in the errors ("B2-3Dnet's BL"), ``whole`` what the file should hold, ``origin`` where a missing
+    tensor comes from in the file."""
     mapped: dict[str, torch.Tensor] = {}
     sources: dict[str, str] = {}
     for name, tensor in state.items():
@@ -236,6 +248,13 @@ def place_tensors(
                 f"expects {shapes[target]} at {target!r}"
             )
         mapped[target], sources[target] = tensor.detach().to(torch.float32).contiguous().clone(), name
+    missing = [name for name in required if name not in mapped]
+    if missing:
+        where = f"from {origin(missing[0])}; " if origin is not None else ""
+        raise ReferenceImportError(
+            f"{source}: no tensor for {missing[0]!r} ({where}and {len(missing) - 1} more): the file lacks "
+            f"part of {whole}"
+        )
     return mapped
 
 
@@ -324,5 +343,6 @@ __all__ = [
     "our_name",
     "place_tensors",
     "read_reference_state",
+    "read_vision3d_state",
     "state_of_payload",
 ]

@@ -29,18 +29,15 @@ import torch
 from b23d.checkpoint_format import Checkpoint
 from b23d.config import ModelConfig, get_config
 from b23d.reference_import import (
-    B23DNET_SIGNATURE,
     PRESET_DATASETS,
     ImportedModel,
     ReferenceImportError,
     check_preset_fits_file,
     dataset_of,
-    first_tensor_hint,
     is_b23dnet_payload,
-    is_reference_payload,
-    load_plain_payload,
     our_name,
     place_tensors,
+    read_vision3d_state,
     state_of_payload,
 )
 from b23d.state_shapes import expected_state_shapes
@@ -117,29 +114,16 @@ def convert_released_state(
     dropped = [name for name in state if name.startswith(UNUSED_PREFIX)]
     kept = {name: tensor for name, tensor in state.items() if not name.startswith(UNUSED_PREFIX)}
     shapes = expected_state_shapes(config)
-    mapped = place_tensors(kept, released_to_ours, shapes, config, source, "the released B2-3Dnet")
-    missing = [name for name in shapes if name not in mapped]
-    if missing:
-        raise ReferenceImportError(
-            f"{source}: no tensor for {missing[0]!r} (from {_released_module_of(missing[0])}; and "
-            f"{len(missing) - 1} more): the file lacks part of the released B2-3Dnet's state dict"
-        )
+    model, whole = "the released B2-3Dnet", "the released B2-3Dnet's state dict"
+    mapped = place_tensors(
+        kept, released_to_ours, shapes, config, source, model, shapes, whole, origin=_released_module_of
+    )
     return {name: mapped[name] for name in shapes}, dropped
 
 
 def read_released_state(path: str | Path) -> tuple[dict[str, torch.Tensor], dict[str, Any]]:
     """The state dict and metadata of a released B2-3Dnet checkpoint, loaded without running code."""
-    payload = load_plain_payload(path)
-    if is_reference_payload(payload):
-        raise ReferenceImportError(
-            f"{path}: a 2D3D-MATR checkpoint (no {B23DNET_SIGNATURE}), not B2-3Dnet: use --from 2d3dmatr"
-        )
-    if not is_b23dnet_payload(payload):
-        raise ReferenceImportError(
-            f"{path}: not a B2-3Dnet checkpoint (expected a 'model' state dict holding {B23DNET_SIGNATURE}"
-            f"{first_tensor_hint(payload)})"
-        )
-    return state_of_payload(path, payload)
+    return read_vision3d_state(path, "b23dnet")
 
 
 def import_released(

@@ -3,8 +3,6 @@
 from __future__ import annotations
 
 import json
-import os
-import pickle
 from pathlib import Path
 
 import pytest
@@ -15,20 +13,15 @@ from b23d.cli import main as cli
 from b23d.config import get_config
 from b23d.model.b23dnet import B23DNet
 from b23d.reference_import import ReferenceImportError, convert_state, dataset_of, import_reference, our_name
+from tests.support.bad_checkpoints import (
+    GOLDEN_OVERRIDES,
+    code_running_pickle,
+    one_error_line,
+    run_import,
+    save_state,
+    truncated_copy,
+)
 from tests.support.reference_fixture import ROOT, golden_config, load_reference_weights
-
-GOLDEN_OVERRIDES = [
-    "image_size=[240,320]",
-    "uhmm__patch_size=10",
-    "image_backbone__base_channels=16",
-    "image_backbone__output_channels=16",
-    "point_backbone__init_channels=32",
-    "point_backbone__widths=[64,128,256,512]",
-    "point_backbone__output_channels=16",
-    "point_backbone__max_points=8000",
-    "point_backbone__neighbor_limits=[6,23,41,35]",
-    "transformer__hidden=64",
-]
 
 
 def fabricated_reference_state(seed: int = 0) -> dict[str, torch.Tensor]:
@@ -91,68 +84,41 @@ def test_dataset_of_reads_the_authors_file_names():
 # ----------------------------------------------------------------------------- bad input
 
 
-def _run(tmp_path: Path, source: Path, *extra: str, preset: str = "paper-rgbdv2") -> tuple[int, str]:
-    out = tmp_path / "out.safetensors"
-    args = ["import", "--from", "2d3dmatr", str(source), "--preset", preset, "--out", str(out)]
-    code = cli([*args, *extra, *(f"--override={o}" for o in GOLDEN_OVERRIDES)])
-    assert not out.exists(), "nothing may be written on failure"
-    return code, out
-
-
-def _save(path: Path, state: dict[str, torch.Tensor]) -> Path:
-    torch.save({"metadata": {"epoch": 0}, "model": state}, path)
-    return path
-
-
-def _error(capsys) -> str:
-    lines = capsys.readouterr().err.strip().splitlines()
-    assert len(lines) == 1, lines
-    return lines[0]
+def _run(tmp_path: Path, source: Path, *extra: str, preset: str = "paper-rgbdv2") -> tuple[int, Path]:
+    return run_import(tmp_path, "2d3dmatr", source, *extra, preset=preset)
 
 
 def test_a_pth_of_another_model_is_refused(tmp_path, capsys):
-    source = _save(tmp_path / "resnet.pth", {"fc.weight": torch.zeros(2, 2)})
+    source = save_state(tmp_path / "resnet.pth", {"fc.weight": torch.zeros(2, 2)})
     assert _run(tmp_path, source)[0] == 1
-    line = _error(capsys)
+    line = one_error_line(capsys)
     assert "not a 2D3D-MATR checkpoint" in line and "resnet.pth" in line
 
 
 def test_a_truncated_file_is_refused(tmp_path, capsys):
-    data = (ROOT / "weights.pth").read_bytes()
-    source = tmp_path / "truncated.pth"
-    source.write_bytes(data[: len(data) // 2])
-    assert _run(tmp_path, source)[0] == 1
-    line = _error(capsys)
+    assert _run(tmp_path, truncated_copy((ROOT / "weights.pth").read_bytes(), tmp_path))[0] == 1
+    line = one_error_line(capsys)
     assert "truncated.pth" in line and "not a readable PyTorch checkpoint" in line
-
-
-class _RunsCode:
-    def __reduce__(self):
-        return (os.system, ("touch ran-code",))
 
 
 def test_a_pickle_that_runs_code_is_refused_without_running_it(tmp_path, capsys, monkeypatch):
     monkeypatch.chdir(tmp_path)
-    source = tmp_path / "evil.pth"
-    with open(source, "wb") as handle:
-        pickle.dump({"model": _RunsCode()}, handle)
-    assert _run(tmp_path, source)[0] == 1
-    line = _error(capsys)
-    assert "refused" in line and "weights_only=False" not in line
+    assert _run(tmp_path, code_running_pickle(tmp_path))[0] == 1
+    assert "refused" in (line := one_error_line(capsys)) and "weights_only=False" not in line
     assert not (tmp_path / "ran-code").exists()
 
 
 def test_a_missing_tensor_is_named(tmp_path, capsys):
     state = load_reference_weights()
     del state["transformer.out_proj.weight"]
-    assert _run(tmp_path, _save(tmp_path / "missing.pth", state))[0] == 1
-    assert "transformer.out_proj.weight" in _error(capsys)
+    assert _run(tmp_path, save_state(tmp_path / "missing.pth", state))[0] == 1
+    assert "transformer.out_proj.weight" in one_error_line(capsys)
 
 
 def test_an_extra_tensor_is_named(tmp_path, capsys):
     state = load_reference_weights() | {"img_backbone.extra.weight": torch.zeros(3)}
-    assert _run(tmp_path, _save(tmp_path / "extra.pth", state))[0] == 1
-    assert "'img_backbone.extra.weight' has no place" in _error(capsys)
+    assert _run(tmp_path, save_state(tmp_path / "extra.pth", state))[0] == 1
+    assert "'img_backbone.extra.weight' has no place" in one_error_line(capsys)
 
 
 def test_a_shape_that_does_not_fit_the_preset_is_named(tmp_path, capsys):
@@ -162,7 +128,7 @@ def test_a_shape_that_does_not_fit_the_preset_is_named(tmp_path, capsys):
     assert (
         cli(["import", "--from", "2d3dmatr", str(source), "--preset", "paper-rgbdv2", "--out", str(out)]) == 1
     )
-    line = _error(capsys)
+    line = one_error_line(capsys)
     assert "img_backbone.encoder1.conv.weight" in line and "(16, 1, 7, 7)" in line and not out.exists()
 
 
@@ -170,11 +136,11 @@ def test_a_preset_contradicting_the_file_name_is_said(tmp_path, capsys):
     source = tmp_path / "2d3dmatr-7scenes.pth"
     source.write_bytes((ROOT / "weights.pth").read_bytes())
     assert _run(tmp_path, source, preset="paper-rgbdv2")[0] == 1
-    assert "trained on 7scenes" in _error(capsys)
+    assert "trained on 7scenes" in one_error_line(capsys)
 
 
 def test_every_checkpoint_loader_converts_a_named_reference_file_in_memory(tmp_path, capsys):
-    source = _save(tmp_path / "2d3dmatr-7scenes.pth", fabricated_reference_state())
+    source = save_state(tmp_path / "2d3dmatr-7scenes.pth", fabricated_reference_state())
     model, checkpoint = model_from_checkpoint(source)
     assert checkpoint.config.name == "paper-7scenes" and checkpoint.config.ablation == "BL"
     assert "2D3D-MATR checkpoint, converted in memory to paper-7scenes BL" in capsys.readouterr().err

@@ -8,8 +8,6 @@ shapes, tests/data/reference_b23dnet/b23dnet-state-dict.json) on the meta device
 from __future__ import annotations
 
 import json
-import os
-import pickle
 from pathlib import Path
 
 import pytest
@@ -20,9 +18,16 @@ from b23d.cli import main as cli
 from b23d.reference_import import ReferenceImportError, is_b23dnet_payload, is_reference_payload
 from b23d.released_import import convert_released_state, released_config, released_to_ours
 from b23d.state_shapes import expected_state_shapes
+from tests.support.bad_checkpoints import (
+    GOLDEN_OVERRIDES,
+    code_running_pickle,
+    one_error_line,
+    run_import,
+    save_state,
+    truncated_copy,
+)
 from tests.support.reference_b23dnet import ROOT, released_state, write_released_weights
 from tests.support.reference_fixture import ROOT as MATR_ROOT
-from tests.test_import_2d3dmatr import GOLDEN_OVERRIDES
 
 FOLDERS = {"paper-7scenes": "B23D.7scenes", "paper-rgbdv2": "B23D.rgbdv2"}
 
@@ -75,7 +80,7 @@ def test_cli_import_then_every_loader_runs_the_released_model(tmp_path, capsys):
 def test_p_layer_is_accepted_and_dropped_with_one_line(tmp_path, capsys):
     state = released_state()
     state["p_layer.weight"], state["p_layer.bias"] = torch.zeros(64, 64, 1), torch.zeros(64)
-    source = _save(tmp_path / "rgbd.pth", state)
+    source = save_state(tmp_path / "rgbd.pth", state)
     code, out = _run(tmp_path, source, preset="paper-rgbdv2", keep=True)
     assert code == 0
     lines = capsys.readouterr().err.strip().splitlines()
@@ -89,80 +94,56 @@ def test_p_layer_is_accepted_and_dropped_with_one_line(tmp_path, capsys):
 
 
 def _run(tmp_path: Path, source: Path, *extra: str, preset: str = "paper-7scenes", keep: bool = False):
-    out = tmp_path / "out.safetensors"
-    args = ["import", "--from", "b23dnet", str(source), "--preset", preset, "--out", str(out)]
-    code = cli([*args, *extra, *(f"--override={o}" for o in GOLDEN_OVERRIDES)])
-    if not keep:
-        assert not out.exists(), "nothing may be written on failure"
-    return code, out
-
-
-def _save(path: Path, state: dict[str, torch.Tensor]) -> Path:
-    torch.save({"metadata": {"epoch": 0}, "model": state}, path)
-    return path
-
-
-def _error(capsys) -> str:
-    lines = capsys.readouterr().err.strip().splitlines()
-    assert len(lines) == 1, lines
-    return lines[0]
+    return run_import(tmp_path, "b23dnet", source, *extra, preset=preset, keep=keep)
 
 
 def test_a_pth_of_another_model_is_refused(tmp_path, capsys):
-    source = _save(tmp_path / "resnet.pth", {"fc.weight": torch.zeros(2, 2)})
+    source = save_state(tmp_path / "resnet.pth", {"fc.weight": torch.zeros(2, 2)})
     assert _run(tmp_path, source)[0] == 1
-    line = _error(capsys)
+    line = one_error_line(capsys)
     assert "not a B2-3Dnet checkpoint" in line and "resnet.pth" in line and "'fc.weight'" in line
 
 
 def test_a_2d3dmatr_file_is_sent_to_its_importer_and_back(tmp_path, capsys):
     assert _run(tmp_path, MATR_ROOT / "weights.pth")[0] == 1
-    line = _error(capsys)
+    line = one_error_line(capsys)
     assert "a 2D3D-MATR checkpoint" in line and "--from 2d3dmatr" in line
     source = write_released_weights(tmp_path)
     out = tmp_path / "out.safetensors"
     args = ["import", "--from", "2d3dmatr", str(source), "--preset", "paper-7scenes", "--out", str(out)]
     assert cli(args) == 1 and not out.exists()
-    assert "a B2-3Dnet checkpoint (it holds i0_conv.weight)" in _error(capsys)
+    assert "a B2-3Dnet checkpoint (it holds i0_conv.weight)" in one_error_line(capsys)
 
 
-def test_a_truncated_file_is_refused(tmp_path, capsys):
-    data = write_released_weights(tmp_path).read_bytes()
-    source = tmp_path / "truncated.pth"
-    source.write_bytes(data[: len(data) // 2])
-    assert _run(tmp_path, source)[0] == 1
-    line = _error(capsys)
-    assert "truncated.pth" in line and "not a readable PyTorch checkpoint" in line
-
-
-class _RunsCode:
-    def __reduce__(self):
-        return (os.system, ("touch ran-code",))
-
-
-def test_a_pickle_that_runs_code_is_refused_without_running_it(tmp_path, capsys, monkeypatch):
+@pytest.mark.parametrize(
+    ("make", "said"),
+    [
+        (lambda where: truncated_copy(write_released_weights(where).read_bytes(), where), "not a readable"),
+        (code_running_pickle, "refused: the file holds more than tensors"),
+    ],
+    ids=["truncated", "code-running pickle"],
+)
+def test_unreadable_files_are_refused_without_running_anything(tmp_path, capsys, monkeypatch, make, said):
     monkeypatch.chdir(tmp_path)
-    source = tmp_path / "evil.pth"
-    with open(source, "wb") as handle:
-        pickle.dump({"model": _RunsCode()}, handle)
+    source = make(tmp_path)
     assert _run(tmp_path, source)[0] == 1
-    line = _error(capsys)
-    assert "refused" in line and "weights_only=False" not in line
+    line = one_error_line(capsys)
+    assert source.name in line and said in line and "weights_only=False" not in line
     assert not (tmp_path / "ran-code").exists()
 
 
 def test_a_missing_tensor_is_named(tmp_path, capsys):
     state = released_state()
     del state["i1_conv.bias"]
-    assert _run(tmp_path, _save(tmp_path / "missing.pth", state))[0] == 1
-    line = _error(capsys)
+    assert _run(tmp_path, save_state(tmp_path / "missing.pth", state))[0] == 1
+    line = one_error_line(capsys)
     assert "uhmm.uncertainty.1.variance_conv.bias" in line and "i1_conv" in line
 
 
 def test_an_extra_tensor_is_named(tmp_path, capsys):
     state = released_state() | {"crosstransformer.extra.weight": torch.zeros(3)}
-    assert _run(tmp_path, _save(tmp_path / "extra.pth", state))[0] == 1
-    assert "'crosstransformer.extra.weight' has no place in the released B2-3Dnet" in _error(capsys)
+    assert _run(tmp_path, save_state(tmp_path / "extra.pth", state))[0] == 1
+    assert "'crosstransformer.extra.weight' has no place in the released B2-3Dnet" in one_error_line(capsys)
 
 
 def test_a_shape_that_does_not_fit_the_preset_is_named(tmp_path, capsys):
@@ -171,25 +152,25 @@ def test_a_shape_that_does_not_fit_the_preset_is_named(tmp_path, capsys):
     assert (
         cli(["import", "--from", "b23dnet", str(source), "--preset", "paper-7scenes", "--out", str(out)]) == 1
     )
-    line = _error(capsys)
+    line = one_error_line(capsys)
     assert "img_backbone.encoder1.conv.weight" in line and "(16, 1, 7, 7)" in line and not out.exists()
 
 
 def test_the_wrong_preset_is_said(tmp_path, capsys):
     # The 7-Scenes folder builds no p_layer; the RGB-D V2 folder always does.
     assert _run(tmp_path, write_released_weights(tmp_path), preset="paper-rgbdv2")[0] == 1
-    assert "lacks p_layer" in (line := _error(capsys)) and "use --preset paper-7scenes" in line
+    assert "lacks p_layer" in (line := one_error_line(capsys)) and "use --preset paper-7scenes" in line
     state = released_state() | {"p_layer.weight": torch.zeros(64, 64, 1), "p_layer.bias": torch.zeros(64)}
-    assert _run(tmp_path, _save(tmp_path / "released.pth", state))[0] == 1
-    assert "holds p_layer" in (line := _error(capsys)) and "use --preset paper-rgbdv2" in line
+    assert _run(tmp_path, save_state(tmp_path / "released.pth", state))[0] == 1
+    assert "holds p_layer" in (line := one_error_line(capsys)) and "use --preset paper-rgbdv2" in line
     named = write_released_weights(tmp_path, "b23d-7scenes.pth")
     assert _run(tmp_path, named, preset="paper-rgbdv2")[0] == 1
-    assert "trained on 7scenes" in _error(capsys)
+    assert "trained on 7scenes" in one_error_line(capsys)
 
 
 def test_another_ablation_is_refused(tmp_path, capsys):
     assert _run(tmp_path, write_released_weights(tmp_path), "--ablation", "M1")[0] == 1
-    assert "full only" in _error(capsys)
+    assert "full only" in one_error_line(capsys)
 
 
 # ----------------------------------------------------------------------------- load_checkpoint on the .pth
@@ -202,7 +183,7 @@ def test_load_checkpoint_takes_a_full_width_released_file_directly(tmp_path, cap
     state["crosstransformer.out_proj.weight"] = torch.randn(
         shapes["crosstransformer.out_proj.weight"], generator=generator
     )
-    source = _save(tmp_path / "b23d-7scenes.pth", state)
+    source = save_state(tmp_path / "b23d-7scenes.pth", state)
     del state
     checkpoint = load_checkpoint(source)
     assert (checkpoint.config.name, checkpoint.config.variant) == ("paper-7scenes", "released")

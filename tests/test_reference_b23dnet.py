@@ -104,14 +104,10 @@ def test_stages_shared_by_both_runs(golden):
     _, _, outputs, ref = golden
     out = outputs["mean"][0]
     noise = outputs["noise"][0]
-    report(
-        "transformer image",
-        compare("transformer.out.img_feats_c", out.transformer.image, ref["transformer.out.img_feats_c"][0]),
-    )
-    report(
-        "transformer points",
-        compare("transformer.out.pcd_feats_c", out.transformer.points, ref["transformer.out.pcd_feats_c"][0]),
-    )
+    transformer = {"img_feats_c": out.transformer.image, "pcd_feats_c": out.transformer.points}
+    for name, ours in transformer.items():  # the fusion transformer's image tokens and nodes
+        key = f"transformer.out.{name}"
+        report(key, compare(key, ours, ref[key][0]))
     for s in range(3):
         key = f"img_pyramid.all_img_feats_c.{s}"
         report(f"pyramid {s}", compare(key, out.uhmm.pyramid[s], ref[key]))

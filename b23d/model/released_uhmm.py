@@ -27,7 +27,7 @@ from b23d.model.image_pyramid import ImagePatchPyramid
 from b23d.model.released_interaction import SharedCrossInteraction
 from b23d.model.released_uncertainty import MapUncertainty, ReleasedDraws
 from b23d.model.score_maps import ScoreMaps, reduce_maps
-from b23d.model.uhmm import UHMMOutput, as_token_map
+from b23d.model.uhmm import UHMMOutput, as_token_map, estimate_per_scale
 
 RELEASED_SCALES = (0, 1)  # the levels the released code models uncertainty on
 
@@ -109,19 +109,9 @@ class ReleasedUHMM(nn.Module):
         # 1. Image patch pyramid; its raw tokens are the score map's image side.
         pyramid = self.pyramid(image_map)  # S x (1, D, h_s, w_s)
         raw = [level[0].flatten(1).T for level in pyramid]  # S x (n_s, D), row-major
-        num_scales = len(pyramid)
         # 2. One Gaussian per level 0 / 1, sampled into the interaction's tokens.
-        means: list[torch.Tensor | None] = [None] * num_scales
-        variances: list[torch.Tensor | None] = [None] * num_scales
-        variance_maps: list[torch.Tensor | None] = [None] * num_scales
-        entropies = [image_map.new_zeros(())] * num_scales
-        tokens = list(raw)
-        for key, layer in self.uncertainty.items():
-            s = int(key)
-            gaussian = layer(pyramid[s])
-            means[s], variances[s], tokens[s] = gaussian.mean, gaussian.variance, gaussian.tokens
-            variance_maps[s] = gaussian.variance[0].mean(dim=0)  # (1, 1): one value for the level
-            entropies[s] = gaussian.entropy
+        gaussians = estimate_per_scale(self.uncertainty, pyramid)
+        tokens = [r if g is None else g.tokens for r, g in zip(raw, gaussians.outputs, strict=True)]
         # 3. The shared interaction module, once per level, q_k -> q_{k+1}.
         point_sets, attended = [point_feats], []  # q1: (M, D)
         if self.interaction is not None:
@@ -136,18 +126,9 @@ class ReleasedUHMM(nn.Module):
         loss_scores = None
         if len(point_sets) > in_loss:
             loss_scores = reduce_maps(scores.initial[:in_loss], self.score_maps.reduce)  # (T, M)
-        return UHMMOutput(
-            pyramid=pyramid,
-            means=means,
-            variances=variances,
-            variance_maps=variance_maps,
-            entropies=torch.stack(entropies),
-            image_tokens=scores.image_tokens,
-            point_feats=scores.point_feats,
-            initial_scores=scores.initial,
-            scores=scores.final,
-            interaction_tokens=attended if self.interaction is not None else None,
-            loss_scores=loss_scores,
+        attended = attended if self.interaction is not None else None
+        return UHMMOutput.from_parts(
+            pyramid, gaussians, scores, interaction_tokens=attended, loss_scores=loss_scores
         )
 
 

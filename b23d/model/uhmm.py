@@ -15,6 +15,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import torch
 from torch import nn
@@ -22,7 +23,7 @@ from torch import nn
 from b23d.model.container import TensorContainer
 from b23d.model.image_pyramid import ImagePatchPyramid
 from b23d.model.interaction import InteractionStage
-from b23d.model.score_maps import ScoreMaps
+from b23d.model.score_maps import ScoreMapOutput, ScoreMaps
 from b23d.model.uncertainty import ZERO_ENTROPY_VARIANCE, UncertaintyEstimation
 
 
@@ -56,6 +57,52 @@ class UHMMOutput(TensorContainer):
     def coarse_loss_scores(self) -> torch.Tensor:
         """(T, M) the score map L_coarse is computed on."""
         return self.scores if self.loss_scores is None else self.loss_scores
+
+    @classmethod
+    def from_parts(
+        cls, pyramid: list[torch.Tensor], gaussians: ScaleGaussians, scores: ScoreMapOutput, **extra: Any
+    ) -> UHMMOutput:
+        """The output of a UHMM's steps: its pyramid, per-scale Gaussians and score maps (plus ``extra``
+        fields)."""
+        return cls(
+            pyramid=pyramid,
+            means=gaussians.means,
+            variances=gaussians.variances,
+            variance_maps=gaussians.variance_maps,
+            entropies=gaussians.entropies,
+            image_tokens=scores.image_tokens,
+            point_feats=scores.point_feats,
+            initial_scores=scores.initial,
+            scores=scores.final,
+            **extra,
+        )
+
+
+@dataclass
+class ScaleGaussians:
+    """Each scale's uncertainty layer output, as lists over the S scales (None where a scale has none)."""
+
+    outputs: list[Any]  # S x the layer's output (UncertaintyOutput or the released MapUncertaintyOutput)
+    means: list[torch.Tensor | None]  # S x the layer's mean
+    variances: list[torch.Tensor | None]  # S x the layer's variance
+    variance_maps: list[torch.Tensor | None]  # S x the channel-mean variance (its map's spatial shape)
+    entropies: torch.Tensor  # (S,) the layer's entropy; 0 where there is no layer
+
+
+def estimate_per_scale(layers: nn.ModuleDict, pyramid: Sequence[torch.Tensor]) -> ScaleGaussians:
+    """Run the uncertainty layers ``layers`` (keyed by scale) on their (1, D, h_s, w_s) pyramid maps."""
+    outputs: list[Any] = [None] * len(pyramid)
+    for key, layer in layers.items():
+        outputs[int(key)] = layer(pyramid[int(key)])
+    zero = pyramid[0].new_zeros(())
+    return ScaleGaussians(
+        outputs=outputs,
+        means=[None if g is None else g.mean for g in outputs],
+        variances=[None if g is None else g.variance for g in outputs],
+        # (h_s, w_s); (1, 1) for one Gaussian per level
+        variance_maps=[None if g is None else g.variance[0].mean(dim=0) for g in outputs],
+        entropies=torch.stack([zero if g is None else g.entropy for g in outputs]),
+    )
 
 
 class UHMM(nn.Module):
@@ -137,18 +184,8 @@ class UHMM(nn.Module):
         # 1. Three-scale image patch pyramid.
         pyramid = self.pyramid(image_map)  # S x (1, D, h_s, w_s)
         # 2. Uncertainty estimation per scale.
-        num_scales = len(pyramid)
-        means: list[torch.Tensor | None] = [None] * num_scales
-        variances: list[torch.Tensor | None] = [None] * num_scales
-        variance_maps: list[torch.Tensor | None] = [None] * num_scales
-        entropies = [image_map.new_zeros(())] * num_scales
-        features = list(pyramid)
-        for key, layer in self.uncertainty.items():
-            s = int(key)
-            gaussian = layer(pyramid[s])
-            means[s], variances[s], features[s] = gaussian.mean, gaussian.variance, gaussian.features
-            variance_maps[s] = gaussian.variance[0].mean(dim=0)  # (h_s, w_s)
-            entropies[s] = gaussian.entropy
+        gaussians = estimate_per_scale(self.uncertainty, pyramid)
+        features = [p if g is None else g.features for p, g in zip(pyramid, gaussians.outputs, strict=True)]
         tokens = [f[0].flatten(1).T for f in features]  # S x (h_s w_s, D), row-major
         # 3. Interaction stage.
         point_sets = [point_feats]  # f_p1: (M, D)
@@ -156,17 +193,7 @@ class UHMM(nn.Module):
             point_sets += self.interaction(point_feats, tokens)  # f_p2, f_p3: (M, D)
         # 4. Initial and final score maps.
         scores = self.score_maps(torch.cat(tokens), point_sets)  # (K, T, M), (T, M)
-        return UHMMOutput(
-            pyramid=pyramid,
-            means=means,
-            variances=variances,
-            variance_maps=variance_maps,
-            entropies=torch.stack(entropies),
-            image_tokens=scores.image_tokens,
-            point_feats=scores.point_feats,
-            initial_scores=scores.initial,
-            scores=scores.final,
-        )
+        return UHMMOutput.from_parts(pyramid, gaussians, scores)
 
 
 def as_token_map(image_tokens: torch.Tensor, grid_shape: tuple[int, int] | None) -> torch.Tensor:
