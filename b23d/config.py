@@ -245,7 +245,7 @@ class Departure:
     fields: tuple[str, ...]  # the config fields that carry it ("variant": the released modules themselves)
 
 
-# Paper: /work/shared/paper/b2-3dnet-paper.tex line numbers; code: Czx-ustc/B23Dnet@034054b model.py /
+# Paper: line numbers of its LaTeX source (b2-3dnet-paper.tex); code: Czx-ustc/B23Dnet@034054b model.py /
 # loss.py as docs/REFERENCE.md quotes them.
 RELEASED_DEPARTURES: tuple[Departure, ...] = (
     Departure(
