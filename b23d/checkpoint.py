@@ -36,7 +36,7 @@ from typing import Any
 
 import torch
 
-from b23d.checkpoint_format import Checkpoint, CheckpointError, error_line
+from b23d.checkpoint_format import Checkpoint, CheckpointError, archive_problem, error_line
 from b23d.config import ModelConfig
 from b23d.config import diff as config_diff
 from b23d.config import from_dict as config_from_dict
@@ -119,6 +119,9 @@ def _torch_load(path: Path, map_location) -> Any:
     # torch.save writes a zip archive; torch < 1.6 a bare pickle (protocol >= 2 starts with 0x80).
     if head != b"PK\x03\x04" and not head.startswith(b"\x80"):
         raise CheckpointError(f"{path}: not a PyTorch checkpoint (neither a zip archive nor a pickle)")
+    problem = archive_problem(path)
+    if problem is not None:
+        raise CheckpointError(f"{path}: {problem}")
     try:
         with warnings.catch_warnings():
             # torch's note that the pickle protocol is not its default is noise next to a one-line error.

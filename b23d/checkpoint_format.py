@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import io
 import json
+import zipfile
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -139,6 +140,31 @@ def _write_or_explain(path: str | Path, write) -> None:
         raise OSError(f"{path}: checkpoint not written ({first}); earlier files are intact") from None
 
 
+def archive_problem(path: str | Path) -> str | None:
+    """Why a ``torch.save`` zip archive must not be handed to ``torch.load``, or None.
+
+    ``torch.save`` stores every member uncompressed, so a real checkpoint takes on disk what it takes in
+    memory. A deflate-compressed member can inflate far beyond the file (a 2 MB file made 2.2 GB of
+    memory before any check could run): refused from the zip directory alone, before anything is read.
+    A bare pickle (torch < 1.6) or a file that is no zip returns None: the loaders judge those.
+    """
+    try:
+        with zipfile.ZipFile(path) as archive:
+            members = archive.infolist()
+    except (zipfile.BadZipFile, OSError, ValueError):
+        return None
+    for member in members:
+        if member.compress_type != zipfile.ZIP_STORED:
+            return (
+                f"member {member.filename} is compressed ({member.file_size} bytes from "
+                f"{member.compress_size}); torch.save never compresses: refused before loading"
+            )
+    claimed = sum(member.file_size for member in members)
+    if claimed > Path(path).stat().st_size:
+        return f"its members claim {claimed} bytes, more than the file holds: refused before loading"
+    return None
+
+
 def error_line(error: BaseException) -> str:
     """The first line of an error that is worth showing (torch's weights_only advice left out), at most
     200 characters: what every :class:`CheckpointError` says of its cause."""
@@ -148,6 +174,7 @@ def error_line(error: BaseException) -> str:
 
 
 __all__ = [
+    "archive_problem",
     "FORMAT_VERSION",
     "Checkpoint",
     "CheckpointError",

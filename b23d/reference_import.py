@@ -26,7 +26,7 @@ from typing import Any
 
 import torch
 
-from b23d.checkpoint_format import Checkpoint, CheckpointError
+from b23d.checkpoint_format import Checkpoint, CheckpointError, archive_problem
 from b23d.config import ModelConfig, get_config, replace_fields
 
 # Reference name -> our name. The backbones and the patch pyramid keep the reference's inner names, so
@@ -117,6 +117,9 @@ def load_plain_payload(path: str | Path) -> Any:
     path = Path(path)
     if not path.is_file():
         raise ReferenceImportError(f"{path}: {'is a directory' if path.is_dir() else 'not found'}")
+    problem = archive_problem(path)
+    if problem is not None:
+        raise ReferenceImportError(f"{path}: {problem}")
     try:
         return torch.load(path, map_location="cpu", weights_only=True)
     except pickle.UnpicklingError:
