@@ -165,6 +165,7 @@ def main(argv: list[str] | None = None) -> int:
         "pairs": pairs,
         "data_command": data_command,
         "model": to_dict(trained.config)["name"],
+        "default": "trained",  # the app opens on it
         "checkpoints": checkpoints,
     }
     atomic_write_text(args.assets / "manifest.json", json.dumps(manifest, indent=2) + "\n")

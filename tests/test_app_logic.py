@@ -8,6 +8,7 @@ they need through the controls and assert what the scene handles and panels then
 from __future__ import annotations
 
 import dataclasses
+import json
 import subprocess
 import sys
 from pathlib import Path
@@ -480,6 +481,25 @@ def test_manifest_paths_are_relative_to_its_folder(demo_assets):
     assert [c.name for c in sources.checkpoints] == [GOOD, OTHER, NO_POSE, BROKEN, MISSING]
     assert sources.checkpoints[0].path == demo_assets / f"{GOOD}.safetensors"
     assert sources.checkpoints[0].step == 0 and sources.split == "test"
+
+
+def test_a_new_tab_opens_on_the_manifests_default_else_the_most_trained(demo_assets, tmp_path):
+    assert read_manifest(demo_assets).default_checkpoint == 0  # "default": GOOD
+    manifest = json.loads((demo_assets / "manifest.json").read_text())
+    del manifest["default"]
+    bare = tmp_path / "bare"
+    bare.mkdir()
+    for entry in manifest["checkpoints"]:
+        entry["path"] = str(demo_assets / entry["path"])
+    (bare / "manifest.json").write_text(json.dumps(manifest))
+    sources = read_manifest(bare)
+    assert sources.checkpoints[sources.default_checkpoint].name == OTHER  # step 1, the highest
+    manifest["default"] = "nobody"
+    (bare / "manifest.json").write_text(json.dumps(manifest))
+    with pytest.raises(ValueError, match="'default' 'nobody' is not one of the checkpoints"):
+        read_manifest(bare)
+    unknown = resolve_sources(tmp_path, data=tmp_path, checkpoints=[str(tmp_path / "a.pt")])
+    assert unknown.default_checkpoint == 0  # no step known: the first
 
 
 def test_command_line_sources_replace_the_manifest(demo_assets, tmp_path):

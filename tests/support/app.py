@@ -36,7 +36,8 @@ def write_demo_assets(folder: Path, data: Path, overrides: dict) -> Path:
     (folder / f"{BROKEN}.safetensors").write_bytes(b"this is not a checkpoint")
     entries.append({"name": BROKEN, "path": f"{BROKEN}.safetensors"})
     entries.append({"name": MISSING, "path": "nowhere/missing.safetensors"})
-    manifest = {"data": str(data), "split": "test", "checkpoints": entries}
+    # The tests open on GOOD, which is not the most trained (OTHER has step 1): the manifest says so.
+    manifest = {"data": str(data), "split": "test", "default": GOOD, "checkpoints": entries}
     (folder / "manifest.json").write_text(json.dumps(manifest), encoding="utf-8")
     return folder
 

@@ -1,8 +1,9 @@
 """What the app opens: the demo manifest in ``assets/`` or the data and checkpoints named on the command line.
 
-``assets/manifest.json``::
+``assets/manifest.json`` (``default``, optional: the checkpoint a new tab opens on; without it, the most
+trained full model)::
 
-    {"data": "demo/prepared", "split": "test",
+    {"data": "demo/prepared", "split": "test", "default": "trained",
      "checkpoints": [{"name": "trained", "path": "trained.safetensors", "ablation": "full",
                       "step": 20000, "command": "b23d train ..."}, ...]}
 
@@ -51,6 +52,24 @@ class Sources:
     checkpoints: tuple[CheckpointSource, ...]
     manifest: Path | None = None  # where they came from, None: the command line
     user_pairs: tuple[UserPairFiles, ...] = ()  # a user's own pairs, shown instead of ``data``
+    default: str | None = None  # the manifest's "default": the checkpoint a new tab opens on
+
+    @property
+    def default_checkpoint(self) -> int:
+        """Index of the checkpoint a new tab opens on: the one the manifest names as ``default``, else the
+        most trained of the full model (highest step; of any ablation when no full one has a step), the
+        first one on a tie or when no step is known."""
+        names = [c.name for c in self.checkpoints]
+        if self.default in names:
+            return names.index(self.default)
+        stepped = [(c.step, -i) for i, c in enumerate(self.checkpoints) if c.step is not None]
+        full = [
+            (c.step, -i)
+            for i, c in enumerate(self.checkpoints)
+            if c.step is not None and c.ablation == "full"
+        ]
+        best = max(full or stepped, default=None)
+        return 0 if best is None else -best[1]
 
     @property
     def describe(self) -> str:
@@ -76,11 +95,16 @@ def read_manifest(assets: str | Path) -> Sources:
     if not isinstance(entries, list) or not entries:
         raise ValueError(f"{path}: 'checkpoints' must be a non-empty list")
     folder = path.parent
+    checkpoints = _unique_names(tuple(_entry(folder, entry, path, i) for i, entry in enumerate(entries)))
+    default = payload.get("default")
+    if default is not None and default not in [c.name for c in checkpoints]:
+        raise ValueError(f"{path}: 'default' {default!r} is not one of the checkpoints' names")
     return Sources(
         data=_resolve(folder, payload["data"], path, "data"),
         split=str(payload.get("split", "test")),
-        checkpoints=_unique_names(tuple(_entry(folder, entry, path, i) for i, entry in enumerate(entries))),
+        checkpoints=checkpoints,
         manifest=path,
+        default=default,
     )
 
 
@@ -143,6 +167,7 @@ def resolve_sources(
         split=split or (manifest.split if manifest is not None else "test"),
         checkpoints=_unique_names(entries),
         manifest=None if manifest is None else manifest.manifest,
+        default=None if checkpoints or manifest is None else manifest.default,
     )
 
 

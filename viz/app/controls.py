@@ -58,8 +58,11 @@ class Panels:
     atlas: AtlasPanel
 
 
-def build_gui(gui: viser.GuiApi, names: list[str], checkpoint_text: str) -> tuple[Controls, Panels]:
-    """Controls for checkpoints ``names`` (``checkpoint_text`` describes the first) and the panels."""
+def build_gui(
+    gui: viser.GuiApi, names: list[str], checkpoint_text: str, first: int = 0
+) -> tuple[Controls, Panels]:
+    """Controls for checkpoints ``names``, opened on ``names[first]`` (``checkpoint_text`` describes it),
+    and the panels."""
     gui.configure_theme(control_width="large", show_share_button=False)
     gui.add_markdown("**B2-3Dnet debugger**: one image / point-cloud pair, per checkpoint and stage.")
     status = gui.add_markdown("Starting...")
@@ -67,7 +70,7 @@ def build_gui(gui: viser.GuiApi, names: list[str], checkpoint_text: str) -> tupl
     progress_text = gui.add_markdown("", visible=False)
     with gui.add_folder("Pair and checkpoint"):
         pair = gui.add_dropdown("Pair", ["(reading the pair list)"], disabled=True)
-        checkpoint = gui.add_dropdown("Checkpoint", names)
+        checkpoint = gui.add_dropdown("Checkpoint", names, initial_value=names[first])
         checkpoint_info = gui.add_markdown(checkpoint_text)
     with gui.add_folder("Stage"):
         stage = gui.add_slider("Stage", 0, len(VIEW_STAGES) - 1, 1, 0, marks=tuple(enumerate(VIEW_MARKS)))

@@ -71,7 +71,7 @@ class Session:
         self.sources, self.results, self.worker, self.lock = sources, results, worker, lock
         self.recordings = recordings
         self.names = results.names
-        self.state = ViewState()
+        self.state = ViewState(checkpoint=sources.default_checkpoint)
         self.selection = Selection()
         self.messages: list[str] = []  # every status message shown, newest last (for tests and logs)
         self.timings: dict[str, float] = {}  # seconds the latest stage change / patch click took
@@ -82,7 +82,8 @@ class Session:
         self._closed = False
         host.scene.set_up_direction("-y")  # the cloud frame is a camera frame: y points down
         self.scenes = [CheckpointScene(host.scene, root, self._on_scene_click) for root in ("/a", "/b")]
-        self.controls, self.panels = build_gui(host.gui, self.names, self._checkpoint_markdown(0))
+        first = self.state.checkpoint
+        self.controls, self.panels = build_gui(host.gui, self.names, self._checkpoint_markdown(first), first)
         self._wire()
 
     # ================================================================================= wiring
