@@ -338,7 +338,8 @@ def test_a_pair_that_fails_registration_says_so(app, view):
     show(app, view, checkpoint=NO_POSE, stage=7)
     trace = view.shown[0].geometry.trace
     assert not trace.output.pose_estimate.success and trace.output.pose is None
-    assert "registration failed" in view.controls.status.content
+    status = view.controls.status.content
+    assert "not registered on pair" in status and not status.startswith("**Error:**")
     assert not view.scenes[0].est_frame.visible
     assert "| pose estimated | no |" in view.panels.metrics.pair.content
 

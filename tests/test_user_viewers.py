@@ -422,7 +422,7 @@ def test_a_pair_with_no_camera_at_all(demo_assets, files, tiny_model_overrides, 
         assert "no camera is known" in view.controls.stage_text.content
         view.look_through()
         view.reset_view()
-        assert any("registration failed" in m for m in view.messages)
+        assert any("not registered" in m for m in view.messages)
         view.select_pixel(geometry.trace.layout.token_centers[0])
         assert not scene.selection.visible and scene.highlight.visible
     finally:

@@ -352,7 +352,11 @@ def registration_message(name: str, trace: Trace, pair: int) -> tuple[str, bool]
     metrics = trace.metrics
     count = metrics.get("num_correspondences", len(trace.output.fine.pixels))
     if not metrics.get("pose_success"):
-        return f"{name}: registration failed on pair {pair} ({count} fine matches, no pose).", True
+        # Not registering is a finding about the model, not a failure of the app: no "Error".
+        estimate = trace.output.pose_estimate
+        why = "0 fine matches passed the threshold" if count == 0 else None
+        why = why or (estimate.failure if estimate is not None and estimate.failure else "no pose")
+        return f"{name}: not registered on pair {pair}: {why} ({count} fine matches).", False
     if metrics.get("rmse") is None:
         inliers = int(trace.ransac_inliers.sum())
         return (
