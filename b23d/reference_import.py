@@ -160,11 +160,18 @@ def read_vision3d_state(path: str | Path, kind: str) -> tuple[dict[str, torch.Te
             f"{'2d3dmatr' if b23dnet else 'b23dnet'}"
         )
     if not (is_b23dnet_payload if b23dnet else is_reference_payload)(payload):
-        signature = B23DNET_SIGNATURE if b23dnet else SIGNATURE[0]
-        raise ReferenceImportError(
-            f"{path}: not a {name} checkpoint (expected a 'model' state dict holding {signature}"
-            f"{first_tensor_hint(payload)})"
-        )
+        required = (*SIGNATURE, B23DNET_SIGNATURE) if b23dnet else SIGNATURE
+        model = payload.get("model") if isinstance(payload, dict) else None
+        if not isinstance(model, dict):
+            reason = f"no 'model' state dict{first_tensor_hint(payload)}"
+        elif isinstance(payload, dict) and "config" in payload:
+            reason = "it holds a b23d config: a b23d checkpoint, which every loader reads as it is"
+        else:  # name what is missing, not what happens to come first
+            missing = [tensor for tensor in required if tensor not in model]
+            reason = f"its 'model' state dict lacks {', '.join(repr(t) for t in missing)}"
+            if len(missing) == len(required):  # nothing of ours: say what it does hold
+                reason += first_tensor_hint(payload)
+        raise ReferenceImportError(f"{path}: not a {name} checkpoint ({reason})")
     return state_of_payload(path, payload)
 
 

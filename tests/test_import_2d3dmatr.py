@@ -156,3 +156,13 @@ def test_load_checkpoint_refuses_a_reference_file_without_a_data_set_in_its_name
 def test_import_reference_refuses_a_directory(tmp_path):
     with pytest.raises(CheckpointError, match="is a directory"):
         import_reference(tmp_path, "paper-rgbdv2")
+
+
+def test_a_file_lacking_one_signature_tensor_names_that_tensor(tmp_path, capsys):
+    # Its first tensor is the first signature tensor; the message must name the one that is missing.
+    state = load_reference_weights()
+    del state["pcd_backbone.encoder1_1.conv.kernel_points"]
+    state = {"img_backbone.encoder1.conv.weight": state.pop("img_backbone.encoder1.conv.weight"), **state}
+    assert _run(tmp_path, save_state(tmp_path / "bomb-7scenes.pth", state), preset="paper-7scenes")[0] == 1
+    line = one_error_line(capsys)
+    assert "lacks 'pcd_backbone.encoder1_1.conv.kernel_points'" in line and "first tensor" not in line
