@@ -82,7 +82,21 @@ def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") 
     The config is parsed and checked against :data:`CONFIG_LIMITS`; :func:`check_weights_fit` also
     compares it with the tensors. Any problem is one :class:`CheckpointError` line.
     """
-    path = Path(path)
+    checkpoint = _read_checkpoint(Path(path), map_location)
+    refuse_non_finite(checkpoint.path, checkpoint.model_state)
+    return checkpoint
+
+
+def refuse_non_finite(path: str | Path, state: Mapping[str, torch.Tensor]) -> None:
+    """CheckpointError naming the first floating-point tensor of ``state`` that holds NaN or infinity: a
+    model with such weights computes garbage, and a viewer would show it as if it were a finding."""
+    for name, tensor in state.items():
+        if tensor.is_floating_point() and not bool(torch.isfinite(tensor).all()):
+            bad = int((~torch.isfinite(tensor)).sum())
+            raise CheckpointError(f"{path}: tensor {name!r} holds {bad} NaN or infinite values")
+
+
+def _read_checkpoint(path: Path, map_location) -> Checkpoint:
     if path.is_dir():
         raise CheckpointError(f"{path}: is a folder, not a checkpoint file")
     if not path.is_file():

@@ -116,6 +116,9 @@ def main(args: argparse.Namespace) -> int:
 
 
 def _write(args: argparse.Namespace, imported: ImportedModel) -> None:
+    from b23d.checkpoint import refuse_non_finite
+
+    refuse_non_finite(args.checkpoint, imported.model_state)  # nothing is written for NaN / inf weights
     step = int(imported.metadata.get("total_steps", 0) or 0)
     meta = {
         "source": f"{args.source_format}:{args.checkpoint.name}",

@@ -3,12 +3,14 @@
 from __future__ import annotations
 
 import json
+import re
 from pathlib import Path
 
 import pytest
 import torch
 
 from b23d.checkpoint import CheckpointError, load_checkpoint, model_from_checkpoint
+from b23d.checkpoint_format import export_compact
 from b23d.cli import main as cli
 from b23d.config import get_config
 from b23d.model.b23dnet import B23DNet
@@ -166,3 +168,20 @@ def test_a_file_lacking_one_signature_tensor_names_that_tensor(tmp_path, capsys)
     assert _run(tmp_path, save_state(tmp_path / "bomb-7scenes.pth", state), preset="paper-7scenes")[0] == 1
     line = one_error_line(capsys)
     assert "lacks 'pcd_backbone.encoder1_1.conv.kernel_points'" in line and "first tensor" not in line
+
+
+def test_non_finite_weights_are_refused_on_import_and_on_load(tmp_path, capsys):
+    state = load_reference_weights()
+    state["transformer.out_proj.weight"][0, 0] = float("nan")
+    code, out = _run(tmp_path, save_state(tmp_path / "nan-rgbdv2.pth", state))
+    assert code == 1 and not out.exists()
+    assert "tensor 'transformer.out_proj.weight' holds 1 NaN or infinite values" in one_error_line(capsys)
+    code, good = _run(tmp_path, ROOT / "weights.pth")
+    assert code == 0
+    imported = load_checkpoint(good)
+    state = dict(imported.model_state)
+    name = next(n for n, t in state.items() if t.is_floating_point())
+    state[name] = state[name].clone().fill_(float("inf"))
+    compact = export_compact(tmp_path / "inf.safetensors", config=imported.config, model_state=state, step=0)
+    with pytest.raises(CheckpointError, match=rf"inf\.safetensors: tensor '{re.escape(name)}' holds"):
+        load_checkpoint(compact)  # every loader (eval, the viewers) refuses it too
