@@ -463,3 +463,34 @@ def test_cli_refuses_three_checkpoints(viz_checkpoints, tiny_prepared, capsys):
     argv = ["--checkpoint", *map(str, [*viz_checkpoints, viz_checkpoints[0]]), "--data", str(tiny_prepared)]
     assert run_cli(*argv) == 1
     assert "--checkpoint: give one or two checkpoints, got 3" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize(
+    "corrupt",
+    [
+        lambda e: e["pair"].update(patch_inlier_ratio="high"),  # a non-number (was a TypeError in classify)
+        lambda e: e["pair"].update(match_variances=[0.1, 0.2]),  # one list longer than the others
+        lambda e: e["pair"].update(index=3),  # an entry copied into another pair's slot
+        lambda e: e["pair"].update(rmse=float("nan")),
+        lambda e: e["pair"].update(fine_matches=True),
+        lambda e: e.update(pair=[1, 2, 3]),
+        lambda e: e["pair"].pop("scene"),
+    ],
+)
+def test_a_hand_corrupted_cache_entry_is_a_miss(tmp_path, corrupt):
+    cache = MeasurementCache(tmp_path)
+    good = measurement(match_variances=(0.1,), match_scales=(0,), match_correct=(True,))
+    path = cache.save("key", good)
+    assert cache.load("key", 0) == good
+    entry = json.loads(path.read_text())
+    corrupt(entry)
+    path.write_text(json.dumps(entry))
+    assert cache.load("key", 0) is None
+
+
+def test_a_folder_in_an_entrys_place_is_a_miss_and_does_not_stop_the_run(tmp_path):
+    cache = MeasurementCache(tmp_path)
+    cache.path("key", 0).mkdir(parents=True)
+    assert cache.load("key", 0) is None
+    cache.save("key", measurement())  # measured, not cached, no error
+    assert cache.path("key", 0).is_dir()

@@ -67,11 +67,43 @@ class PairMeasurement:
 
     @classmethod
     def from_dict(cls, values: dict[str, Any]) -> PairMeasurement:
+        """The measurement a :meth:`to_dict` gave; ValueError for anything else (a cache entry edited
+        by hand, or of another layout), so that a bad entry is a cache miss and never a traceback."""
+        if not isinstance(values, dict):
+            raise ValueError("not a mapping")
         values = dict(values)
+        for name, kind in _FIELD_KINDS.items():
+            value = values.get(name)
+            optional = kind.endswith("?")
+            if optional and value is None:
+                continue
+            kind = kind.rstrip("?")
+            ok = {
+                "int": isinstance(value, int) and not isinstance(value, bool) and value >= 0,
+                "bool": isinstance(value, bool),
+                "str": isinstance(value, str),
+                "real": isinstance(value, int | float)
+                and not isinstance(value, bool)
+                and math.isfinite(value),
+            }[kind]
+            if not ok:
+                raise ValueError(f"field {name!r}: {value!r} is not a {kind}")
         values["match_variances"] = tuple(float(v) for v in values.get("match_variances", ()))
         values["match_scales"] = tuple(int(v) for v in values.get("match_scales", ()))
         values["match_correct"] = tuple(bool(v) for v in values.get("match_correct", ()))
+        lengths = {len(values[n]) for n in ("match_variances", "match_scales", "match_correct")}
+        if len(lengths) != 1:
+            raise ValueError("the per-match lists differ in length")
         return cls(**values)
+
+
+# The scalar fields of PairMeasurement and what a cached value must be ("?": or None).
+_FIELD_KINDS = {
+    "index": "int", "scene": "str", "image_file": "str", "overlap_patches": "int", "grid_patches": "int",
+    "patch_inlier_ratio": "real", "inlier_ratio": "real", "fine_matches": "int", "correct_matches": "int",
+    "ransac_inliers": "int", "pose_success": "bool", "registered": "bool", "rmse": "real?", "rre": "real?",
+    "rte": "real?",
+}  # fmt: skip
 
 
 def _finite_or_none(value: float) -> float | None:
@@ -169,15 +201,19 @@ class MeasurementCache:
             payload = json.loads(path.read_text(encoding="utf-8"))
             if payload.get("version") != ATLAS_VERSION or payload.get("key") != key:
                 return None
-            return PairMeasurement.from_dict(payload["pair"])
-        except (OSError, ValueError, KeyError, TypeError):
+            pair = PairMeasurement.from_dict(payload["pair"])
+        except (OSError, ValueError, KeyError, TypeError, AttributeError):
             return None
+        return pair if pair.index == index else None  # an entry copied into another pair's slot: a miss
 
     def save(self, key: str, pair: PairMeasurement) -> Path:
         from b23d.fileio import atomic_write_text
 
         payload = {"version": ATLAS_VERSION, "key": key, "pair": pair.to_dict()}
-        return atomic_write_text(self.path(key, pair.index), json.dumps(payload))
+        path = self.path(key, pair.index)
+        if path.is_dir():  # something else stands in the entry's place: measure, but do not cache
+            return path
+        return atomic_write_text(path, json.dumps(payload))
 
 
 # ----------------------------------------------------------------------------- one checkpoint on a split
