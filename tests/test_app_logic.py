@@ -340,6 +340,8 @@ def test_a_pair_that_fails_registration_says_so(app, view):
     assert not trace.output.pose_estimate.success and trace.output.pose is None
     status = view.controls.status.content
     assert "not registered on pair" in status and not status.startswith("**Error:**")
+    text = view.controls.stage_text.content  # stage 7 promises no estimated (magenta) camera
+    assert "No pose was estimated: " in text and "magenta" not in text
     assert not view.scenes[0].est_frame.visible
     assert "| pose estimated | no |" in view.panels.metrics.pair.content
 

@@ -310,6 +310,12 @@ def stage_markdown(stage: int, trace: Trace | None = None) -> str:
 
 
 def _stage_text(stage: int, trace: Trace | None) -> str:
+    if stage == POSE and trace is not None and trace.output.pose is None:
+        # No estimated camera to promise: say that the pose failed, and why.
+        estimate = trace.output.pose_estimate
+        why = estimate.failure if estimate is not None and estimate.failure else "the pose step did not run"
+        shown = " The ground-truth camera (green) is shown." if trace.gt_pose is not None else ""
+        return f"No pose was estimated: {why}.{shown} Metrics in the Metrics tab."
     if trace is None or trace.has_ground_truth:
         return VIEW_TEXT[stage]
     placed = (
@@ -325,8 +331,6 @@ def _stage_text(stage: int, trace: Trace | None) -> str:
         what = {COARSE: "Coarse patch matches", FINE: "Fine pixel-point matches", INLIERS: "RANSAC inliers"}
         return f"{what[stage]}, {trace.match_legend(_MATCH_KINDS[stage])}."
     if stage == POSE:
-        if trace.output.pose is None:
-            return "No pose was estimated; metrics in the Metrics tab."
         if trace.gt_pose is None:
             return "The estimated camera (magenta); no ground-truth pose to compare it with."
     return VIEW_TEXT[stage]
