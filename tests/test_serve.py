@@ -150,3 +150,21 @@ def test_the_server_serves_every_recording(recordings, tmp_path):
         [rerun_executable(), "rrd", "print", str(saved)], capture_output=True, text=True, timeout=60
     )
     assert "b23d-test-first" in printed.stdout and "b23d-test-second" in printed.stdout
+
+
+@pytest.mark.parametrize(
+    ("name", "content", "says"),
+    [
+        ("junk.rrd", b"not a recording at all", "not a Rerun recording"),
+        ("photo.png", b"\x89PNG\r\n\x1a\n" + bytes(64), "not a Rerun recording"),
+        ("empty.rrd", b"", "the recording is empty"),
+    ],
+)
+def test_a_file_that_is_no_recording_is_one_line_before_rerun_starts(tmp_path, capsys, name, content, says):
+    from viz.__main__ import main
+
+    path = tmp_path / name
+    path.write_bytes(content)
+    assert main(["serve", str(path), "--port", "0", "--web-port", "1"]) == 1
+    error = capsys.readouterr().err.strip()
+    assert f"{path}: {says}" in error and "\n" not in error and "taken" not in error

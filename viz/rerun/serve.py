@@ -3,12 +3,12 @@
 ``rr.serve_grpc`` / ``rr.serve_web_viewer`` bind every interface and take no host, so this runs the
 ``rerun`` executable from the rerun-sdk wheel instead::
 
-    rerun --web-viewer --bind 127.0.0.1 --port 9876 --web-viewer-port 9090 -
+    rerun --serve-web --bind 127.0.0.1 --port 9876 --web-viewer-port 9090 -
 
 which serves the viewer's web app (bundled in the wheel, works offline) and a gRPC proxy holding the
-recordings, both on loopback. ``python -m viz serve FILE.rrd [...]`` (:mod:`viz.cli.serve`) starts it,
-prints the URL and stops it on Ctrl-C. Without a browser: ``rerun FILE.rrd`` opens the native viewer (see
-docs/VIEWER.md).
+recordings, both on loopback, without opening a browser (``--web-viewer`` would). ``python -m viz serve
+FILE.rrd [...]`` (:mod:`viz.cli.serve`) starts it, prints the URL and stops it on Ctrl-C. Without a
+browser: ``rerun FILE.rrd`` opens the native viewer (see docs/VIEWER.md).
 
 Three things keep the server from outliving or confusing its owner:
 
@@ -155,13 +155,14 @@ def serve(
     for path in files:
         if not path.is_file():
             raise FileNotFoundError(f"{path}: recording not found")
+        check_recording(path)
     if grpc_port == web_port:
         raise ViewerError(f"--port and --web-port are both {grpc_port}; they must differ")
     check_port_free(host, grpc_port, "--port")
     check_port_free(host, web_port, "--web-port")
     command = [
         rerun_executable(),
-        "--web-viewer",
+        "--serve-web",  # not --web-viewer: that also opens a browser, a zombie on a headless machine
         "--bind",
         host,
         "--port",
@@ -184,9 +185,10 @@ def serve(
     deadline = time.monotonic() + timeout
     try:
         while not all(_listening(host, port) for port in (grpc_port, web_port)):
-            if process.poll() is not None:
+            if process.poll() is not None:  # the ports were free a moment ago: rerun itself gave up
                 raise ViewerError(
-                    f"rerun exited with code {process.returncode} (is port {grpc_port} or {web_port} taken?)"
+                    f"rerun exited with code {process.returncode} before serving "
+                    f"{', '.join(str(p) for p in files)} (ports {grpc_port} / {web_port} were free)"
                 )
             if time.monotonic() > deadline:
                 raise ViewerError(
@@ -200,6 +202,22 @@ def serve(
         server.close()
         raise
     return server
+
+
+RRD_MAGIC = (b"RRF0", b"RRF1", b"RRF2")  # the first four bytes of a Rerun recording, by format version
+
+
+def check_recording(path: Path) -> None:
+    """ValueError naming ``path`` unless it starts like a Rerun recording (and is not empty): rerun
+    would otherwise exit on it, or serve an empty viewer without a word."""
+    with open(path, "rb") as handle:
+        head = handle.read(4)
+    if not head:
+        raise ValueError(f"{path}: the recording is empty (0 bytes)")
+    if head not in RRD_MAGIC:
+        raise ValueError(
+            f"{path}: not a Rerun recording (.rrd files start with RRF2, this one with {head!r})"
+        )
 
 
 def _feed(process: subprocess.Popen, files: list[Path]) -> None:
@@ -231,6 +249,8 @@ def _listening(host: str, port: int) -> bool:
 
 __all__ = [
     "LOOPBACK",
+    "RRD_MAGIC",
+    "check_recording",
     "ViewerError",
     "ViewerServer",
     "check_port_free",
