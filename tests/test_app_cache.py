@@ -157,3 +157,18 @@ def test_closing_the_app_still_writes_the_traces_it_computed(demo_assets, tmp_pa
     finally:
         app.close()
     assert len(list((tmp_path / "cache" / "traces").glob("*.npz"))) == 1
+
+
+def test_a_same_size_copy_with_the_old_mtime_gets_a_new_digest(tmp_path):
+    # cp other.safetensors A.safetensors; touch -r (old mtime): size, inode and mtime all stay the same.
+    cache = TraceCache(tmp_path / "cache")
+    path = tmp_path / "A.safetensors"
+    path.write_bytes(b"a" * 64)
+    before = cache.file_digest(path)
+    stat = path.stat()
+    with open(path, "r+b") as handle:  # in place: the same inode
+        handle.write(b"b" * 64)
+    os.utime(path, ns=(stat.st_atime_ns, stat.st_mtime_ns))
+    after = path.stat()
+    assert (after.st_ino, after.st_size, after.st_mtime_ns) == (stat.st_ino, stat.st_size, stat.st_mtime_ns)
+    assert cache.file_digest(path) == hashlib.sha256(b"b" * 64).hexdigest() != before

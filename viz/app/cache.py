@@ -76,12 +76,16 @@ class TraceCache:
     # ------------------------------------------------------------------------------------ keys
 
     def file_digest(self, path: str | Path) -> str:
-        """SHA-256 of a file's bytes, remembered while its inode, size and modification time stay."""
+        """SHA-256 of a file's bytes, remembered while its device, inode, size, modification and change
+        times all stay. The change time (ctime) is what catches a copy over the file that keeps its size
+        and restores its mtime (``cp`` + ``touch -r``): only the kernel sets it, on every write. What is
+        still trusted: that a file whose every one of these fields is unchanged has unchanged bytes."""
         from b23d import checkpoint
 
         path = Path(path)
         stat = path.stat()  # FileNotFoundError names the path
         memo = (str(path.resolve()), stat.st_dev, stat.st_ino, stat.st_size, stat.st_mtime_ns)
+        memo += (stat.st_ctime_ns,)
         with self._lock:
             if memo in self._digests:
                 return self._digests[memo]
