@@ -43,11 +43,13 @@ def test_a_compressed_checkpoint_is_refused_before_loading(bomb):
 
 
 def test_the_refusal_allocates_nothing_like_the_inflated_size(bomb):
+    # VmHWM: the child's own peak (ru_maxrss would include the forked parent's memory).
     code = (
-        "import resource, sys\nfrom b23d.checkpoint import load_checkpoint, CheckpointError\n"
-        "before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss\n"
+        "import sys\nfrom b23d.checkpoint import load_checkpoint, CheckpointError\n"
+        "hwm = lambda: int(next(l.split()[1] for l in open('/proc/self/status') if l.startswith('VmHWM')))\n"
+        "before = hwm()\n"
         "try:\n    load_checkpoint(sys.argv[1])\nexcept CheckpointError as e:\n    print(e)\n"
-        "print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - before)"
+        "print(hwm() - before)"
     )
     done = subprocess.run([sys.executable, "-c", code, str(bomb)], capture_output=True, text=True, check=True)
     message, grown_kib = done.stdout.strip().splitlines()

@@ -38,11 +38,12 @@ def test_a_header_claiming_fifty_million_vertices_is_refused_before_allocating(t
     header += b"property float x\nproperty float y\nproperty float z\nend_header\n"
     path.write_bytes(header + bytes(242 - len(header)))
     assert path.stat().st_size == 242
-    # In a child process, so that its peak memory is its own: the refusal comes before Open3D allocates.
+    # In a child process, so that its peak memory is its own (VmHWM of its own address space: ru_maxrss
+    # would include the forked parent's): the refusal comes before Open3D allocates.
     code = (
-        "import resource, sys; from pathlib import Path; from b23d.data.user_pair import read_cloud\n"
+        "import sys; from pathlib import Path; from b23d.data.user_pair import read_cloud\n"
         "try:\n    read_cloud(Path(sys.argv[1]))\nexcept ValueError as e:\n    print(e)\n"
-        "print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)"
+        "print(next(l.split()[1] for l in open('/proc/self/status') if l.startswith('VmHWM')))"
     )
     done = subprocess.run([sys.executable, "-c", code, str(path)], capture_output=True, text=True, check=True)
     message, peak_kib = done.stdout.strip().splitlines()
