@@ -461,7 +461,8 @@ def make_output(
 @pytest.fixture(scope="module")
 def config():
     # gamma 10: the standalone UHMM below starts at zero entropy, so L_sig is positive and testable.
-    return get_config("synth-small", uhmm__gamma=10.0)
+    # The paper's four-term total: synth-small's in-patch term (weight 1 in the preset) off here.
+    return get_config("synth-small", uhmm__gamma=10.0, loss__fine_patch_weight=0.0)
 
 
 def test_total_loss_smoke_and_gradients(config):
@@ -514,6 +515,8 @@ def test_fine_patch_term_is_measured_at_weight_zero_and_added_when_weighted(conf
     generator = lambda: torch.Generator().manual_seed(0)  # noqa: E731
     paper = B23DLoss(config)(output, sample, targets, generator())
     assert config.loss.fine_patch_weight == 0.0
+    assert get_config("synth-small").loss.fine_patch_weight == 1.0  # the preset's recipe-study departure
+    assert get_config("paper-7scenes").loss.fine_patch_weight == 0.0  # the paper presets: the paper's loss
     assert not paper.fine_patch.requires_grad and float(paper.fine_patch) > 0
     assert 0.0 <= paper.fine_patch_recall <= 1.0
     assert float(paper.total) == pytest.approx(float(paper.coarse + paper.fine + paper.sigma + paper.domain))
