@@ -577,7 +577,7 @@ def _synth_small() -> ModelConfig:
         # (2) negative margin and optimum 2.0 on the squared distance instead of 1.4: at initialisation
         # (cosine ~0, squared distance ~2) and in the collapse every negative lay beyond 1.4, so only the
         # positives pulled (fine IR 0.015 -> 0.035 against 0.019). With the clipping of train.OPTIM_PRESETS,
-        # fine IR 0.061 (b + e + f), the best of the eleven variants measured.
+        # fine IR 0.061 (b + e + f), the best of the eight variants measured.
         loss=LossConfig(
             overlap_radius_2d=4.0,
             fine_positive_radius_2d=4.0,
