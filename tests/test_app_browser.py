@@ -137,7 +137,7 @@ def test_two_tabs_keep_their_own_views(served, browser, tmp_path):
         assert changed(seen_two, again_two) < 0.002, "the second tab's view changed with the first's"
         assert changed(seen_one, again_two) > 0.002, "both tabs show the same picture"
         # One model run served both tabs: the shared results hold one trace per (checkpoint, pair).
-        assert set(app.results.geometries) >= {(0, 0), (1, 0)}
+        assert {(app.results.content(c), 0) for c in (0, 1)} <= set(app.results.geometries)
     finally:
         first.close()
         second.close()

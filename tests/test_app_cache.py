@@ -172,3 +172,46 @@ def test_a_same_size_copy_with_the_old_mtime_gets_a_new_digest(tmp_path):
     after = path.stat()
     assert (after.st_ino, after.st_size, after.st_mtime_ns) == (stat.st_ino, stat.st_size, stat.st_mtime_ns)
     assert cache.file_digest(path) == hashlib.sha256(b"b" * 64).hexdigest() != before
+
+
+def test_the_app_files_results_by_content_so_a_replaced_checkpoint_shows_no_old_figure(demo_assets, tmp_path):
+    """`cp other.safetensors A.safetensors` while the app runs: no tab gets A's old trace, and the demo-set
+    row never mixes pairs of the old and the new weights."""
+    assets = tmp_path / "assets"
+    shutil.copytree(demo_assets, assets)
+    app = App(read_manifest(assets), options(tmp_path))
+    try:
+        view = app.local_session()
+        assert app.wait_idle(120) and view.shown[0].geometry is not None
+        old_scores = view.shown[0].geometry.trace.output.uhmm.scores
+        with app.lock:
+            app.results.request_demo(0)
+        assert app.wait_idle(240)
+        demo = len(app.results.demo_pairs)
+        assert app.results.demo_summaries()[0][2] == demo
+
+        _replace(assets / f"{GOOD}.safetensors", assets / f"{OTHER}.safetensors")
+        with app.lock:
+            assert app.results.geometry(0, 0) is None  # what a new tab asks for: not the old weights'
+            assert app.results.demo_summaries()[0][2] == 0  # no old pair counted under the new weights
+        view.controls.pair.value = app.results.pairs[1].label
+        assert app.wait_idle(120)
+        view.controls.pair.value = app.results.pairs[0].label  # back on a pair shown before the copy
+        assert app.wait_idle(120)
+        expected = app.jobs.trace(1, 0)  # OTHER under its own name: the bytes checkpoint 0 now holds
+        shown = view.shown[0].geometry.trace.output.uhmm.scores
+        np.testing.assert_array_equal(shown, expected.output.uhmm.scores)
+        assert not np.array_equal(shown, old_scores)
+
+        with app.lock:
+            app.results.request_demo(0)
+        assert app.wait_idle(240)
+        name, summary, done, failed, total = app.results.demo_summaries()[0]
+        assert (done, failed, total) == (demo, 0, demo)
+        from b23d.metrics import PairMetrics, aggregate
+
+        rows = [app.jobs.metrics(1, p)[1:] for p in app.results.demo_pairs]
+        expected_mean = aggregate((scene, PairMetrics(**m)) for scene, m in rows).mean.inlier_ratio
+        assert summary.mean.inlier_ratio == pytest.approx(expected_mean)
+    finally:
+        app.close()

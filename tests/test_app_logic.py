@@ -395,7 +395,7 @@ def test_demo_set_metrics_aggregate_every_pair(app, view):
     with app.lock:
         app.results.request_demo(0)
     assert app.wait_idle(180)
-    per_pair = [app.jobs.metrics(0, p) for p in range(len(app.results.pairs))]  # from the cache now
+    per_pair = [app.jobs.metrics(0, p)[1:] for p in range(len(app.results.pairs))]  # from the cache now
     expected = aggregate((scene, PairMetrics(**metrics)) for scene, metrics in per_pair)
     content = view.panels.metrics.demo.content
     row = next(line for line in content.splitlines() if line.startswith(f"| {GOOD} "))

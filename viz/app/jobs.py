@@ -112,35 +112,49 @@ class Jobs:
 
         Raises what reading the checkpoint or the pair raises (one line naming the file).
         """
+        return self.content_trace(checkpoint, pair, progress, defer_save)[1]
+
+    def content_trace(
+        self,
+        checkpoint: int,
+        pair: int,
+        progress: Progress | None = None,
+        defer_save: Callable[[Callable[[], None]], None] | None = None,
+    ):
+        """(digest of the checkpoint bytes it ran, :meth:`trace`): the app files results under the digest,
+        so a file replaced while the job ran is never shown under its new content."""
         progress = progress or _no_progress
         source = self.sources.checkpoints[checkpoint]
-        cached = self.cache.load(self._key(self._digest(source), pair))
+        digest = self._digest(source)
+        cached = self.cache.load(self._key(digest, pair))
         if cached is not None:
             progress(1.0, "from the cache")
-            return cached
-        trace, key = self._run(source, pair, progress)
+            return digest, cached
+        trace, digest, key = self._run(source, pair, progress)
         save = functools.partial(self.cache.save, key, trace)
         if defer_save is None:
             save()
         else:
             defer_save(save)
         progress(1.0, "done")
-        return trace
+        return digest, trace
 
-    def metrics(self, checkpoint: int, pair: int, progress: Progress | None = None) -> tuple[str, dict]:
-        """(scene name, metrics) of ``pair`` under ``checkpoint`` for the demo-set table: from the cache,
-        else computed (then only the metrics are kept, not the trace)."""
+    def metrics(self, checkpoint: int, pair: int, progress: Progress | None = None) -> tuple[str, str, dict]:
+        """(checkpoint digest, scene name, metrics) of ``pair`` under ``checkpoint`` for the demo-set table:
+        from the cache, else computed (then only the metrics are kept, not the trace)."""
         progress = progress or _no_progress
         source = self.sources.checkpoints[checkpoint]
-        cached = self.cache.load_metrics(self._key(self._digest(source), pair))
+        digest = self._digest(source)
+        cached = self.cache.load_metrics(self._key(digest, pair))
         if cached is not None:
-            return cached
-        trace, key = self._run(source, pair, progress)
+            return digest, *cached
+        trace, digest, key = self._run(source, pair, progress)
         self.cache.save_metrics(key, trace.sample.scene_name, trace.metrics)
-        return trace.sample.scene_name, dict(trace.metrics)
+        return digest, trace.sample.scene_name, dict(trace.metrics)
 
     def _run(self, source: CheckpointSource, pair: int, progress: Progress):
-        """Probe ``pair`` under ``source``; returns the trace and the key of the bytes it came from."""
+        """Probe ``pair`` under ``source``; returns the trace, the digest of the bytes it came from and
+        their cache key."""
         self._configure()
         from viz.trace.probe import Probe
         from viz.trace.stages import MODEL_STAGES
@@ -153,7 +167,7 @@ class Jobs:
             probe.run(sample)
             progress(0.9, "ground-truth correctness and metrics")
             trace = probe.trace(checkpoint=source.name, step=loaded.step)
-        return trace, self._key(digest, pair)
+        return trace, digest, self._key(digest, pair)
 
     def _sample(self, config, pair: int):
         """Pair ``pair`` prepared for a model built with ``config``."""

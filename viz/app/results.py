@@ -5,10 +5,19 @@ A session asks for a (checkpoint, pair) trace; the first request submits one job
 ones (from any tab) wait on the same job. When a result arrives every session is told and draws it if it
 still shows that pair; errors are remembered so a pair that cannot run is not retried. All methods run
 under the app's lock (callbacks come from viser's thread pool and from the worker's thread).
+
+Every result is filed under the content digest of the checkpoint bytes it ran (traces, demo-set metrics,
+gaps, errors), never under the checkpoint's place in the list: a file replaced on disk is another content,
+so a tab never shows the old weights' figures for it, nor mixes the two in the demo-set row. Sessions still
+ask by checkpoint index; :meth:`SharedResults.content` maps an index to its file's digest now, which is one
+``stat`` while every field of it (device, inode, size, mtime, ctime) stays and a rehash when any changes
+(:meth:`viz.app.cache.TraceCache.file_digest`). The trust that remains: a file whose stat is unchanged in
+every field, ctime included, has unchanged bytes (only the kernel sets ctime, on every write).
 """
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
 import threading
 from collections import OrderedDict
@@ -63,11 +72,13 @@ class SharedResults:
         self.pairs: list[PairEntry] = []
         self.pairs_error: str | None = None
         self.demo_pairs: list[int] = []  # the pairs the demo-set metrics cover
-        self.geometries: OrderedDict[tuple[int, int], TraceGeometry] = OrderedDict()
-        self.errors: dict[tuple[int, int], str] = {}
-        self.demo: dict[int, dict[int, tuple[str, dict]]] = {}  # checkpoint -> pair -> (scene, metrics)
-        self.gap: dict[int, Any] = {}
-        self.gap_errors: dict[int, str] = {}
+        # All by content (:meth:`content`): (content, pair) / content -> ...
+        self.geometries: OrderedDict[tuple[str, int], TraceGeometry] = OrderedDict()
+        self._errors: dict[tuple[str, int], str] = {}
+        self.demo: dict[str, dict[int, tuple[str, dict]]] = {}  # content -> pair -> (scene, metrics)
+        self._gap: dict[str, Any] = {}
+        self._gap_errors: dict[str, str] = {}
+        self._gap_refused: str | None = None  # why no checkpoint has a gap (your own pairs)
         self._requests: dict[tuple, Future] = {}
         self.first_ready = threading.Event()  # set once a trace is ready to draw
         self._saves = itertools.count()
@@ -89,7 +100,7 @@ class SharedResults:
                 self.pairs = future.result()
                 if self.user_pairs:
                     # Your own pairs are not a demo set, and the modality gap pools a prepared split.
-                    self.gap_errors = dict.fromkeys(range(len(self.names)), USER_PAIRS_GAP)
+                    self._gap_refused = USER_PAIRS_GAP
                 else:
                     self.demo_pairs = pair_indices(len(self.pairs), self._demo_pairs_wanted)
             except Exception as error:  # noqa: BLE001 - shown in every session
@@ -112,22 +123,62 @@ class SharedResults:
             return f"{len(self.pairs)} pair(s) of your own."
         return f"{len(self.pairs)} pairs in {self.jobs.sources.describe}."
 
+    # ---------------------------------------------------------------------------------- content
+
+    def content(self, checkpoint: int) -> str:
+        """The key ``checkpoint``'s results are filed under: its file's SHA-256 now, or ``"missing:<index>"``
+        while the file cannot be read (its errors stay its own, and a file that appears is run)."""
+        try:
+            return self.jobs.cache.file_digest(self.jobs.sources.checkpoints[checkpoint].path)
+        except OSError:
+            return f"missing:{checkpoint}"
+
+    def _indices(self, content: str) -> list[int]:
+        """The checkpoints whose files hold ``content`` now (one file may be listed twice)."""
+        return [i for i in range(len(self.names)) if self.content(i) == content]
+
+    @property
+    def errors(self) -> dict[tuple[int, int], str]:
+        """(checkpoint, pair) -> why it could not run, for the checkpoints' contents now."""
+        contents = [self.content(i) for i in range(len(self.names))]
+        return {(i, p): m for (c, p), m in self._errors.items() for i, now in enumerate(contents) if now == c}
+
+    @property
+    def gap(self) -> dict[int, Any]:
+        """checkpoint -> :class:`viz.analysis.gap.GapResult` of its content now."""
+        return {i: self._gap[c] for i in range(len(self.names)) if (c := self.content(i)) in self._gap}
+
+    @property
+    def gap_errors(self) -> dict[int, str]:
+        """checkpoint -> why its content has no gap."""
+        if self._gap_refused is not None:
+            return dict.fromkeys(range(len(self.names)), self._gap_refused)
+        contents = {i: self.content(i) for i in range(len(self.names))}
+        return {i: self._gap_errors[c] for i, c in contents.items() if c in self._gap_errors}
+
     # ----------------------------------------------------------------------------------- traces
 
     def geometry(self, checkpoint: int, pair: int) -> TraceGeometry | None:
-        geometry = self.geometries.get((checkpoint, pair))
+        """The drawing-ready trace of the checkpoint's content now, None until it is computed."""
+        key = (self.content(checkpoint), pair)
+        geometry = self.geometries.get(key)
         if geometry is not None:
-            self.geometries.move_to_end((checkpoint, pair))
+            self.geometries.move_to_end(key)
         return geometry
+
+    def is_current(self, checkpoint: int, geometry: TraceGeometry) -> bool:
+        """Whether ``geometry`` ran the bytes ``checkpoint``'s file holds now (False once it is replaced)."""
+        return geometry.sha256 == self.content(checkpoint)
 
     def request_trace(self, checkpoint: int, pair: int) -> None:
         """Compute (or read from the cache) the trace of (checkpoint, pair) for whoever shows it."""
+        content = self.content(checkpoint)
         self._submit_once(
-            ("trace", checkpoint, pair),
+            ("trace", content, pair),
             f"{self.names[checkpoint]}, pair {pair}",
-            lambda progress: self.jobs.trace(checkpoint, pair, progress, defer_save=self._save_later),
+            lambda progress: self.jobs.content_trace(checkpoint, pair, progress, defer_save=self._save_later),
             INTERACTIVE,
-            lambda future: self._trace_done(checkpoint, pair, future),
+            lambda future: self._trace_done(checkpoint, content, pair, future),
         )
         self.reprioritize()
 
@@ -144,32 +195,40 @@ class SharedResults:
     def reprioritize(self) -> None:
         """Waiting traces no session shows any more fall behind the ones on screen."""
         wanted = set().union(*(listener.wanted() for listener in self.listeners))
-        keys = {("trace", c, p) for c, p in wanted}
+        keys = {("trace", self.content(c), p) for c, p in wanted}
         self.worker.reprioritize(lambda k: k is not None and k[0] == "trace" and k not in keys, BACKGROUND)
         self.worker.reprioritize(lambda k: k is not None and k in keys, INTERACTIVE)
 
-    def _trace_done(self, checkpoint: int, pair: int, future: Future) -> None:
+    def _trace_done(self, checkpoint: int, requested: str, pair: int, future: Future) -> None:
         if future.cancelled():
             return
         geometry = error = None
+        content = requested
         try:
             # Drawing-ready geometry is built before taking the lock: the GUI stays responsive meanwhile.
-            geometry = TraceGeometry.from_trace(future.result())
+            content, trace = future.result()
+            geometry = dataclasses.replace(TraceGeometry.from_trace(trace), sha256=content)
         except Exception as caught:  # noqa: BLE001 - shown in the GUI
             error = caught
         with self.lock:
-            self._requests.pop(("trace", checkpoint, pair), None)
+            self._requests.pop(("trace", requested, pair), None)
             if error is not None:
-                self.errors[(checkpoint, pair)] = f"{self.names[checkpoint]}, pair {pair}: {one_line(error)}"
+                self._errors[(content, pair)] = f"{self.names[checkpoint]}, pair {pair}: {one_line(error)}"
             else:
                 trace = geometry.trace
-                self.demo.setdefault(checkpoint, {})[pair] = (trace.sample.scene_name, dict(trace.metrics))
-                self.geometries[(checkpoint, pair)] = geometry
+                self.demo.setdefault(content, {})[pair] = (trace.sample.scene_name, dict(trace.metrics))
+                self.geometries[(content, pair)] = geometry
                 while len(self.geometries) > GEOMETRIES_KEPT:
                     self.geometries.popitem(last=False)
                 self.first_ready.set()
+            indices = self._indices(content)
+            if checkpoint not in indices and self.content(checkpoint) != content:
+                # The file was replaced while the job ran: what was computed is not its content now.
+                if (checkpoint, pair) in set().union(*(listener.wanted() for listener in self.listeners)):
+                    self.request_trace(checkpoint, pair)
             for listener in list(self.listeners):
-                listener.trace_arrived(checkpoint, pair)
+                for index in indices:
+                    listener.trace_arrived(index, pair)
                 listener.metrics_changed()
 
     # ------------------------------------------------------------------------------- background
@@ -188,52 +247,59 @@ class SharedResults:
 
     def request_demo(self, checkpoint: int) -> None:
         """Run ``checkpoint`` on the demo pairs in the background, for the demo-set metrics."""
-        done = self.demo.get(checkpoint, {})
+        content = self.content(checkpoint)
+        done = self.demo.get(content, {})
         for pair in self.demo_pairs:
-            if pair not in done and (checkpoint, pair) not in self.errors:
+            if pair not in done and (content, pair) not in self._errors:
                 self._submit_once(
-                    ("metrics", checkpoint, pair),
+                    ("metrics", content, pair),
                     f"{self.names[checkpoint]}, pair {pair} (demo set)",
                     lambda progress, pair=pair: self.jobs.metrics(checkpoint, pair, progress),
                     BACKGROUND,
-                    lambda future, pair=pair: self._metrics_done(checkpoint, pair, future),
+                    lambda future, pair=pair: self._metrics_done(checkpoint, content, pair, future),
                 )
 
-    def _metrics_done(self, checkpoint: int, pair: int, future: Future) -> None:
+    def _metrics_done(self, checkpoint: int, requested: str, pair: int, future: Future) -> None:
         if future.cancelled():
             return
         with self.lock:
-            self._requests.pop(("metrics", checkpoint, pair), None)
+            self._requests.pop(("metrics", requested, pair), None)
             error = future.exception()
             if error is not None:
-                self.errors[(checkpoint, pair)] = f"{self.names[checkpoint]}, pair {pair}: {one_line(error)}"
+                message = f"{self.names[checkpoint]}, pair {pair}: {one_line(error)}"
+                self._errors[(requested, pair)] = message
             else:
-                self.demo.setdefault(checkpoint, {})[pair] = future.result()
+                content, scene, metrics = future.result()  # content: the bytes it ran
+                self.demo.setdefault(content, {})[pair] = (scene, metrics)
             for listener in list(self.listeners):
                 listener.metrics_changed()
 
     def request_gap(self, checkpoint: int) -> None:
         """Compute (or read from the cache) the modality gap of ``checkpoint`` in the background."""
-        if checkpoint in self.gap or checkpoint in self.gap_errors:
+        content = self.content(checkpoint)
+        if content in self._gap or content in self._gap_errors or self._gap_refused is not None:
             return
         self._submit_once(
-            ("gap", checkpoint),
+            ("gap", content),
             f"modality gap of {self.names[checkpoint]}",
             lambda progress: self.jobs.gap(checkpoint, progress),
             BACKGROUND,
-            lambda future: self._gap_done(checkpoint, future),
+            lambda future: self._gap_done(checkpoint, content, future),
         )
 
-    def _gap_done(self, checkpoint: int, future: Future) -> None:
+    def _gap_done(self, checkpoint: int, requested: str, future: Future) -> None:
         if future.cancelled():
             return
         with self.lock:
-            self._requests.pop(("gap", checkpoint), None)
+            self._requests.pop(("gap", requested), None)
             error = future.exception()
             if error is not None:
-                self.gap_errors[checkpoint] = one_line(error)
+                self._gap_errors[requested] = one_line(error)
             else:
-                self.gap[checkpoint] = future.result()
+                result = future.result()
+                self._gap[result.sha256] = result  # the bytes the model was built from
+                if result.sha256 != requested:  # replaced while it ran: measure what the file holds now
+                    self.request_gap(checkpoint)
             for listener in list(self.listeners):
                 listener.gap_changed()
 
@@ -244,8 +310,9 @@ class SharedResults:
         demo = set(self.demo_pairs)
         summaries = []
         for checkpoint, name in enumerate(self.names):
-            done = {p: m for p, m in self.demo.get(checkpoint, {}).items() if p in demo}
-            failed = sum(1 for c, p in self.errors if c == checkpoint and p in demo)
+            content = self.content(checkpoint)
+            done = {p: m for p, m in self.demo.get(content, {}).items() if p in demo}
+            failed = sum(1 for c, p in self._errors if c == content and p in demo)
             summary = demo_summary(done.values()) if done else None
             summaries.append((name, summary, len(done), failed, len(demo)))
         return summaries

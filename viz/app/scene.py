@@ -92,6 +92,7 @@ class TraceGeometry:
     extent: np.ndarray  # (3,) their bounding-box size (1st to 99th percentile of the points)
     point_size: float  # world units, from the fragment's density
     node_scores: np.ndarray  # (M,) best final similarity per node, NaN for invalid nodes
+    sha256: str = ""  # the content digest of the checkpoint the trace ran, once the app files it
 
     @classmethod
     def from_trace(cls, trace: Trace) -> TraceGeometry:

@@ -302,7 +302,8 @@ class Session:
             return
         geometry = self.results.geometry(checkpoint, pair)
         for slot, shown in enumerate(self.shown):
-            if shown.checkpoint == checkpoint and shown.pair == pair and shown.geometry is None:
+            stale = shown.geometry is None or not self.results.is_current(checkpoint, shown.geometry)
+            if shown.checkpoint == checkpoint and shown.pair == pair and stale:
                 self._draw(slot, geometry)
         self._place_scenes()
 
@@ -355,7 +356,12 @@ class Session:
                 continue
             checkpoint, pair = slots[slot], self.state.pair
             shown = self.shown[slot]
-            if shown.checkpoint == checkpoint and shown.pair == pair and shown.geometry is not None:
+            if (
+                shown.checkpoint == checkpoint
+                and shown.pair == pair
+                and shown.geometry is not None
+                and self.results.is_current(checkpoint, shown.geometry)  # not a file replaced since
+            ):
                 continue
             geometry = self.results.geometry(checkpoint, pair)
             if geometry is not None:
