@@ -64,13 +64,28 @@ def patch_recall(pixel_features, point_features, fine, candidates, loss) -> tupl
     return recall, chance
 
 
+def fine_diagnostics(
+    sample, output, loss, *, seed: int = 0
+) -> tuple[CollapseMeter, tuple[float, float] | None]:
+    """One pair's fine :class:`~b23d.collapse.CollapseMeter` and in-patch (recall, chance)
+    (:func:`patch_recall`) of the model's ``output`` for ``sample``; ``loss``: the radii."""
+    from b23d.losses.targets import build_fine_targets, build_patch_candidates
+
+    fine = build_fine_targets(sample, output.points, radius_3d=loss.fine_positive_radius_3d)
+    pixel_features = output.backbone.image_fine[0].flatten(1).T  # (H*W, C)
+    point_features = output.backbone.point_fine  # (N, C)
+    meter = collapse_meter(pixel_features, point_features, fine.flat_pixels, fine.point_indices, seed=seed)
+    candidates = build_patch_candidates(sample, output.points, output.point_patches, fine)
+    return meter, patch_recall(pixel_features, point_features, fine, candidates, loss)
+
+
 def measure_checkpoint(
     checkpoint: str | Path, data: str | Path, split: str = "val", pair_every: int = 1
 ) -> CurvePoint:
     """The :class:`CurvePoint` of ``checkpoint`` on every ``pair_every``-th pair of ``data``'s ``split``."""
     from b23d.checkpoint import model_from_checkpoint
     from b23d.data import PairDataset
-    from b23d.losses.targets import build_fine_targets, build_patch_candidates, output_patch_targets
+    from b23d.losses.targets import output_patch_targets
     from b23d.metrics import aggregate, evaluate_output
 
     if pair_every < 1:
@@ -89,14 +104,8 @@ def measure_checkpoint(
         output = model.predict(sample)
         patch_targets = output_patch_targets(sample, output, loss)
         per_pair.append((sample.scene_name, evaluate_output(sample, output, patch_targets=patch_targets)))
-        fine = build_fine_targets(sample, output.points, radius_3d=loss.fine_positive_radius_3d)
-        pixel_features = output.backbone.image_fine[0].flatten(1).T  # (H*W, C)
-        point_features = output.backbone.point_fine  # (N, C)
-        meters.append(
-            collapse_meter(pixel_features, point_features, fine.flat_pixels, fine.point_indices, seed=index)
-        )
-        candidates = build_patch_candidates(sample, output.points, output.point_patches, fine)
-        choice = patch_recall(pixel_features, point_features, fine, candidates, loss)
+        meter, choice = fine_diagnostics(sample, output, loss, seed=index)
+        meters.append(meter)
         if choice is not None:
             recalls.append(choice[0])
             chances.append(choice[1])
@@ -113,4 +122,4 @@ def measure_checkpoint(
     )
 
 
-__all__ = ["CurvePoint", "measure_checkpoint", "patch_recall"]
+__all__ = ["CurvePoint", "fine_diagnostics", "measure_checkpoint", "patch_recall"]

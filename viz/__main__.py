@@ -1,8 +1,8 @@
-"""``python -m viz``: the debugger's command line (record, gap, atlas, serve).
+"""``python -m viz``: the debugger's command line (record, gap, atlas, serve, timeline).
 
 Like ``b23d``, each sub-command is a module of :mod:`viz.cli` exposing ``add_arguments(parser)`` and
-``main(args) -> int``, imported only when chosen. A new command (``viz timeline``, watching a training
-run, is the next) gets its module in :mod:`viz.cli` and its line here.
+``main(args) -> int``, imported only when chosen. A new command gets its module in :mod:`viz.cli` and its
+line here.
 """
 
 from __future__ import annotations
@@ -19,6 +19,10 @@ COMMANDS: dict[str, tuple[str, str]] = {
         "failure atlas: where each pair first fails, what a second checkpoint changed",
     ),
     "serve": ("viz.cli.serve", "open recordings in the browser viewer, on 127.0.0.1 only"),
+    "timeline": (
+        "viz.cli.timeline",
+        "a training run's checkpoints measured on the same pairs: curves over steps",
+    ),
 }
 
 

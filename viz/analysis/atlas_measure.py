@@ -23,6 +23,7 @@ if TYPE_CHECKING:
     from b23d.config import ModelConfig
     from b23d.data.sample import PairSample
     from b23d.model.outputs import B23DOutput
+    from viz.trace.correctness import MatchCorrectness
 
 ATLAS_VERSION = 1  # of the per-pair cache files and the JSON; bump when a measurement changes
 
@@ -130,11 +131,14 @@ def match_variances(output: B23DOutput) -> tuple[np.ndarray, np.ndarray] | None:
     return variance, scales
 
 
-def measure_pair(sample: PairSample, output: B23DOutput, config: ModelConfig) -> PairMeasurement:
-    """The atlas's measurement of one pair from the model's ``output`` and the sample's ground truth."""
+def measure_pair(
+    sample: PairSample, output: B23DOutput, config: ModelConfig, judged: MatchCorrectness | None = None
+) -> PairMeasurement:
+    """The atlas's measurement of one pair from the model's ``output`` and the sample's ground truth;
+    ``judged``: :func:`viz.trace.correctness.evaluate_matches` of them, when the caller has it already."""
     from viz.trace.correctness import evaluate_matches
 
-    judged = evaluate_matches(sample, output, config)
+    judged = judged or evaluate_matches(sample, output, config)
     metrics = judged.metrics
     layout = output.layout
     targets = judged.patch_targets

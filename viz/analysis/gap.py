@@ -101,11 +101,10 @@ def collect_features(model: torch.nn.Module, samples) -> tuple[np.ndarray, np.nd
     return np.concatenate(image), np.concatenate(points)
 
 
-def embed(image: np.ndarray, points: np.ndarray, settings: GapSettings) -> tuple[np.ndarray, np.ndarray, Any]:
-    """Subsample both sets, then their MMD and joint t-SNE. Returns (embedding, modality, MMDResult)."""
-    from sklearn.manifold import TSNE
-    from threadpoolctl import threadpool_limits
-
+def subsample_features(
+    image: np.ndarray, points: np.ndarray, settings: GapSettings
+) -> tuple[np.ndarray, np.ndarray]:
+    """At most ``settings.max_per_modality`` rows of each, drawn with ``settings.seed`` (the MMD's input)."""
     rng = np.random.default_rng(settings.seed)
 
     def subsample(x: np.ndarray) -> np.ndarray:
@@ -113,7 +112,15 @@ def embed(image: np.ndarray, points: np.ndarray, settings: GapSettings) -> tuple
             return x
         return x[np.sort(rng.choice(len(x), settings.max_per_modality, replace=False))]
 
-    image, points = subsample(image), subsample(points)
+    return subsample(image), subsample(points)
+
+
+def embed(image: np.ndarray, points: np.ndarray, settings: GapSettings) -> tuple[np.ndarray, np.ndarray, Any]:
+    """Subsample both sets, then their MMD and joint t-SNE. Returns (embedding, modality, MMDResult)."""
+    from sklearn.manifold import TSNE
+    from threadpoolctl import threadpool_limits
+
+    image, points = subsample_features(image, points, settings)
     mmd = mmd2_unbiased(image, points)
     both = np.concatenate([image, points]).astype(np.float64)
     perplexity = min(settings.perplexity, (len(both) - 1) / 3.0)
@@ -252,5 +259,6 @@ __all__ = [
     "default_cache_dir",
     "embed",
     "pair_indices",
+    "subsample_features",
     "write_json",
 ]
