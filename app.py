@@ -8,6 +8,11 @@ Your own photo, scan and intrinsics (ground truth optional; repeat the flags, or
 
     python app.py --image photo.jpg --cloud scan.ply --intrinsics K.txt --checkpoints trained.safetensors
 
+Watch a training run (repeat --run for several, e.g. full and BL): its checkpoints, new ones appearing as
+they are written, and a Run tab of curves over steps (the pairs: --data, else the run's own, val split):
+
+    python app.py --run runs/synth-bench/full --run runs/synth-bench/BL
+
 --depth D.png and --gt POSE.txt add ground truth to a pair. A --pairs LIST file holds one pair a line,
 IMAGE CLOUD INTRINSICS [DEPTH|-] [GT] (paths relative to the list; '-': no depth).
 
@@ -37,7 +42,13 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument(
         "--checkpoints", nargs="+", metavar="PATH", help=".pt / .safetensors files or globs (quote them)"
     )
-    parser.add_argument("--split", help="split of --data to list (default: the manifest's, else test)")
+    parser.add_argument(
+        "--run", action="append", type=Path, default=[], metavar="RUN_DIR",
+        help="a b23d train --out folder to follow (repeatable): its checkpoints and a Run tab",
+    )  # fmt: skip
+    parser.add_argument(
+        "--split", help="split of --data to list (default: the manifest's, with --run val, else test)"
+    )
     parser.add_argument("--host", default=LOOPBACK, help="address to listen on (default: loopback only)")
     parser.add_argument("--port", type=int, default=8080, help="taken: the next free one is used")
     parser.add_argument(
@@ -71,7 +82,12 @@ def main(argv: list[str] | None = None) -> int:
             for note in check_user_pair(pair):
                 print(f"app.py: note: {note}", file=sys.stderr)
         sources = resolve_sources(
-            args.assets, data=args.data, checkpoints=args.checkpoints, split=args.split, user_pairs=user_pairs
+            args.assets,
+            data=args.data,
+            checkpoints=args.checkpoints,
+            split=args.split,
+            user_pairs=user_pairs,
+            runs=args.run,
         )
         options = from_args(AppOptions, args, background=not args.no_background)
     except (OSError, ValueError) as error:

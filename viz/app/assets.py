@@ -53,6 +53,7 @@ class Sources:
     manifest: Path | None = None  # where they came from, None: the command line
     user_pairs: tuple[UserPairFiles, ...] = ()  # a user's own pairs, shown instead of ``data``
     default: str | None = None  # the manifest's "default": the checkpoint a new tab opens on
+    runs: tuple[Path, ...] = ()  # training run folders the app follows (``--run``): new checkpoints appear
 
     @property
     def default_checkpoint(self) -> int:
@@ -133,6 +134,40 @@ def checkpoint_name(path: Path) -> str:
     return path.stem
 
 
+def run_checkpoint_sources(run: Path) -> list[CheckpointSource]:
+    """The checkpoints of a ``b23d train --out`` folder, by step, named "<run>/step-<n>" with their step
+    and the run's ablation (from its config.json, when readable)."""
+    from b23d.run_folder import checkpoint_files
+
+    ablation = _run_config(run).get("model", {}).get("ablation", "")
+    return [
+        CheckpointSource(checkpoint_name(path), path, ablation=str(ablation), step=step)
+        for step, path in checkpoint_files(run)
+    ]
+
+
+def _run_config(run: Path) -> dict:
+    try:
+        config = json.loads((run / "config.json").read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return {}
+    return config if isinstance(config, dict) else {}
+
+
+def _run_sources(runs: tuple[Path, ...]) -> tuple[tuple[CheckpointSource, ...], Path | None]:
+    """Every ``--run`` folder's checkpoints, and the data set the first run trained on (config.json)."""
+    entries: list[CheckpointSource] = []
+    data = None
+    for run in runs:
+        if not run.is_dir():
+            raise ValueError(f"--run {run}: not a folder")
+        entries.extend(run_checkpoint_sources(run))
+        trained_on = _run_config(run).get("train", {}).get("data")
+        if data is None and isinstance(trained_on, str) and Path(trained_on).is_dir():
+            data = Path(trained_on)
+    return tuple(entries), data
+
+
 def resolve_sources(
     assets: str | Path = DEFAULT_ASSETS,
     *,
@@ -140,13 +175,33 @@ def resolve_sources(
     checkpoints: list[str] | None = None,
     split: str | None = None,
     user_pairs: tuple[UserPairFiles, ...] | list[UserPairFiles] = (),
+    runs: tuple[Path, ...] | list[Path] = (),
 ) -> Sources:
     """The manifest in ``assets`` with the command line's ``--data`` / ``--checkpoints`` / ``--split`` on top,
     or ``user_pairs`` (then the manifest gives only the checkpoints, when ``checkpoints`` does not).
 
     Without a manifest, ``data`` (or ``user_pairs``) and ``checkpoints`` are required (FileNotFoundError
-    saying so).
+    saying so). ``runs`` (``--run``) lists the run folders' checkpoints (after ``checkpoints``) and the app
+    follows them; without ``data`` their pairs are the split of the data set the first run trained on.
     """
+    runs = tuple(Path(r) for r in runs)
+    if runs:
+        if user_pairs:
+            raise ValueError("--run and --image / --pairs: a run's timeline needs its prepared data (--data)")
+        entries, trained_on = _run_sources(runs)
+        if checkpoints:
+            listed = tuple(CheckpointSource(checkpoint_name(p), p) for p in expand_checkpoints(checkpoints))
+            entries = listed + entries
+        if not entries:
+            raise ValueError(f"--run {runs[0]}: no step-<n>.pt checkpoints yet in {runs[0] / 'checkpoints'}")
+        data = data if data is not None else trained_on
+        manifest = read_manifest(assets) if data is None else None
+        return Sources(
+            data=Path(data) if data is not None else manifest.data,
+            split=split or "val",
+            checkpoints=_unique_names(entries),
+            runs=runs,
+        )
     if user_pairs:
         if data is not None or split is not None:
             raise ValueError("--data / --split and --image / --pairs: give prepared data or your own pairs")
@@ -215,4 +270,5 @@ __all__ = [
     "expand_checkpoints",
     "read_manifest",
     "resolve_sources",
+    "run_checkpoint_sources",
 ]

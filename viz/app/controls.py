@@ -11,6 +11,7 @@ from typing import TYPE_CHECKING, Any
 
 from viz.app.atlas_tab import AtlasPanel
 from viz.app.panels import GapPanel, ImagePanel, MetricsPanel, ScorePanel, stage_markdown
+from viz.app.run_tab import RunPanel
 from viz.app.state import COLOR_MODES, COMPARE_LAYOUTS
 from viz.trace.stages import VIEW_MARKS, VIEW_STAGES
 
@@ -56,13 +57,14 @@ class Panels:
     gap: GapPanel
     metrics: MetricsPanel
     atlas: AtlasPanel
+    run: RunPanel | None = None  # only with followed runs (app.py --run)
 
 
 def build_gui(
-    gui: viser.GuiApi, names: list[str], checkpoint_text: str, first: int = 0
+    gui: viser.GuiApi, names: list[str], checkpoint_text: str, first: int = 0, runs: bool = False
 ) -> tuple[Controls, Panels]:
     """Controls for checkpoints ``names``, opened on ``names[first]`` (``checkpoint_text`` describes it),
-    and the panels."""
+    and the panels; ``runs``: the app follows run folders (a Run tab)."""
     gui.configure_theme(control_width="large", show_share_button=False)
     gui.add_markdown("**B2-3Dnet debugger**: one image / point-cloud pair, per checkpoint and stage.")
     status = gui.add_markdown("Starting...")
@@ -101,6 +103,10 @@ def build_gui(
         metrics = MetricsPanel(gui)
     with inspector.add_tab("Atlas"):
         atlas = AtlasPanel(gui)
+    run = None
+    if runs:
+        with inspector.add_tab("Run"):
+            run = RunPanel(gui)
     inspector.dock_left()
     inspector.set_width(INSPECTOR_WIDTH)
     gui.main_panel.dock_right()
@@ -109,7 +115,7 @@ def build_gui(
         stage_text, color, scale, look_through, reset_view, clear_selection, compare, compare_layout,
         compare_show, record, record_text,
     )  # fmt: skip
-    return controls, Panels(image, scores, gap, metrics, atlas)
+    return controls, Panels(image, scores, gap, metrics, atlas, run)
 
 
 __all__ = ["INSPECTOR_WIDTH", "NEXT", "NO_COMPARISON", "PREVIOUS", "Controls", "Panels", "build_gui"]

@@ -222,6 +222,34 @@ class Jobs:
         metadata = self.cache.file_digest(metadata_path(Path(self.sources.data), self.sources.split))
         return run_key(digest, Path(self.sources.data), self.sources.split, metadata, {})
 
+    # --------------------------------------------------------------------------------- timeline
+
+    def timeline_row(self, checkpoint: int, settings, cache, progress: Progress | None = None):
+        """The Run tab's :class:`viz.analysis.timeline.TimelineRow` of ``checkpoint``: from ``cache`` (a
+        :class:`viz.analysis.timeline.TimelineCache`, shared with ``python -m viz timeline``), else measured
+        with the model kept for the checkpoint's content and cached."""
+        progress = progress or _no_progress
+        from viz.analysis.timeline import measure_checkpoint
+
+        source = self.sources.checkpoints[checkpoint]
+        digest = self._digest(source)
+        if cache is not None and (hit := cache.load(digest)) is not None:
+            return hit
+        self._configure()
+        progress(0.05, f"loading {source.name}")
+        loaded = self._model(source)
+        row = measure_checkpoint(
+            source.path,
+            self.sources.data,
+            settings,
+            device=next(loaded[0].parameters()).device,
+            loaded=loaded,
+            progress=lambda done, total: progress(0.05 + 0.95 * done / total, f"pair {done} / {total}"),
+        )
+        if cache is not None:
+            cache.save(row)
+        return row
+
     # ------------------------------------------------------------------------------ modality gap
 
     def gap(self, checkpoint: int, progress: Progress | None = None):

@@ -24,9 +24,11 @@ from collections import OrderedDict
 from collections.abc import Callable
 from typing import TYPE_CHECKING, Any, Protocol
 
+from viz.analysis.timeline import TimelineSettings
 from viz.app.atlas_results import SharedAtlas
 from viz.app.jobs import Jobs, PairEntry
 from viz.app.scene import TraceGeometry
+from viz.app.timeline_results import SharedTimeline
 from viz.app.worker import BACKGROUND, INTERACTIVE, Worker, one_line
 
 if TYPE_CHECKING:
@@ -44,6 +46,7 @@ class Listener(Protocol):
     def metrics_changed(self) -> None: ...
     def gap_changed(self) -> None: ...
     def atlas_changed(self) -> None: ...
+    def run_changed(self) -> None: ...
     def wanted(self) -> set[tuple[int, int]]: ...
 
 
@@ -65,6 +68,7 @@ class SharedResults:
         *,
         demo_pairs: int,
         background: bool,
+        timeline: TimelineSettings | None = None,
     ) -> None:
         self.jobs, self.worker, self.names, self.lock = jobs, worker, names, lock
         self.background = background
@@ -84,6 +88,8 @@ class SharedResults:
         self._saves = itertools.count()
         self._demo_pairs_wanted = demo_pairs
         self.atlas = SharedAtlas(self)  # the Atlas tab's, per checkpoint content
+        self.gone: set[int] = set()  # checkpoints of a followed run whose files were deleted (unlisted)
+        self.timeline = SharedTimeline(self, timeline or TimelineSettings())  # the Run tab's rows
 
     # ------------------------------------------------------------------------------------ pairs
 
@@ -109,8 +115,22 @@ class SharedResults:
                 listener.pairs_loaded()
             if self.pairs:
                 # The first view every tab opens on, prepared before the first tab connects.
-                self.request_trace(0, 0)
-                self.queue_background(0, gap_all=True)
+                first = self.jobs.sources.default_checkpoint
+                self.request_trace(first, 0)
+                self.queue_background(first, gap_all=True)
+                self.timeline.request()
+
+    def checkpoints_changed(self) -> None:
+        """Checkpoints were listed or unlisted (a followed run): measure the new ones' Run-tab rows."""
+        if self.pairs:
+            self.timeline.request()
+        for listener in list(self.listeners):
+            listener.run_changed()
+
+    def listed(self, keep: tuple[int, ...] = ()) -> list[str]:
+        """The names the checkpoint choices offer: all but the unlisted, except those in ``keep`` (what a
+        tab shows stays choosable until it moves away)."""
+        return [n for i, n in enumerate(self.names) if i not in self.gone or i in keep]
 
     @property
     def user_pairs(self) -> bool:

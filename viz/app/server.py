@@ -13,6 +13,7 @@ pool and the worker's thread.
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import io
 import ipaddress
 import secrets
@@ -25,8 +26,10 @@ from pathlib import Path
 
 import viser
 
-from viz.app.assets import Sources
+from viz.analysis.timeline import TimelineSettings
+from viz.app.assets import CheckpointSource, Sources
 from viz.app.cache import DEFAULT_MAX_BYTES, TraceCache, default_cache_dir
+from viz.app.follow import POLL_SECONDS, RunFollower
 from viz.app.jobs import Jobs
 from viz.app.results import SharedResults
 from viz.app.session import Session
@@ -50,6 +53,8 @@ class AppOptions:
     demo_pairs: int = 100  # the demo-set metrics run on at most this many pairs, spread over the split
     gap_pairs: int = 8  # pairs pooled for the modality gap
     gap_points: int = 1000  # features per modality in the t-SNE / MMD
+    follow_seconds: float = POLL_SECONDS  # how often the --run folders are looked at
+    timeline_pairs: int = TimelineSettings.pairs  # pairs of each Run-tab row (viz timeline --pairs)
 
     def __post_init__(self) -> None:
         if not 0 <= self.port <= 65535:
@@ -121,11 +126,43 @@ class App:
             self.lock,
             demo_pairs=options.demo_pairs,
             background=options.background,
+            timeline=TimelineSettings(split=sources.split or "val", pairs=options.timeline_pairs),
         )
         self.first_ready = self.results.first_ready  # set once the first pair is ready to draw
         self.server.on_client_connect(self._on_connect)
         self.server.on_client_disconnect(self._on_disconnect)
         self.results.load_pairs()
+        self.follower = None
+        if sources.runs:
+            known = {c.path for c in sources.checkpoints}
+            self.follower = RunFollower(
+                sources.runs, self.runs_changed, known=known, interval=options.follow_seconds
+            ).start()
+
+    def runs_changed(self, ready: list[CheckpointSource], present: set[Path]) -> None:
+        """The run folders now hold ``present``; ``ready`` are new checkpoints to list (after the others,
+        so every index a tab holds stays valid). Checkpoints of a run that are no longer there are unlisted
+        (kept where a tab shows one), not forgotten: a file that comes back is the same entry again."""
+        with self.lock:
+            if ready:
+                listed = {c.path for c in self.sources.checkpoints}
+                new = tuple(c for c in ready if c.path not in listed)
+                sources = dataclasses.replace(self.sources, checkpoints=self.sources.checkpoints + new)
+                self.sources = self.jobs.sources = sources
+                self.names.extend(c.name for c in new)  # the list the results and the sessions share
+            runs = {run.resolve() for run in self.sources.runs}
+            gone = {
+                i
+                for i, c in enumerate(self.sources.checkpoints)
+                if c.path.parent.parent.resolve() in runs and c.path not in present
+            }
+            if not ready and gone == self.results.gone:
+                return
+            self.results.gone = gone
+            for session in list(self.sessions.values()):
+                session.sources = self.sources
+                session.checkpoints_changed()
+            self.results.checkpoints_changed()
 
     @property
     def url(self) -> str:
@@ -154,6 +191,8 @@ class App:
         return self.worker.wait_idle(timeout)
 
     def close(self) -> None:
+        if self.follower is not None:
+            self.follower.close()
         self.results.flush(timeout=30.0)  # traces computed but not yet written reach the cache
         self.worker.close(wait=True)
         with contextlib.redirect_stdout(io.StringIO()):
@@ -203,6 +242,7 @@ class App:
             if self.results.pairs or self.results.pairs_error:
                 session.pairs_loaded()
             session.gap_changed()
+            session.run_changed()
         return session
 
     def _on_worker_status(self, status: WorkerStatus) -> None:

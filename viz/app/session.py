@@ -83,7 +83,9 @@ class Session:
         host.scene.set_up_direction("-y")  # the cloud frame is a camera frame: y points down
         self.scenes = [CheckpointScene(host.scene, root, self._on_scene_click) for root in ("/a", "/b")]
         first = self.state.checkpoint
-        self.controls, self.panels = build_gui(host.gui, self.names, self._checkpoint_markdown(first), first)
+        self.controls, self.panels = build_gui(
+            host.gui, self.names, self._checkpoint_markdown(first), first, runs=bool(sources.runs)
+        )
         self._wire()
 
     # ================================================================================= wiring
@@ -104,6 +106,8 @@ class Session:
         c.compare_show.on_click(lambda event: self._guarded(self._on_compare_show, event.target.value))
         c.record.on_click(lambda _: self._guarded(self.write_recording))
         self.panels.atlas.wire(self._guarded, self.open_pair, self.request_atlas)
+        if self.panels.run is not None:
+            self.panels.run.wire(self._guarded, self.open_checkpoint)
 
     def _guarded(self, action: Callable, *args: Any) -> None:
         """Run a GUI action under the lock; an unexpected error becomes a message, not a dead app."""
@@ -139,6 +143,8 @@ class Session:
         self.results.queue_background(index)
         self.gap_changed()
         self.atlas_changed()
+        self.run_changed()
+        self.checkpoints_changed()  # one unlisted while it was shown leaves the choices now
 
     def _on_stage(self) -> None:
         start = time.perf_counter()
@@ -322,6 +328,24 @@ class Session:
         if not self._closed:
             r = self.results
             self.panels.gap.show(r.gap, self.names, self.state.checkpoint, r.gap_errors)
+
+    def checkpoints_changed(self) -> None:
+        """A followed run listed or unlisted checkpoints: the choices follow (what is shown stays)."""
+        if self._closed:
+            return
+        listed = self.results.listed(keep=self.state.slots)
+        self.controls.checkpoint.options = listed
+        compare = self.controls.compare
+        compare.options = (compare.options[0], *listed)  # "no comparison" first
+
+    def run_changed(self) -> None:
+        if not self._closed and self.panels.run is not None:
+            self.panels.run.show(self.results.timeline.view(), self.state.checkpoint)
+
+    def open_checkpoint(self, index: int) -> None:
+        """Show checkpoint ``index`` (the Run tab's "Open checkpoint")."""
+        if index not in self.results.gone or index in self.state.slots:
+            self.controls.checkpoint.value = self.names[index]  # runs _on_checkpoint
 
     def atlas_changed(self) -> None:
         if not self._closed:
