@@ -35,7 +35,6 @@ from typing import Any
 import numpy as np
 
 from viz.analysis.atlas import STAGES, AtlasThresholds, classify
-from viz.analysis.gap import GapSettings
 
 TIMELINE_VERSION = 1  # of the cached rows and the JSON; bump when a measurement changes
 LOSS_WINDOW = 50  # training steps up to a checkpoint whose losses are averaged beside its row
@@ -57,7 +56,10 @@ class TimelineSettings:
             raise ValueError(f"--pairs must be >= 1, got {self.pairs}")
 
     @property
-    def gap(self) -> GapSettings:
+    def gap(self):
+        """These settings as :class:`viz.analysis.gap.GapSettings` (imported here: it imports torch)."""
+        from viz.analysis.gap import GapSettings
+
         return GapSettings(
             split=self.split, pairs=self.pairs, max_per_modality=self.max_per_modality, seed=self.seed
         )

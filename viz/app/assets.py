@@ -42,6 +42,16 @@ class CheckpointSource:
     step: int | None = None  # training step, None unknown
     command: str = ""  # how it was made
 
+    @property
+    def markdown(self) -> str:
+        """What the checkpoint choice says of it: path, ablation, step, how it was made."""
+        parts = [f"`{self.path}`"]
+        if self.ablation:
+            parts.append(f"ablation {self.ablation}")
+        if self.step is not None:
+            parts.append(f"step {self.step}")
+        return ", ".join(parts) + (f"  \nmade by `{self.command}`" if self.command else "")
+
 
 @dataclass(frozen=True)
 class Sources:

@@ -488,14 +488,7 @@ class Session:
         return None
 
     def _checkpoint_markdown(self, index: int) -> str:
-        source = self.sources.checkpoints[index]
-        parts = [f"`{source.path}`"]
-        if source.ablation:
-            parts.append(f"ablation {source.ablation}")
-        if source.step is not None:
-            parts.append(f"step {source.step}")
-        text = ", ".join(parts)
-        return text + (f"  \nmade by `{source.command}`" if source.command else "")
+        return self.sources.checkpoints[index].markdown
 
 
 __all__ = ["Session", "Shown"]
