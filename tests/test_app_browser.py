@@ -186,3 +186,34 @@ def test_a_token_gates_every_tab(demo_assets, browser, tmp_path):
         page.close()
     finally:
         app.close()
+
+
+def test_a_checkpoint_copied_into_a_followed_run_appears_in_the_browser(
+    tiny_run, tiny_prepared, browser, tmp_path
+):
+    """app.py --run: the trainer writes a new checkpoint while a tab is open; the tab lists it and its Run tab
+    counts it, without a reload."""
+    import shutil
+
+    from tests.support.viz import live_run
+    from viz.app.assets import resolve_sources
+
+    live = live_run(tiny_run, tmp_path)
+    sources = resolve_sources(tmp_path, runs=[live], data=tiny_prepared, split="test")
+    app = App(sources, options(tmp_path, follow_seconds=0.5, timeline_pairs=2))
+    try:
+        page, session, _ = _open(browser, app)
+        page.get_by_role("tab", name="Run").click()
+        page.get_by_text("measured 1 / 1 checkpoints").wait_for(timeout=120_000)
+        staged = live / "checkpoints" / ".step-0000004.pt.tmp"  # the trainer's write, then its rename
+        shutil.copyfile(tiny_run / "checkpoints" / "step-0000004.pt", staged)
+        staged.rename(live / "checkpoints" / "step-0000004.pt")
+        page.get_by_text("measured 2 / 2 checkpoints").wait_for(timeout=120_000)
+        page.screenshot(path=str(tmp_path / "run-tab.png"))
+        page.get_by_label("Checkpoint", exact=True).click()  # not the Run tab's "Open checkpoint"
+        page.get_by_role("option", name="live/step-0000004").click()
+        wait(lambda: session.state.checkpoint == 1 and app.wait_idle(0.1), 60, "step 4 opened")
+        assert session.shown[0].geometry.trace.info.step == 4
+    finally:
+        page.close()
+        app.close()

@@ -8,9 +8,8 @@ import time
 
 import pytest
 
-from b23d.train import TrainConfig, run
-from tests.conftest import TINY_MODEL_OVERRIDES
 from tests.support.app import options
+from tests.support.viz import live_run
 from viz.app.assets import resolve_sources
 from viz.app.follow import RunFollower
 from viz.app.run_tab import CHOOSE, FIGURES
@@ -18,27 +17,6 @@ from viz.app.server import App
 
 pytest_plugins = ["tests.support.viz"]
 pytestmark = pytest.mark.usefixtures("single_thread")
-
-
-@pytest.fixture(scope="module")
-def trained(tiny_prepared, tmp_path_factory):
-    """A run trained here: 4 steps, a checkpoint every 2."""
-    out = tmp_path_factory.mktemp("app_run") / "trained"
-    run(
-        TrainConfig(
-            preset="synth-small", data=tiny_prepared, out=out, seed=1, progress=False, max_steps=4,
-            checkpoint_every=2, model_overrides=dict(TINY_MODEL_OVERRIDES),
-        )
-    )  # fmt: skip
-    return out
-
-
-def _live_run(trained, tmp_path):
-    """A copy of the run that holds step 2 only, as if the trainer were still going."""
-    live = tmp_path / "live"
-    shutil.copytree(trained, live)
-    (live / "checkpoints" / "step-0000004.pt").unlink()
-    return live
 
 
 def _wait(condition, timeout: float, what: str) -> None:
@@ -49,13 +27,13 @@ def _wait(condition, timeout: float, what: str) -> None:
         time.sleep(0.1)
 
 
-def test_a_checkpoint_being_copied_is_listed_only_once_complete(trained, tmp_path):
-    live = _live_run(trained, tmp_path)
+def test_a_checkpoint_being_copied_is_listed_only_once_complete(tiny_run, tmp_path):
+    live = live_run(tiny_run, tmp_path)
     follower = RunFollower(
         (live,), lambda ready, present: None, known={live / "checkpoints" / "step-0000002.pt"}
     )
     target = live / "checkpoints" / "step-0000004.pt"
-    data = (trained / "checkpoints" / "step-0000004.pt").read_bytes()
+    data = (tiny_run / "checkpoints" / "step-0000004.pt").read_bytes()
     with target.open("wb") as handle:  # cp, still copying: the file grows between two looks
         handle.write(data[: len(data) // 3])
         handle.flush()
@@ -71,8 +49,8 @@ def test_a_checkpoint_being_copied_is_listed_only_once_complete(trained, tmp_pat
     assert follower.poll()[0] == []  # listed once
 
 
-def test_the_app_follows_a_run_folder_and_its_run_tab_draws_the_rows(trained, tiny_prepared, tmp_path):
-    live = _live_run(trained, tmp_path)
+def test_the_app_follows_a_run_folder_and_its_run_tab_draws_the_rows(tiny_run, tiny_prepared, tmp_path):
+    live = live_run(tiny_run, tmp_path)
     sources = resolve_sources(tmp_path / "no-assets", runs=[live], data=tiny_prepared, split="test")
     assert [c.name for c in sources.checkpoints] == ["live/step-0000002"] and sources.runs == (live,)
     app = App(sources, options(tmp_path, follow_seconds=0.2, timeline_pairs=2))
@@ -88,7 +66,7 @@ def test_the_app_follows_a_run_folder_and_its_run_tab_draws_the_rows(trained, ti
 
         # The trainer writes step 4 (temporary file, then a rename): listed within a few polls.
         staged = live / "checkpoints" / ".step-0000004.pt.tmp"
-        shutil.copyfile(trained / "checkpoints" / "step-0000004.pt", staged)
+        shutil.copyfile(tiny_run / "checkpoints" / "step-0000004.pt", staged)
         staged.rename(live / "checkpoints" / "step-0000004.pt")
         _wait(lambda: "live/step-0000004" in view.controls.checkpoint.options, 30, "step 4 listed")
         _wait(lambda: app.wait_idle(0.1) and "measured 2 / 2" in panel.info.content, 240, "step 4 measured")

@@ -8,8 +8,6 @@ import shutil
 import numpy as np
 import pytest
 
-from b23d.train import TrainConfig, run
-from tests.conftest import TINY_MODEL_OVERRIDES
 from viz.__main__ import main as viz_main
 from viz.analysis import timeline
 from viz.analysis.atlas import STAGES
@@ -17,18 +15,6 @@ from viz.analysis.timeline import TimelineCache, TimelineSettings, measure_run, 
 
 pytest_plugins = ["tests.support.viz"]
 pytestmark = pytest.mark.usefixtures("single_thread")
-
-
-@pytest.fixture(scope="module")
-def tiny_run(tiny_prepared, tmp_path_factory):
-    """A run trained in the test: 4 steps, a checkpoint every 2."""
-    out = tmp_path_factory.mktemp("timeline") / "run"
-    config = TrainConfig(
-        preset="synth-small", data=tiny_prepared, out=out, seed=1, progress=False, max_steps=4,
-        checkpoint_every=2, model_overrides=dict(TINY_MODEL_OVERRIDES),
-    )  # fmt: skip
-    run(config)
-    return out
 
 
 def test_a_trained_run_reads_back_one_row_per_checkpoint_then_from_the_cache(

@@ -111,6 +111,30 @@ def demo_assets(tiny_prepared, tiny_model_overrides, tmp_path_factory) -> Path:
     return write_demo_assets(tmp_path_factory.mktemp("app_assets"), tiny_prepared, tiny_model_overrides)
 
 
+@pytest.fixture(scope="session")
+def tiny_run(tiny_prepared, tiny_model_overrides, tmp_path_factory) -> Path:
+    """A run folder trained in the tests: 4 steps of the tiny config, a checkpoint every 2."""
+    from b23d.train import TrainConfig, run
+
+    out = tmp_path_factory.mktemp("tiny_run") / "run"
+    config = TrainConfig(
+        preset="synth-small", data=tiny_prepared, out=out, seed=1, progress=False, max_steps=4,
+        checkpoint_every=2, model_overrides=dict(tiny_model_overrides),
+    )  # fmt: skip
+    run(config)
+    return out
+
+
+def live_run(run: Path, folder: Path) -> Path:
+    """A copy of ``run`` (:func:`tiny_run`) holding step 2 only, as if its trainer were still going."""
+    import shutil
+
+    live = folder / "live"
+    shutil.copytree(run, live)
+    (live / "checkpoints" / "step-0000004.pt").unlink()
+    return live
+
+
 def read_rows(path: Path) -> dict[str, list[dict]]:
     """Entity path -> every row logged to it as {column: value}, read with ``rerun.chunk.RrdReader``."""
     import rerun.chunk
