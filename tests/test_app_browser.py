@@ -217,3 +217,21 @@ def test_a_checkpoint_copied_into_a_followed_run_appears_in_the_browser(
     finally:
         page.close()
         app.close()
+
+
+@pytest.mark.parametrize("launch", range(2))
+def test_a_cold_launch_opens_framed_as_reset_view_frames_it(demo_assets, browser, tmp_path, launch):
+    """The first view is the framing "Reset view" gives: on a cold launch (nothing cached, the tab open
+    before its pair is ready) it once ran off the bottom in 3 of 4 launches."""
+    app = App(read_manifest(demo_assets), options(tmp_path))
+    try:
+        page, session, canvas = _open(browser, app)
+        wait(lambda: session.shown[0].geometry is not None and app.wait_idle(0.1), 120, "the first pair")
+        first = settled_shot(canvas, None)
+        page.get_by_role("button", name="Reset view").click()
+        reset = settled_shot(canvas, None)
+        page.screenshot(path=str(tmp_path / f"framed-{launch}.png"))
+        assert changed(first, reset) < 0.002, "the first view is not the reset view"
+        page.close()
+    finally:
+        app.close()
