@@ -3,6 +3,8 @@
     .venv/bin/python scripts/take_app_screenshots.py                 # assets/ -> docs/img/app-*.jpg
     .venv/bin/python scripts/take_app_screenshots.py --assets DIR --out DIR --checkpoint trained
     .venv/bin/python scripts/take_app_screenshots.py --only app-atlas.jpg   # one shot only
+    .venv/bin/python scripts/take_app_screenshots.py --run runs/synth-bench/full-s3 \
+        --run runs/synth-bench/BL-s3   # the Run tab only -> docs/img/app-run.jpg
 
 The app runs in this process (as the browser test drives it); its state is set through the same public
 actions the controls call, and Chromium only renders the page, so every picture shows exactly the state
@@ -56,7 +58,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--pair", type=int, default=0, help="index of the pair in the split")
     parser.add_argument("--quality", type=int, default=85, help="JPEG quality")
     parser.add_argument("--only", nargs="+", metavar="FILE", help="only these shots, e.g. app-atlas.jpg")
+    parser.add_argument("--run", action="append", type=Path, help="the Run tab of these runs, only")
     args = parser.parse_args(argv)
+    if args.run:
+        return _run_tab_shot(args)
     shots = [shot for shot in SHOTS if args.only is None or shot[0] in args.only]
     if not shots:
         parser.error(f"--only: none of {args.only} is a shot ({', '.join(shot[0] for shot in SHOTS)})")
@@ -126,6 +131,39 @@ def main(argv: list[str] | None = None) -> int:
     if errors:
         print("take_app_screenshots: the app reported: " + "; ".join(errors), file=sys.stderr)
         return 1
+    return 0
+
+
+def _run_tab_shot(args: argparse.Namespace) -> int:
+    """app-run.jpg: the Run tab of ``args.run``, every row measured (read from the app's own timeline
+    cache, ~/.cache/b23d/app/timeline, where ``python -m viz timeline --cache`` can fill it beforehand)."""
+    from playwright.sync_api import sync_playwright
+
+    from viz.app.assets import resolve_sources
+
+    sources = resolve_sources(args.assets, runs=args.run)
+    with tempfile.TemporaryDirectory() as tmp:
+        app = App(sources, AppOptions(port=0, recordings=Path(tmp) / "recordings", background=False))
+        try:
+            with sync_playwright() as playwright:
+                browser = playwright.chromium.launch(
+                    executable_path=str(CHROMIUM), args=CHROMIUM_ARGS, headless=True
+                )
+                page = browser.new_page(viewport=VIEWPORT)
+                page.goto(app.url)
+                page.get_by_text("Connected").wait_for(timeout=60_000)
+                wait(lambda: app.sessions, 60, "the page's session")
+                if not app.wait_idle(3600):
+                    raise SystemExit("take_app_screenshots: the Run tab's rows took over an hour")
+                page.get_by_role("tab", name="Run").click()
+                _dismiss_notifications(page)
+                settled_shot(page.locator("canvas").first, None)
+                target = args.out / "app-run.jpg"
+                cv2.imwrite(str(target), decode(page.screenshot()), [cv2.IMWRITE_JPEG_QUALITY, args.quality])
+                print(f"wrote {target}")
+                browser.close()
+        finally:
+            app.close()
     return 0
 
 
