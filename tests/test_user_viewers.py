@@ -183,6 +183,14 @@ def test_app_without_ground_truth_shows_no_ground_truth_metrics(app, view):
     assert "prepared data set" in view.panels.gap.info.content
 
 
+def test_the_gap_tab_says_your_pairs_need_a_prepared_data_set(app, view):
+    gap = view.panels.gap
+    assert app.wait_idle(60)
+    assert "needs a prepared data set" in gap.info.content and "--data" in gap.info.content
+    assert "| error |" not in gap.info.content  # no error row per checkpoint
+    assert not gap.tsne.visible and not gap.mmd.visible  # no plot that says "computing..." for ever
+
+
 def test_app_with_the_pose_alone_draws_the_gt_frustum_and_pose_errors(app, view):
     geometry = show(app, view, 1, FINE)
     scene = view.scenes[0]

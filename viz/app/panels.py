@@ -124,12 +124,31 @@ class GapPanel:
         self.tsne = gui.add_plotly(_empty_figure("t-SNE"), aspect=1.0)
         self.mmd = gui.add_plotly(_empty_figure("MMD"), aspect=1.6)
 
-    def show(self, results: dict[int, Any], names: list[str], selected: int, errors: dict[int, str]) -> None:
-        """``results``: checkpoint index -> :class:`viz.analysis.gap.GapResult` (those computed so far)."""
+    def show(
+        self,
+        results: dict[int, Any],
+        names: list[str],
+        selected: int,
+        errors: dict[int, str],
+        refused: str | None = None,
+        background: bool = True,
+    ) -> None:
+        """``results``: checkpoint index -> :class:`viz.analysis.gap.GapResult` (those computed so far);
+        ``refused``: why no checkpoint can have a gap (your own pairs), shown instead of any table;
+        ``background``: whether the gaps are computed at all (not with ``--no-background``)."""
         import plotly.graph_objects as go
 
+        # Nothing will ever be computed: say why, instead of error rows under a "computing" plot.
+        self.tsne.visible = self.mmd.visible = refused is None
+        if refused is not None:
+            self.info.content = f"**The modality gap needs a prepared data set:** it {refused}."
+            return
         lines = []
         current = results.get(selected)
+        if current is None and selected in errors:
+            self.tsne.figure = _empty_figure(f"t-SNE, {names[selected]}", "failed (see the table)")
+        elif current is None and not background:
+            self.tsne.figure = _empty_figure("t-SNE", "not computed (--no-background)")
         if current is not None:
             traces = []
             for label, name, rgb in ((1, "image f_i'", colors.IMAGE), (0, "point f_p'", colors.POINT)):
@@ -166,8 +185,12 @@ class GapPanel:
             lines.append(f"| {names[i]} | error | {message} |")
         waiting = len(names) - len(done) - len(errors)
         table = "| checkpoint | MMD | image / point features |\n|---|---|---|\n" + "\n".join(lines)
-        note = f"\n\n{waiting} checkpoint(s) still to compute." if waiting > 0 else ""
-        self.info.content = (table if lines else "The modality gap is computed in the background.") + note
+        if not background:
+            note = f"\n\n{waiting} checkpoint(s) not computed: the app runs with --no-background."
+        else:
+            note = f"\n\n{waiting} checkpoint(s) still to compute." if waiting > 0 else ""
+        empty = "The modality gap is computed in the background." if background else ""
+        self.info.content = (table if lines else empty) + note
 
 
 class MetricsPanel:
@@ -373,11 +396,11 @@ def registration_message(name: str, trace: Trace, pair: int) -> tuple[str, bool]
     return f"{name}: registered (RMSE {metrics['rmse']:.3f} m).", False
 
 
-def _empty_figure(title: str):
+def _empty_figure(title: str, state: str = "computing..."):
     import plotly.graph_objects as go
 
     figure = go.Figure()
-    figure.update_layout(title=f"{title}: computing...", margin=dict(l=10, r=10, t=40, b=10))
+    figure.update_layout(title=f"{title}: {state}", margin=dict(l=10, r=10, t=40, b=10))
     return figure
 
 

@@ -22,7 +22,7 @@ import numpy as np
 from viz.app import layout
 from viz.app.controls import NEXT, NO_COMPARISON, PREVIOUS, build_gui
 from viz.app.panels import registration_message, stage_markdown
-from viz.app.results import SharedResults
+from viz.app.results import USER_PAIRS_GAP, SharedResults
 from viz.app.scene import CheckpointScene, TraceGeometry
 from viz.app.selection import Selection
 from viz.app.state import SIDE_BY_SIDE, PatchMatches, ViewState
@@ -327,7 +327,10 @@ class Session:
     def gap_changed(self) -> None:
         if not self._closed:
             r = self.results
-            self.panels.gap.show(r.gap, self.names, self.state.checkpoint, r.gap_errors)
+            refused = USER_PAIRS_GAP if r.user_pairs else None
+            self.panels.gap.show(
+                r.gap, self.names, self.state.checkpoint, r.gap_errors, refused, background=r.background
+            )
 
     def checkpoints_changed(self) -> None:
         """A followed run listed or unlisted checkpoints: the choices follow (what is shown stays)."""
