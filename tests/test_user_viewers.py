@@ -191,6 +191,16 @@ def test_the_gap_tab_says_your_pairs_need_a_prepared_data_set(app, view):
     assert not gap.tsne.visible and not gap.mmd.visible  # no plot that says "computing..." for ever
 
 
+def test_the_atlas_tab_says_it_needs_ground_truth(app, view):
+    tab = view.panels.atlas
+    view.request_atlas()  # as its button would; the app runs with background work, which asked too
+    assert app.wait_idle(60)
+    assert "needs ground truth" in tab.status.content and "--data" in tab.status.content
+    assert "NoneType" not in tab.status.content and "measured" not in tab.status.content
+    assert not tab.compute.visible and not tab.table.visible and not tab.open.visible
+    assert not app.results.atlas.requested and not app.results.atlas.errors  # nothing was run
+
+
 def test_app_with_the_pose_alone_draws_the_gt_frustum_and_pose_errors(app, view):
     geometry = show(app, view, 1, FINE)
     scene = view.scenes[0]

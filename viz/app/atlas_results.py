@@ -55,6 +55,14 @@ class AtlasProgress:
         return self.total > 0 and self.done + self.failed >= self.total
 
 
+# Why your own pairs get no atlas: its classes are stages that failed *under the ground truth*, and it
+# measures the pairs of a prepared split (depth and pose of every pair), which your own pairs are not.
+USER_PAIRS_ATLAS = (
+    "it sorts each pair by the first stage that failed under the ground truth (depth and pose), so it "
+    "runs on a prepared data set (--data), not on your own pairs"
+)
+
+
 @dataclass
 class AtlasView:
     """What one session's Atlas tab shows: its checkpoints on screen (A, then B when comparing)."""
@@ -62,6 +70,7 @@ class AtlasView:
     slots: list[AtlasProgress]
     requested: bool  # whether every slot's atlas has been asked for
     transition: Transition | None = None  # A -> B, when both are complete
+    refused: str | None = None  # why there is no atlas at all (your own pairs), instead of one
 
 
 @dataclass
@@ -90,7 +99,7 @@ class SharedAtlas:
     def request(self, checkpoint: int) -> None:
         """Measure every pair of the split under ``checkpoint`` in the background (idempotent)."""
         results = self.results
-        if not results.pairs:
+        if not results.pairs or self.refused is not None:
             return
         self.requested.add(checkpoint)
         if checkpoint in self.digests:
@@ -118,6 +127,11 @@ class SharedAtlas:
                 self._requests[key] = future
                 future.add_done_callback(lambda future, pair=pair: self._done(checkpoint, pair, future))
 
+    @property
+    def refused(self) -> str | None:
+        """Why no checkpoint can have an atlas (:data:`USER_PAIRS_ATLAS`), or None."""
+        return USER_PAIRS_ATLAS if self.results.jobs.sources.user_pairs else None
+
     def progress(self, checkpoint: int) -> AtlasProgress:
         run = self._run(checkpoint)
         early = self.errors.get(checkpoint, {})
@@ -143,6 +157,7 @@ class SharedAtlas:
             slots=slots,
             requested=all(c in self.requested for c in checkpoints),
             transition=transition(*atlases) if same_pairs else None,
+            refused=self.refused,
         )
 
     # --------------------------------------------------------------------------------- internals
@@ -197,4 +212,4 @@ class SharedAtlas:
         run.atlas = build_checkpoint_atlas(measured, self.thresholds)
 
 
-__all__ = ["AtlasHost", "AtlasProgress", "AtlasView", "SharedAtlas"]
+__all__ = ["USER_PAIRS_ATLAS", "AtlasHost", "AtlasProgress", "AtlasView", "SharedAtlas"]

@@ -90,6 +90,15 @@ class AtlasPanel:
     def show(self, view: AtlasView) -> None:
         """Render ``view``: progress always, the figures only when an atlas on screen changed."""
         self.view = view
+        parts = (self.counts, self.sort, self.filter, self.table, self.open, self.uncertainty)
+        for part in parts:
+            if part.visible != (view.refused is None):  # progress re-renders: send only what changed
+                part.visible = view.refused is None
+        if view.refused is not None:  # nothing to compute, measure or open: say why, once
+            self.compute.visible = self.progress.visible = self.transition.visible = False
+            self.transition_text.visible = False
+            self.status.content = f"**The failure atlas needs ground truth:** {view.refused}."
+            return
         self.compute.visible = not view.requested
         self._render_progress(view.slots)
         # The atlases are kept by SharedAtlas, so their ids name them; the transition follows from them.
