@@ -316,6 +316,26 @@ def test_compare_side_by_side_then_toggled(app, view):
     assert not b.frame.visible and not view.panels.image.variances[1].visible and a.title.text == ""
 
 
+def test_status_and_rerun_messages_follow_what_is_on_screen(app, view):
+    show(app, view, compare=OTHER)
+    status = view.controls.status.content
+    assert f"A: {GOOD}: " in status and f"B: {OTHER}: " in status  # both scenes' lines, A's first
+    view.controls.compare.value = NO_COMPARISON  # B's line goes with B
+    status = view.controls.status.content
+    assert status.startswith(f"{GOOD}: ") and "B: " not in status and "on pair 0" in status
+    view.controls.record.value = True
+    assert app.wait_idle(120)
+    assert f"(pair 0, {GOOD})" in view.controls.record_text.content  # names what it wrote
+    show(app, view, pair=1)
+    assert view.controls.record_text.content == ""  # not the pair on screen any more
+    estimated = 0
+    for pair in (1, 2, 4):  # not 3: test_progress_bar_reports_the_running_job needs it not yet traced
+        geometry = show(app, view, pair=pair)
+        assert f"on pair {pair}" in view.controls.status.content  # success or not, the pair is named
+        estimated += bool(geometry.trace.metrics["pose_success"])
+    assert estimated, "no pose was estimated: the success messages were not checked"
+
+
 # ------------------------------------------------------------------------------------- errors
 
 

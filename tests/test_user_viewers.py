@@ -211,6 +211,15 @@ def test_app_with_the_pose_alone_draws_the_gt_frustum_and_pose_errors(app, view)
     assert "no depth" in view.panels.image.legend.content
 
 
+def test_look_through_names_the_camera_it_goes_to(app, view):
+    show(app, view, 1, INPUTS)
+    button = view.controls.look_through
+    assert button.label == "Look through the ground-truth camera" and not button.disabled
+    show(app, view, 0, INPUTS)  # no ground truth: the picture hangs on the estimate, and so does the view
+    assert "estimated camera" in button.label and "ground-truth" not in button.label
+    assert not button.disabled
+
+
 def test_app_patch_click_on_a_pair_without_ground_truth(app, view):
     geometry = show(app, view, 0, FINE)
     token = int(geometry.trace.output.coarse.image_indices[0])
@@ -438,6 +447,7 @@ def test_a_pair_with_no_camera_at_all(demo_assets, files, tiny_model_overrides, 
         assert scene.frame.visible  # the fragment is drawn
         view.controls.stage.value = INPUTS
         assert "no camera is known" in view.controls.stage_text.content
+        assert view.controls.look_through.disabled and "no camera" in view.controls.look_through.label
         view.look_through()
         view.reset_view()
         assert any("not registered" in m for m in view.messages)

@@ -11,6 +11,7 @@
 - :mod:`viz.app.scene` / :mod:`viz.app.textures`: the 3D scene of one checkpoint, the picture per stage.
 - :mod:`viz.app.panels`: the inspector's panels: image overlays, score maps, modality gap, metrics.
 - :mod:`viz.app.results`: what every tab shares, computed once (traces, demo metrics, gap results).
+- :mod:`viz.app.recording`: the Rerun box: a pair's recording written in the background.
 - :mod:`viz.app.jobs` / :mod:`viz.app.worker`: what the background thread runs, and the thread.
 - :mod:`viz.app.cache`: traces and metrics on disk, keyed by the loaded checkpoint bytes' digest.
 - :mod:`viz.app.assets`: the demo manifest (``assets/manifest.json``) and the command line's sources.

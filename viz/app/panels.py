@@ -387,13 +387,39 @@ def registration_message(name: str, trace: Trace, pair: int) -> tuple[str, bool]
     if metrics.get("rmse") is None:
         inliers = int(trace.ransac_inliers.sum())
         return (
-            f"{name}: pose estimated from {count} fine matches ({inliers} RANSAC inliers); "
+            f"{name}: pose estimated on pair {pair} from {count} fine matches ({inliers} RANSAC inliers); "
             "no ground-truth pose to check it against.",
             False,
         )
     if not metrics.get("registered"):
-        return f"{name}: pose estimated but not registered (RMSE {metrics['rmse']:.3f} m).", False
-    return f"{name}: registered (RMSE {metrics['rmse']:.3f} m).", False
+        return (
+            f"{name}: pose estimated on pair {pair} but not registered (RMSE {metrics['rmse']:.3f} m).",
+            False,
+        )
+    return f"{name}: registered on pair {pair} (RMSE {metrics['rmse']:.3f} m).", False
+
+
+def registration_status(drawn: list[tuple[str, Trace]], pair: int) -> str:
+    """The status line of the (name, trace) scenes drawn: one :func:`registration_message` line each."""
+    return "  \n".join(registration_message(name, trace, pair)[0] for name, trace in drawn)
+
+
+def show_look_through(button, geometry: TraceGeometry | None) -> None:
+    """Name the camera the "look through" ``button`` goes to, and disable it when the pair has none."""
+    if geometry is not None:
+        label, disabled = look_through_label(geometry)
+        if (button.label, button.disabled) != (label, disabled):
+            button.label, button.disabled = label, disabled
+
+
+def look_through_label(geometry: TraceGeometry) -> tuple[str, bool]:
+    """(label, disabled) of the "look through" button: the camera it goes to, the picture's (the ground
+    truth, else the estimate), or disabled when the pair has neither."""
+    if geometry.gt_camera is not None:
+        return "Look through the ground-truth camera", False
+    if geometry.view_camera is not None:
+        return "Look through the estimated camera (no ground truth)", False
+    return "Look through: no camera is known for this pair", True
 
 
 def _empty_figure(title: str, state: str = "computing..."):
@@ -421,6 +447,9 @@ __all__ = [
     "ImagePanel",
     "MetricsPanel",
     "ScorePanel",
+    "look_through_label",
+    "registration_status",
+    "show_look_through",
     "pair_metrics_table",
     "patch_markdown",
     "registration_message",

@@ -21,7 +21,8 @@ import numpy as np
 
 from viz.app import layout
 from viz.app.controls import NEXT, NO_COMPARISON, PREVIOUS, build_gui
-from viz.app.panels import registration_message, stage_markdown
+from viz.app.panels import registration_status, show_look_through, stage_markdown
+from viz.app.recording import RecordingBox
 from viz.app.results import USER_PAIRS_GAP, SharedResults
 from viz.app.scene import CheckpointScene, TraceGeometry
 from viz.app.selection import Selection
@@ -77,15 +78,15 @@ class Session:
         self.timings: dict[str, float] = {}  # seconds the latest stage change / patch click took
         self.shown = [Shown(), Shown()]
         self.first_drawn = threading.Event()  # set once the first pair is on screen
-        self.recording = None  # the latest recording written
         self._framed: tuple | None = None  # what the view was last framed for (see _frame)
         self._closed = False
         host.scene.set_up_direction("-y")  # the cloud frame is a camera frame: y points down
         self.scenes = [CheckpointScene(host.scene, root, self._on_scene_click) for root in ("/a", "/b")]
         first = self.state.checkpoint
         self.controls, self.panels = build_gui(
-            host.gui, self.names, self._checkpoint_markdown(first), first, runs=bool(sources.runs)
+            host.gui, self.names, sources.checkpoints[first].markdown, first, runs=bool(sources.runs)
         )
+        self.rerun = RecordingBox(self.controls.record_text, worker, results.jobs, recordings, lock)
         self._wire()
 
     # ================================================================================= wiring
@@ -131,14 +132,16 @@ class Session:
         self.state.pair = index
         self.state.selected_token = None
         self.selection.select(None, None)
+        self.rerun.clear()
         self._refresh()
 
     def _on_checkpoint(self) -> None:
         index = self.names.index(self.controls.checkpoint.value)
-        self.controls.checkpoint_info.content = self._checkpoint_markdown(index)
+        self.controls.checkpoint_info.content = self.sources.checkpoints[index].markdown
         if index == self.state.checkpoint:
             return
         self.state.checkpoint = index
+        self.rerun.clear()
         self._refresh()
         self.results.queue_background(index)
         self.gap_changed()
@@ -174,11 +177,14 @@ class Session:
             self.results.atlas.request(self.state.compare)
         self._refresh()
         self._frame()
+        if self.state.compare is None:
+            self._registration_status()  # B's line goes with B, and A's name loses its "A: "
         self.atlas_changed()
 
     def _on_compare_show(self, which: str) -> None:
         self.state.show_second = which == "B"
         self._place_scenes()
+        self._update_look_through()
 
     def _on_scene_click(self, scene: CheckpointScene, camera: str, origin, direction) -> None:
         self._guarded(self.click_ray, self.scenes.index(scene), camera, origin, direction)
@@ -261,27 +267,12 @@ class Session:
             if geometry is None:
                 self.controls.record_text.content = "Nothing to record yet."
                 return
-            trace, folder = geometry.trace, self.recordings
-            self.controls.record_text.content = "Writing the recording..."
-            future = self.worker.submit(
-                "Rerun recording",
-                lambda progress: self.results.jobs.record(trace, folder, progress),
-                key=None,
-            )
-            future.add_done_callback(self._recording_written)
+            self.rerun.write(geometry.trace, f"pair {self.state.pair}, {self.names[self.state.checkpoint]}")
 
-    def _recording_written(self, future) -> None:
-        with self.lock:
-            try:
-                path = future.result()
-            except Exception as error:  # noqa: BLE001
-                self.controls.record_text.content = f"Could not write the recording: {one_line(error)}"
-                return
-            self.recording = path
-            self.controls.record_text.content = (
-                f"Wrote `{path}`. Open it with `rerun {path}` (native viewer) or "
-                f"`python -m viz serve {path}` (browser viewer on 127.0.0.1); scrub the `stage` timeline."
-            )
+    @property
+    def recording(self):
+        """The latest recording written."""
+        return self.rerun.path
 
     # ====================================================================== shared results in
 
@@ -417,7 +408,8 @@ class Session:
             self._draw_stage(slot)
         self.first_drawn.set()
         self._frame()
-        self._message(*registration_message(name, geometry.trace, self.state.pair))
+        self._registration_status()
+        self._update_look_through()
         self.metrics_changed()
 
     def _redraw_stage(self) -> None:
@@ -475,6 +467,19 @@ class Session:
         """Comparing in the toggle layout with B on screen."""
         return self.state.compare is not None and not self._side_by_side and self.state.show_second
 
+    def _registration_status(self) -> None:
+        """The status line: every drawn scene's registration, A's first (B's alone would hide A's, and
+        outlive B when the comparison ends)."""
+        shown = enumerate(self.shown[: len(self.state.slots)])
+        drawn = [(self._slot_name(i), s.geometry.trace) for i, s in shown if s.geometry is not None]
+        if drawn:
+            self._message(registration_status(drawn, self.state.pair))
+
+    def _update_look_through(self) -> None:
+        show_look_through(
+            self.controls.look_through, self.shown[1 if self._toggled_to_second else 0].geometry
+        )
+
     def _message(self, text: str, error: bool = False) -> None:
         self.messages.append(text)
         self.controls.status.content = f"**Error:** {text}" if error else text
@@ -489,9 +494,6 @@ class Session:
             if entry.label == label:
                 return entry.index
         return None
-
-    def _checkpoint_markdown(self, index: int) -> str:
-        return self.sources.checkpoints[index].markdown
 
 
 __all__ = ["Session", "Shown"]
