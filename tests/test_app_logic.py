@@ -189,6 +189,32 @@ def test_colour_modes(app, view):
     view.controls.color.value = view.controls.color.options[0]
 
 
+def test_a_flat_variance_map_shows_its_range_and_is_marked_flat(viz_trace):
+    import copy
+
+    from viz.app.panels import FLAT, FLAT_VARIANCE_SPREAD, stage_legend, variance_strip
+    from viz.app.scene import TraceGeometry
+    from viz.trace.stages import VARIANCE
+
+    trace = copy.deepcopy(viz_trace)
+    maps = trace.output.uhmm.variance_maps
+    rng = np.random.default_rng(0)
+    # Scale 0 as an untrained model's: 0.00994 .. 0.00997 (0.3 %); scale 1 spans a factor of 20.
+    maps[0] = rng.uniform(0.00994, 0.00997, size=np.shape(maps[0])).astype(np.float32)
+    maps[1] = rng.uniform(0.003, 0.06, size=np.shape(maps[1])).astype(np.float32)
+    maps[1].flat[:2] = (0.003, 0.06)
+    assert (0.00997 - 0.00994) / 0.009955 < FLAT_VARIANCE_SPREAD < (0.06 - 0.003) / 0.03
+    geometry = TraceGeometry.from_trace(trace)
+    image, ranges = variance_strip(geometry)
+    assert ranges[0].startswith("scale 0: 0.00994 .. 0.00997") and FLAT in ranges[0]
+    assert ranges[1] == "scale 1: 0.003 .. 0.06"  # not flat: no mark
+    assert image.shape[0] > geometry.variance_textures[0].shape[0] // 3  # a band under the maps
+    band = image[geometry.variance_textures[0].shape[0] // 3 :]
+    assert (band < 128).any()  # the ranges are written under the maps
+    legend = stage_legend(trace, VARIANCE)
+    assert f"scale 0 0.00994 .. 0.00997 ({FLAT})" in legend and "scale 1 0.003 .. 0.06;" in legend
+
+
 # -------------------------------------------------------------------------------- patch clicks
 
 

@@ -35,8 +35,15 @@ if TYPE_CHECKING:
 
 SCORE_WIDTH = 480  # score-map images are resized to this width (columns: image tokens)
 SCORE_HEIGHT = 160  # and at most this height (rows: point nodes)
+VARIANCE_BAND = 28  # px under each variance map for its range (two lines)
 _BLANK = np.full((8, 8, 3), 255, dtype=np.uint8)
 SLOT_NAMES = ("A", "B")
+# A variance map whose (max - min) / mean is below this is "flat": each map's colours span its own range,
+# so a flat one is painted green to red all the same. Measured on demo pair 0 at scales 0 / 1 / 2: untrained
+# 0.3 / 0.6 / 0.6 % (0.00994 .. 0.00997 at scale 0), in-training (step 1000) 130 / 121 / 206 %, trained
+# (step 10430) 195 / 177 / 251 %. 5 % sits about 10x above the untrained maps and 25x below the others.
+FLAT_VARIANCE_SPREAD = 0.05
+FLAT = "flat: no uncertainty signal"
 
 
 class ImagePanel:
@@ -47,7 +54,8 @@ class ImagePanel:
         self.legend = gui.add_markdown("")  # what the colours of the stage on screen mean
         gui.add_markdown(
             "**Per-patch variance** (Figure 1a), scales 0 | 1 | 2: green = certain, yellow, red = "
-            "uncertain; each scale normalised to its own range."
+            "uncertain; each scale normalised to its own range, written under it (a map spreading under "
+            f"{FLAT_VARIANCE_SPREAD:.0%} of its mean is marked flat)."
         )
         self.variances = [gui.add_image(_BLANK, label=name, format="jpeg") for name in SLOT_NAMES]
         for slot in range(len(SLOT_NAMES)):
@@ -239,16 +247,37 @@ def variance_strip(geometry: TraceGeometry, gap: int = 6) -> tuple[np.ndarray, l
     """The per-scale variance textures side by side at a third of their width, and each one's range."""
     textures, ranges = [], []
     for s, texture in enumerate(geometry.variance_textures):
-        variance = geometry.trace.output.uhmm.variance_maps[s]
         if texture is None:  # no layer, or one variance for the level: nothing per patch to draw
             texture = np.full_like(geometry.stage_textures[0], 255)
             ranges.append(f"scale {s}: {geometry.trace.level_variance_text(s)}")
+            band = ""
         else:
-            ranges.append(f"scale {s}: {variance.min():.3g} .. {variance.max():.3g}")
+            band = variance_range(geometry.trace.patch_variance(s))
+            ranges.append(f"scale {s}: {band}")
         height, width = texture.shape[:2]
-        textures.append(cv2.resize(texture, (width // 3, height // 3), interpolation=cv2.INTER_AREA))
-        textures.append(np.full((height // 3, gap, 3), 255, dtype=np.uint8))
+        thumb = cv2.resize(texture, (width // 3, height // 3), interpolation=cv2.INTER_AREA)
+        # The range under each map, where the eye is: the colours mean nothing without it.
+        under = np.full((VARIANCE_BAND, width // 3, 3), 255, dtype=np.uint8)
+        for row, text in enumerate(band.replace(" (", "\n(").split("\n")):
+            cv2.putText(
+                under, text, (2, 11 + 12 * row), cv2.FONT_HERSHEY_SIMPLEX, 0.33, (0, 0, 0), 1, cv2.LINE_AA
+            )
+        textures.append(np.concatenate([thumb, under], axis=0))
+        textures.append(np.full((height // 3 + VARIANCE_BAND, gap, 3), 255, dtype=np.uint8))
     return np.concatenate(textures[:-1], axis=1), ranges
+
+
+def variance_spread(variance: np.ndarray) -> float:
+    """(max - min) / mean of a variance map: how much its patches differ, relative to their level."""
+    values = np.asarray(variance, dtype=np.float64)
+    mean = abs(float(values.mean()))
+    return float(values.max() - values.min()) / mean if mean > 0 else 0.0
+
+
+def variance_range(variance: np.ndarray) -> str:
+    """ "0.0024 .. 0.0573", with "(flat: no uncertainty signal)" for a map under FLAT_VARIANCE_SPREAD."""
+    text = f"{float(np.min(variance)):.3g} .. {float(np.max(variance)):.3g}"
+    return text + (f" ({FLAT})" if variance_spread(variance) < FLAT_VARIANCE_SPREAD else "")
 
 
 def score_map_image(scores: np.ndarray, offsets: tuple[int, ...]) -> np.ndarray:
@@ -368,6 +397,10 @@ def stage_legend(trace: Trace, stage: int) -> str:
     if stage == VARIANCE and per_level:
         scales = ", ".join(str(s) for s in per_level)
         return f"**Variance, scale {scales}:** {PER_LEVEL_VARIANCE}, no per-patch map to draw."
+    if stage == VARIANCE:
+        maps = [(s, trace.patch_variance(s)) for s in range(trace.layout.num_scales)]
+        ranges = "; ".join(f"scale {s} {variance_range(v)}" for s, v in maps if v is not None)
+        return f"**Variance** (green .. red spans each scale's own range): {ranges}."
     if not trace.has_ground_truth:
         missing = "no depth" if trace.gt_pose is not None else "no ground truth"
         return f"**This pair has {missing}:** matches are coloured by score, not correctness."
@@ -454,6 +487,8 @@ __all__ = [
     "patch_markdown",
     "registration_message",
     "score_map_image",
+    "variance_range",
+    "variance_spread",
     "variance_strip",
     "stage_legend",
     "stage_markdown",
