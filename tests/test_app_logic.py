@@ -259,6 +259,44 @@ def test_click_on_the_image_plane_selects_the_patch_and_its_matches(app, view):
     view.controls.scale.value = view.controls.scale.options[0]
 
 
+def test_score_maps_have_a_block_per_scale_a_colour_bar_and_mark_ground_truth_matches(app, view):
+    from viz.app.scores import SCORE_BAR, SCORE_BLOCK, SCORE_HEIGHT, token_column
+    from viz.trace import colors
+
+    geometry = show(app, view, stage=4)
+    trace = geometry.trace
+    truth, coarse, offsets = trace.truth, trace.output.coarse, trace.layout.offsets
+    # The kept ground-truth patch pairs judge each coarse match as its own correctness does.
+    for k in range(len(coarse.scores)):
+        pair = truth.patch_pair(int(coarse.image_indices[k]), coarse.node_indices[k : k + 1])
+        assert pair[0] == truth.coarse_correct[k]
+    # The coarsest scale's few tokens spread over a block as wide as the finest's many.
+    spans = [token_column(offsets[s + 1] - 1, offsets) - token_column(offsets[s], offsets) for s in range(3)]
+    assert min(spans) > SCORE_BLOCK // 2 and offsets[3] - offsets[2] < (offsets[1] - offsets[0]) / 4
+    image = view.panels.scores.maps[-1].image
+    bar = image[:SCORE_HEIGHT, image.shape[1] - SCORE_BAR + 13]  # the colour bar, high on top
+    np.testing.assert_array_equal(bar, colors.similarity_colors(np.linspace(1.0, 0.0, SCORE_HEIGHT)))
+    # A clicked patch: its column marked, and its best point patches said to be ground-truth matches or not.
+    token = int(coarse.image_indices[0])
+    view.controls.scale.value = view.controls.scale.options[int(trace.layout.token_scales[token])]
+    view.select_pixel(trace.layout.token_centers[token])
+    assert view.state.selected_token == token
+    marked = view.panels.scores.maps[-1].image
+    assert tuple(marked[0, token_column(token, offsets)]) == (255, 220, 0)
+    content = view.panels.scores.selection.content
+    assert "| rank | node | score | ground-truth match |" in content
+    rows = [line for line in content.splitlines() if line[:3] in {f"| {i}" for i in range(1, 6)}]
+    expected = patch_matches(trace, token)
+    flags = truth.patch_pair(token, expected.nodes)
+    assert len(rows) == len(expected.nodes) > 0
+    for row, node, flag in zip(rows, expected.nodes, flags, strict=True):
+        assert row.startswith(f"| {rows.index(row) + 1} | {node} |") and row.endswith(
+            f"{'yes' if flag else 'no'} |"
+        )
+    view.select_pixel(None)
+    view.controls.scale.value = view.controls.scale.options[0]
+
+
 def test_click_outside_the_picture_selects_nothing(app, view):
     geometry = show(app, view, stage=0)
     view.controls.clear_selection.value = True

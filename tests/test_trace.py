@@ -228,8 +228,9 @@ def test_a_released_checkpoints_trace_has_one_variance_per_level(released_trace,
 
 
 def test_the_viewers_say_one_variance_per_level_instead_of_a_flat_map(released_trace, tmp_path):
-    from viz.app.panels import patch_markdown, stage_legend, variance_strip
+    from viz.app.panels import stage_legend, variance_strip
     from viz.app.scene import TraceGeometry
+    from viz.app.scores import patch_markdown
     from viz.app.state import patch_matches
     from viz.rerun.record import record_trace
     from viz.trace.stages import PER_LEVEL_VARIANCE, VARIANCE

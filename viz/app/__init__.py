@@ -9,7 +9,8 @@
 - :mod:`viz.app.selection`: the clicked image patch and what it matches.
 - :mod:`viz.app.layout`: comparison layouts and camera poses.
 - :mod:`viz.app.scene` / :mod:`viz.app.textures`: the 3D scene of one checkpoint, the picture per stage.
-- :mod:`viz.app.panels`: the inspector's panels: image overlays, score maps, modality gap, metrics.
+- :mod:`viz.app.panels`: the inspector's panels: image overlays, modality gap, metrics.
+- :mod:`viz.app.scores`: the Scores tab: the score maps with their axes and colour bar, a patch's list.
 - :mod:`viz.app.results`: what every tab shares, computed once (traces, demo metrics, gap results).
 - :mod:`viz.app.recording`: the Rerun box: a pair's recording written in the background.
 - :mod:`viz.app.jobs` / :mod:`viz.app.worker`: what the background thread runs, and the thread.

@@ -10,8 +10,9 @@ from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
 from viz.app.atlas_tab import AtlasPanel
-from viz.app.panels import GapPanel, ImagePanel, MetricsPanel, ScorePanel, stage_markdown
+from viz.app.panels import GapPanel, ImagePanel, MetricsPanel, stage_markdown
 from viz.app.run_tab import RunPanel
+from viz.app.scores import ScorePanel
 from viz.app.state import COLOR_MODES, COMPARE_LAYOUTS
 from viz.trace.stages import VIEW_MARKS, VIEW_STAGES
 

@@ -1,4 +1,4 @@
-"""The GUI panels beside the 3D view: the image with its overlays, score maps, modality gap, metrics.
+"""The GUI panels beside the 3D view: the image with its overlays, modality gap, metrics (scores: scores.py).
 
 Each panel creates its handles once (in the GUI container that is current when it is built) and
 updates their properties afterwards. Images are the same textures the 3D image plane shows
@@ -13,7 +13,6 @@ from typing import TYPE_CHECKING, Any
 import cv2
 import numpy as np
 
-from viz.app.state import PatchMatches
 from viz.trace import colors
 from viz.trace.stages import (
     COARSE,
@@ -33,8 +32,6 @@ if TYPE_CHECKING:
     from viz.app.scene import TraceGeometry
     from viz.trace.trace import Trace
 
-SCORE_WIDTH = 480  # score-map images are resized to this width (columns: image tokens)
-SCORE_HEIGHT = 160  # and at most this height (rows: point nodes)
 VARIANCE_BAND = 28  # px under each variance map for its range (two lines)
 _BLANK = np.full((8, 8, 3), 255, dtype=np.uint8)
 SLOT_NAMES = ("A", "B")
@@ -79,49 +76,6 @@ class ImagePanel:
     def hide(self, slot: int) -> None:
         self.main[slot].visible = False
         self.variances[slot].visible = False
-
-
-class ScorePanel:
-    """The three initial score maps and the final one (rows: point nodes, columns: image tokens)."""
-
-    def __init__(self, gui: viser.GuiApi) -> None:
-        gui.add_markdown(
-            "Cosine similarity of every image token (columns, scale 0 | 1 | 2) with every point node "
-            "(rows): f_p1, f_p2, f_p3 and their element-wise max, the final map. A clicked patch is "
-            "marked in yellow."
-        )
-        self.maps = [gui.add_image(_BLANK, label=f"initial score map {k + 1}") for k in range(3)]
-        self.maps.append(gui.add_image(_BLANK, label="final score map"))
-        self.selection = gui.add_markdown("Click an image patch (on the image plane or a frustum).")
-        self._images: list[np.ndarray] = []
-        self._geometry: TraceGeometry | None = None
-
-    def show(self, geometry: TraceGeometry) -> None:
-        uhmm, layout = geometry.trace.output.uhmm, geometry.trace.layout
-        maps = [*uhmm.initial_scores, uhmm.scores]
-        self._images = [score_map_image(m, layout.offsets) for m in maps]
-        self._geometry = geometry
-        for k, handle in enumerate(self.maps):
-            handle.visible = k < len(maps)
-            if k < len(maps):
-                handle.image = self._images[k]
-
-    def select(self, matches: PatchMatches | None, name: str) -> None:
-        geometry = self._geometry
-        if geometry is None:
-            return
-        if matches is None:
-            for handle, image in zip(self.maps, self._images, strict=False):
-                handle.image = image
-            self.selection.content = "Click an image patch (on the image plane or a frustum)."
-            return
-        num_tokens = geometry.trace.layout.num_tokens
-        for handle, image in zip(self.maps, self._images, strict=False):
-            marked = image.copy()
-            column = int((matches.token + 0.5) / num_tokens * marked.shape[1])
-            marked[:, max(column - 1, 0) : column + 2] = (255, 220, 0)
-            handle.image = marked
-        self.selection.content = patch_markdown(geometry.trace, matches, name)
 
 
 class GapPanel:
@@ -280,20 +234,6 @@ def variance_range(variance: np.ndarray) -> str:
     return text + (f" ({FLAT})" if variance_spread(variance) < FLAT_VARIANCE_SPREAD else "")
 
 
-def score_map_image(scores: np.ndarray, offsets: tuple[int, ...]) -> np.ndarray:
-    """(h, w, 3) uint8 picture of a (T, M) score map: rows = nodes, columns = tokens, scales split."""
-    matrix = np.asarray(scores, dtype=np.float64).T  # (M, T)
-    if matrix.size == 0:
-        return _BLANK
-    rgb = colors.similarity_colors(colors.normalize(matrix))
-    height = min(SCORE_HEIGHT, max(matrix.shape[0], 16))
-    image = cv2.resize(rgb, (SCORE_WIDTH, height), interpolation=cv2.INTER_AREA)
-    for offset in offsets[1:-1]:  # scale boundaries
-        column = int(offset / offsets[-1] * SCORE_WIDTH)
-        image[:, column] = (255, 150, 30)
-    return image
-
-
 def pair_metrics_table(rows: list[tuple[str, dict[str, Any], int]]) -> str:
     """Markdown table: one column per checkpoint, the paper's metrics as rows.
 
@@ -322,34 +262,6 @@ def pair_metrics_table(rows: list[tuple[str, dict[str, Any], int]]) -> str:
     if absent:
         missing = "no depth" if any("rmse" in m for _, m, _ in rows) else "no ground truth"
         lines += ["", f"Not computed ({missing} for this pair): {', '.join(absent)}."]
-    return "\n".join(lines)
-
-
-def patch_markdown(trace, matches: PatchMatches, name: str) -> str:
-    """What a clicked patch matches, as markdown."""
-    layout = trace.layout
-    s = matches.scale
-    local = matches.token - layout.offsets[s]
-    cols = layout.grid_shapes[s][1]
-    variance = trace.patch_variance(s)
-    var_text = trace.level_variance_text(s) if variance is None else f"variance {variance.ravel()[local]:.4g}"
-    lines = [
-        f"**{name}: patch {matches.token}** (scale {s}, row {local // cols}, column {local % cols}; "
-        f"{var_text})",
-        "",
-        "| rank | node | score |",
-        "|---|---|---|",
-    ]
-    ranked = enumerate(zip(matches.nodes, matches.scores, strict=True))
-    lines += [f"| {i + 1} | {n} | {c:.3f} |" for i, (n, c) in ranked]
-    if trace.truth is None:
-        judged = "correctness unknown: no ground truth"
-    else:
-        judged = f"{int(trace.truth.fine_correct[matches.fine].sum()) if len(matches.fine) else 0} correct"
-    lines += [
-        "",
-        f"{len(matches.coarse)} coarse match(es), {len(matches.fine)} fine match(es) ({judged}).",
-    ]
     return "\n".join(lines)
 
 
@@ -479,14 +391,11 @@ __all__ = [
     "GapPanel",
     "ImagePanel",
     "MetricsPanel",
-    "ScorePanel",
     "look_through_label",
     "registration_status",
     "show_look_through",
     "pair_metrics_table",
-    "patch_markdown",
     "registration_message",
-    "score_map_image",
     "variance_range",
     "variance_spread",
     "variance_strip",

@@ -161,10 +161,20 @@ def build_trace(
             coarse_correct=truth.coarse_correct,
             coarse_overlaps=truth.coarse_overlaps.astype(np.float32),
             fine_correct=truth.fine_correct,
+            **_patch_pairs(truth.patch_targets, thresholds or MetricThresholds()),
         ),
         colors=FeatureColors(image=image_colors, points=point_colors),
         metrics=metrics,
     )
+
+
+def _patch_pairs(targets, thresholds: MetricThresholds) -> dict[str, np.ndarray]:
+    """The ground-truth patch pairs as :class:`GroundTruth` keeps them: those a PIR counts as correct."""
+    keep = (targets.overlaps > thresholds.patch_overlap).cpu().numpy()
+    return {
+        "patch_tokens": targets.image_indices.cpu().numpy()[keep].astype(np.int64),
+        "patch_nodes": targets.node_indices.cpu().numpy()[keep].astype(np.int64),
+    }
 
 
 @torch.no_grad()

@@ -69,6 +69,17 @@ class GroundTruth:
     coarse_correct: np.ndarray  # (K,) bool the matched patches overlap
     coarse_overlaps: np.ndarray  # (K,) float32 their ground-truth overlap
     fine_correct: np.ndarray  # (F,) bool an IR inlier
+    # Every ground-truth patch pair (overlap above the PIR's threshold), so that any (token, node) can be
+    # judged, not only the matched ones; None in traces saved before they were kept.
+    patch_tokens: np.ndarray | None = None  # (P,) int64 image token
+    patch_nodes: np.ndarray | None = None  # (P,) int64 point node
+
+    def patch_pair(self, token: int, nodes: np.ndarray) -> np.ndarray | None:
+        """(k,) bool: whether image ``token`` and each of ``nodes`` overlap under the ground truth; None
+        when the trace does not hold the pairs."""
+        if self.patch_tokens is None or self.patch_nodes is None:
+            return None
+        return np.isin(np.asarray(nodes), self.patch_nodes[self.patch_tokens == int(token)])
 
 
 @dataclass
