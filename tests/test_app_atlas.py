@@ -214,3 +214,43 @@ def test_a_checkpoint_replaced_on_disk_gets_the_atlas_of_its_new_content(app, re
         assert {r.index: r.stage for r in view.panels.atlas.rows} == reference[1].stages()
     finally:
         replaced.close()
+
+
+def test_a_pair_that_fails_first_stays_failed_and_the_counts_never_go_down(
+    demo_assets, tiny_prepared, tmp_path
+):
+    """The first pair measured fails (its cloud is gone) before any pair gave the checkpoint a digest:
+    it must stay a failure once the others succeed, so that the counts only grow and the atlas is built."""
+    import shutil
+
+    from b23d.data import PairDataset
+    from viz.app.assets import Sources
+
+    data = tmp_path / "prepared"
+    shutil.copytree(tiny_prepared, data)
+    entries = PairDataset(data, "test").entries
+    (data / "data" / entries[0]["cloud_file"]).unlink()
+    failing = sum(e["cloud_file"] == entries[0]["cloud_file"] for e in entries)  # pairs share fragments
+    sources = Sources(data=data, split="test", checkpoints=read_manifest(demo_assets).checkpoints[:1])
+    broken = App(sources, options(tmp_path))
+    try:
+        view = broken.local_session()
+        assert broken.wait_idle(60)
+        seen = []
+        shown = view.atlas_changed
+
+        def spy() -> None:
+            shown()
+            progress = broken.results.atlas.progress(0)
+            seen.append((progress.done, progress.failed))
+
+        view.atlas_changed = spy
+        view.panels.atlas.compute.value = True
+        assert broken.wait_idle(120)
+        total = len(broken.results.pairs)
+        assert seen[-1] == (total - failing, failing)
+        steps = zip(seen, seen[1:], strict=False)
+        assert all(a <= b and c <= d for (a, c), (b, d) in steps), f"a count went down: {seen}"
+        assert view.panels.atlas.rows and f"{failing} failed" in view.panels.atlas.status.content  # built
+    finally:
+        broken.close()

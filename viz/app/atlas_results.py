@@ -184,8 +184,12 @@ class SharedAtlas:
                 digest, measured = future.result()
                 replaced = self.digests.get(checkpoint) not in (None, digest)
                 self.digests[checkpoint] = digest
-                self.errors.pop(checkpoint, None)
-                self.runs.setdefault(digest, _Run()).pairs[pair] = measured
+                run = self.runs.setdefault(digest, _Run())
+                # Pairs that failed before any pair gave the content a digest failed under it too: kept as
+                # its failures (dropping them made "failed" shrink and the atlas wait for them for ever).
+                for early, message in self.errors.pop(checkpoint, {}).items():
+                    run.errors.setdefault(early, message)
+                run.pairs[pair] = measured
                 if replaced:  # the file changed under the app: the pairs measured before run again
                     self.request(checkpoint)
             self._build(checkpoint)
