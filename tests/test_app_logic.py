@@ -487,6 +487,25 @@ def test_demo_set_metrics_aggregate_every_pair(app, view):
     assert f"| {100 * expected.mean.inlier_ratio:.1f} |" in row
 
 
+def test_demo_set_metrics_show_pir_and_the_n_of_every_figure(app, view):
+    from b23d.metrics import PairMetrics, aggregate
+
+    show(app, view)
+    with app.lock:
+        app.results.request_demo(0)
+    assert app.wait_idle(180)
+    per_pair = [app.jobs.metrics(0, p)[1:] for p in range(len(app.results.pairs))]  # from the cache now
+    expected = aggregate((scene, PairMetrics(**metrics)) for scene, metrics in per_pair)
+    registered = sum(bool(metrics["registered"]) for _, metrics in per_pair)
+    content = view.panels.metrics.demo.content
+    assert "| checkpoint | IR % | FMR % | RR % | PIR % | RRE deg | RTE m | n |" in content
+    row = next(line for line in content.splitlines() if line.startswith(f"| {GOOD} "))
+    cells = [cell.strip() for cell in row.split("|")[1:-1]]
+    assert cells[4] == f"{100 * expected.mean.patch_inlier_ratio:.1f}"
+    assert cells[5].endswith(f"(n {registered})") and cells[6].endswith(f"(n {registered})")
+    assert cells[7] == f"{len(per_pair)} / {len(per_pair)}"
+
+
 def test_modality_gap_plots_tsne_and_mmd_across_checkpoints(app, view):
     show(app, view)
     with app.lock:

@@ -175,22 +175,28 @@ class MetricsPanel:
         if summaries and all(total == 0 for *_, total in summaries):
             self.demo.content = "**Over the demo set**: only for a prepared data set (`--data`)."
             return
-        header = (
-            "| checkpoint | IR % | FMR % | RR % | RRE deg | RTE m | pairs |\n|---|---|---|---|---|---|---|"
-        )
+        header = "| checkpoint | IR % | FMR % | RR % | PIR % | RRE deg | RTE m | n |\n" + "|---" * 8 + "|"
         rows = []
         for name, summary, done, failed, total in summaries:
             count = f"{done} / {total}" + (f", {failed} failed" if failed else "")
             if summary is None:
-                rows.append(f"| {name} | | | | | | {count} |")
+                rows.append(f"| {name} | | | | | | | {count} |")
                 continue
             m = summary.mean
+            # RRE / RTE average the registered pairs only: their own n, which is often 0 early in training.
+            registered = sum(round(s.registration_recall * s.pairs) for s in summary.scenes.values())
             rows.append(
                 f"| {name} | {_pct(m.inlier_ratio)} | {_pct(m.feature_matching_recall)} | "
-                f"{_pct(m.registration_recall)} | {_num(m.rre, 2)} | {_num(m.rte, 3)} | {count} |"
+                f"{_pct(m.registration_recall)} | {_pct(m.patch_inlier_ratio)} | "
+                f"{_num(m.rre, 2)} (n {registered}) | {_num(m.rte, 3)} (n {registered}) | {count} |"
             )
         self.demo.content = (
-            "**Over the demo set** (per scene, then averaged)\n\n" + header + "\n" + "\n".join(rows)
+            "**Over the demo set** (per scene, then averaged)\n\n"
+            + header
+            + "\n"
+            + "\n".join(rows)
+            + "\n\nn: the pairs IR, FMR, RR and PIR average (run so far / in the demo set); RRE and RTE "
+            "average the registered ones only, n in brackets."
         )
 
 
