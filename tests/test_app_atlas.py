@@ -15,10 +15,17 @@ import numpy as np
 import pytest
 
 from tests.support.app import BROKEN, GOOD, OTHER, options
-from viz.analysis.atlas import STAGES, STEPPER_STAGE, AtlasThresholds, build_checkpoint_atlas, transition
+from viz.analysis.atlas import (
+    STAGES,
+    STEPPER_STAGE,
+    AtlasThresholds,
+    Stage,
+    build_checkpoint_atlas,
+    transition,
+)
 from viz.analysis.atlas_measure import measure_checkpoint
 from viz.app.assets import read_manifest
-from viz.app.atlas_tab import ALL, CHANGED, CHOOSE, FIXED, SORTS, TABLE_ROWS, row_label
+from viz.app.atlas_tab import ALL, CHANGED, CHOOSE, FIXED, REGRESSED, SORTS, TABLE_ROWS, row_label
 from viz.app.controls import NO_COMPARISON
 from viz.app.server import App
 from viz.trace.stages import VIEW_STAGES
@@ -158,6 +165,43 @@ def test_comparing_shows_the_transition_matrix(app, view, reference):
             assert (a, b) == (reference[0].stages()[int(index)], after[int(index)]) and a != b
     view.controls.compare.value = NO_COMPARISON  # the comparison filters go, the filter falls back
     assert tab.filter.value == ALL and CHANGED not in tab.filter.options and not tab.transition.visible
+
+
+def test_comparing_names_whose_figures_and_calls_failing_earlier_a_regression(app, view, reference):
+    tab = computed(app, view, GOOD, compare=OTHER)
+    header = next(line for line in tab.table.content.splitlines() if line.startswith("| pair |"))
+    assert "| A | B | A: PIR % | A: IR % | A: RMSE m | A: inliers | A: var |" in header
+    before, after = (atlas.stages() for atlas in reference)
+    failing = [i for i in before if Stage.REGISTERED not in (before[i], after[i]) and before[i] != after[i]]
+    regressed = {i for i in failing if STAGES.index(after[i]) < STAGES.index(before[i])}
+    assert regressed, "no pair regressed: the test would check nothing"
+    text = tab.transition_text.content
+    assert (
+        f"**{len(regressed)} regressed**" in text and f"{len(failing) - len(regressed)} got further" in text
+    )
+    assert "moved between failures" not in text
+    tab.filter.value = REGRESSED
+    assert {r.index for r in tab.rows} == regressed
+    tab.filter.value = ALL
+    view.controls.compare.value = NO_COMPARISON
+
+
+def test_the_uncertainty_figures_say_their_n(app, view, reference):
+    import re
+
+    tab = computed(app, view, GOOD)
+    atlas = app.results.atlas
+    measured = list(atlas.runs[atlas.digests[app.names.index(GOOD)]].pairs.values())
+    correct = [c for p in measured for c in p.match_correct]
+    text = tab.uncertainty.content
+    assert f"(n {correct.count(False)} wrong / {correct.count(True)} right)" in text
+    rows = [r for r in reference[0].rows if r.normalised_variance is not None]
+    for stage in STAGES:
+        n = sum(r.stage == stage for r in rows)
+        assert re.search(rf"{stage.value} \S+ \(n {n}\)", text), stage
+    judged = [r for r in rows if r.stage != Stage.NO_OVERLAP]
+    coarse = sum(r.stage == Stage.COARSE for r in judged)
+    assert f"(n {coarse} failing / {len(judged) - coarse} not)" in text
 
 
 def test_the_atlas_is_measured_once_and_read_back_from_the_disk_cache(app, view, demo_assets):

@@ -220,6 +220,9 @@ def test_mean_variance_per_class_raw_and_normalised_by_the_scale_median():
     # dividing by the medians (1, 10): wrong 2, 2, 2, 1 against right 2, 1, 1, 1, 1, 1 gives 19 / 24.
     assert u.match_auroc_per_scale == {"0": pytest.approx(1.0), "1": pytest.approx(3.5 / 6)}
     assert u.match_auroc == pytest.approx(19 / 24)
+    assert u.match_counts == (4, 6)  # the n of that AUROC: 4 wrong, 6 right
+    judged = [r for r in atlas.rows if r.stage != "no_overlap" and r.normalised_variance is not None]
+    assert u.pair_counts == (2, len(judged) - 2)  # the two coarse failures against the other judged pairs
 
 
 def test_a_model_without_uncertainty_has_no_variance_figures():

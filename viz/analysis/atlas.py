@@ -145,6 +145,11 @@ class Uncertainty:
     coarse_failure_auroc: float | None  # pair failing at the coarse stage vs its normalised mean variance
     mean_variance: dict[str, float | None]  # per class, mean over its pairs of the raw mean variance
     normalised_variance: dict[str, float | None]  # per class, of the normalised mean variance
+    match_counts: tuple[int, int] = (0, 0)  # (wrong, correct) coarse matches match_auroc ranks
+    pair_counts: tuple[int, int] = (
+        0,
+        0,
+    )  # (failing at the coarse stage, the others) for coarse_failure_auroc
 
 
 @dataclass(frozen=True)
@@ -239,6 +244,11 @@ def build_checkpoint_atlas(
             match_auroc=match_auroc,
             match_auroc_per_scale=per_scale,
             coarse_failure_auroc=coarse_failure_auroc,
+            match_counts=(int(wrong.sum()), int((~wrong).sum())),
+            pair_counts=(
+                sum(r.stage == Stage.COARSE for r in judged),
+                sum(r.stage != Stage.COARSE for r in judged),
+            ),
             mean_variance={
                 s.value: _mean_or_none(r.mean_variance for r in rows if r.stage == s) for s in STAGES
             },
@@ -257,6 +267,12 @@ def build_checkpoint_atlas(
         rows=rows,
         uncertainty=uncertainty,
     )
+
+
+def _uncertainty(values: dict[str, Any]) -> Uncertainty:
+    """:class:`Uncertainty` from JSON (its counts come back as lists)."""
+    counts = {k: tuple(values[k]) for k in ("match_counts", "pair_counts") if k in values}
+    return Uncertainty(**{**values, **counts})
 
 
 # ----------------------------------------------------------------------------- two checkpoints compared
@@ -334,7 +350,7 @@ class Atlas:
             rows = [AtlasRow(**{**r, "stage": Stage(r["stage"])}) for r in c["rows"]]
             u = c["uncertainty"]
             checkpoints.append(
-                CheckpointAtlas(**{**c, "rows": rows, "uncertainty": None if u is None else Uncertainty(**u)})
+                CheckpointAtlas(**{**c, "rows": rows, "uncertainty": None if u is None else _uncertainty(u)})
             )
         t = values.get("transition")
         return cls(

@@ -23,10 +23,11 @@ if TYPE_CHECKING:
 TABLE_ROWS = 12  # rows of the markdown table; "Open pair" lists every row
 CHOOSE = "(choose a pair to open it)"
 ALL = "all pairs"
-CHANGED, FIXED, BROKEN = (
+CHANGED, FIXED, BROKEN, REGRESSED = (
     "changed A -> B",
     "fixed (B registers, A did not)",
     "broken (A registers, B does not)",
+    "regressed (B fails at an earlier stage)",
 )
 CLASSES = tuple(stage.value for stage in STAGES)  # plain strings, in pipeline order
 SLOT_COLORS = ("rgb(255,150,30)", "rgb(70,130,200)")  # A, B
@@ -109,7 +110,7 @@ class AtlasPanel:
             self._render_transition(view)
             self._render_uncertainty(view.slots)
         comparing = view.transition is not None
-        options = (ALL, *CLASSES, *((CHANGED, FIXED, BROKEN) if comparing else ()))
+        options = (ALL, *CLASSES, *((CHANGED, FIXED, BROKEN, REGRESSED) if comparing else ()))
         if tuple(self.filter.options) != options:
             self.filter.options = options  # resets to ALL when the filter no longer applies
         self._render_table()
@@ -181,9 +182,13 @@ class AtlasPanel:
             yaxis=dict(title="A", autorange="reversed"),
         )
         self.transition.figure = figure
+        # Between two failures the direction matters: failing earlier in the pipeline is a regression.
+        before, after = (s.atlas.stages() for s in view.slots)
+        regressed = sum(_earlier(after[i], before[i]) for i in t.moved)
         self.transition_text.content = (
-            f"**{len(t.fixed)} fixed**, **{len(t.broken)} broken**, {len(t.moved)} moved between "
-            f"failures, {t.unchanged} unchanged."
+            f"**{len(t.fixed)} fixed**, **{len(t.broken)} broken**, **{regressed} regressed** (B fails at "
+            f"an earlier stage than A), {len(t.moved) - regressed} got further (B fails at a later stage), "
+            f"{t.unchanged} unchanged."
         )
 
     def _render_uncertainty(self, slots: list[AtlasProgress]) -> None:
@@ -195,11 +200,16 @@ class AtlasPanel:
             if u is None:
                 lines.append(f"{prefix}{s.name}: no uncertainty layer, no variance figures.")
                 continue
-            per_class = ", ".join(f"{k} {_num(v, 3)}" for k, v in u.normalised_variance.items())
+            with_variance = [r.stage for r in s.atlas.rows if r.normalised_variance is not None]
+            per_class = ", ".join(
+                f"{k} {_num(v, 3)} (n {with_variance.count(k)})" for k, v in u.normalised_variance.items()
+            )
+            (wrong, right), (failing, others) = u.match_counts, u.pair_counts
             lines.append(
                 f"{prefix}{s.name}: normalised patch variance per class {per_class}; AUROC of the "
-                f"variance for a wrong coarse match {_num(u.match_auroc, 2)}, for a pair failing at the "
-                f"coarse stage {_num(u.coarse_failure_auroc, 2)}."
+                f"variance for a wrong coarse match {_num(u.match_auroc, 2)} (n {wrong} wrong / {right} "
+                f"right), for a pair failing at the coarse stage {_num(u.coarse_failure_auroc, 2)} "
+                f"(n {failing} failing / {others} not)."
             )
         self.uncertainty.content = "**Uncertainty per class**  \n" + "  \n".join(lines) if lines else ""
 
@@ -217,8 +227,10 @@ class AtlasPanel:
         rows.sort(key=SORTS[self.sort.value])
         self.rows = rows
         compare = "B | " if after else ""
+        a = "A: " if after else ""  # the figures are A's: say so beside B's class
         lines = [
-            f"| pair | {'A' if after else 'class'} | {compare}PIR % | IR % | RMSE m | inliers | var |",
+            f"| pair | {'A' if after else 'class'} | {compare}{a}PIR % | {a}IR % | {a}RMSE m | {a}inliers | "
+            f"{a}var |",
             "|---|---|" + ("---|" if after else "") + "---|---|---|---|---|",
         ]
         for r in rows[:TABLE_ROWS]:
@@ -269,7 +281,14 @@ def _keep(row: AtlasRow, shown: str, after: dict[int, Stage] | None) -> bool:
         return row.stage != Stage.REGISTERED and b == Stage.REGISTERED
     if shown == BROKEN:
         return row.stage == Stage.REGISTERED and b != Stage.REGISTERED
+    if shown == REGRESSED:
+        return row.stage != Stage.REGISTERED and b != Stage.REGISTERED and _earlier(b, row.stage)
     return row.stage != b  # CHANGED
+
+
+def _earlier(stage: str, than: str) -> bool:
+    """Whether class ``stage`` comes before ``than`` in the pipeline (fails earlier)."""
+    return CLASSES.index(stage) < CLASSES.index(than)
 
 
 def _empty_figure(title: str):
@@ -292,4 +311,15 @@ def _num(value: float | None, digits: int) -> str:
     return "-" if value is None or not math.isfinite(value) else f"{value:.{digits}g}"
 
 
-__all__ = ["ALL", "BROKEN", "CHANGED", "CHOOSE", "FIXED", "SORTS", "TABLE_ROWS", "AtlasPanel", "row_label"]
+__all__ = [
+    "ALL",
+    "BROKEN",
+    "CHANGED",
+    "CHOOSE",
+    "FIXED",
+    "REGRESSED",
+    "SORTS",
+    "TABLE_ROWS",
+    "AtlasPanel",
+    "row_label",
+]
