@@ -107,6 +107,46 @@ def test_browser_steps_the_stage_and_switches_checkpoint(served, browser, tmp_pa
     assert len(list(tmp_path.glob("*.png"))) == 4
 
 
+def _coloured(shot: np.ndarray) -> np.ndarray:
+    """(H, W) bool: pixels clearly red or green (match lines), not the grey of the fragment or white."""
+    b, g, r = (shot[..., i].astype(int) for i in range(3))
+    return (r - np.maximum(g, b) > 50) | (g - np.maximum(r, b) > 50)
+
+
+def test_checkpoint_b_draws_its_coarse_matches_in_their_colours(served, browser, tmp_path):
+    app = served
+    page, session, canvas = _open(browser, app)
+    try:
+        before = settled_shot(canvas, None)
+        for _ in range(4):  # the coarse matches, in A alone first: B's lines exist but are hidden
+            page.get_by_role("button", name=NEXT).click()
+        wait(lambda: session.state.stage == 4, 30, "stage 4 on the server")
+        alone = settled_shot(canvas, before)
+        page.get_by_label("Compare with").click()
+        page.get_by_role("option", name=OTHER).click()
+        wait(lambda: session.shown[1].geometry is not None and app.wait_idle(0.1), 60, "B drawn")
+        both = settled_shot(canvas, alone)
+        page.screenshot(path=str(tmp_path / "side-by-side.png"))
+        b = session.scenes[1]
+        assert b.coarse.visible and len(b.coarse.points) > 10
+        held = np.unique(b.coarse.colors.reshape(-1, 3), axis=0)
+        assert {tuple(c) for c in held} <= {(40, 200, 90), (235, 50, 50)}  # green / red on the server
+        # B's line pixels: those that change when only its coarse lines are hidden; they must be in colour.
+        for scene in session.scenes:
+            with app.lock:
+                scene.coarse.visible = False
+            hidden = settled_shot(canvas, both)
+            with app.lock:
+                scene.coarse.visible = True
+            lines = np.abs(both.astype(int) - hidden.astype(int)).max(axis=-1) > 30
+            assert lines.sum() > 20, f"{scene.root}: its coarse lines are not on screen"
+            share = float(_coloured(both)[lines].mean())
+            assert share > 0.5, f"{scene.root}: {share:.0%} of its coarse-line pixels are red or green"
+            both = settled_shot(canvas, hidden)
+    finally:
+        page.close()
+
+
 def test_two_tabs_keep_their_own_views(served, browser, tmp_path):
     app = served
     first, one, canvas_one = _open(browser, app)

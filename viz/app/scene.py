@@ -264,13 +264,14 @@ class CheckpointScene:
             thickness=2.0, thickness_units="screen", image=blank, format="jpeg",
         )  # fmt: skip
         lines = dict(thickness=1.5, thickness_units="screen", visible=False)
-        self.coarse = scene.add_line_segments(
-            f"{root}/coarse_matches", dummy_segments, colors.NEUTRAL, **lines
-        )
-        self.fine = scene.add_line_segments(f"{root}/fine_matches", dummy_segments, colors.NEUTRAL, **lines)
-        self.inliers = scene.add_line_segments(f"{root}/inliers", dummy_segments, colors.NEUTRAL, **lines)
+        # Per-vertex colours from the start: viser's browser client keeps a line batch's material, and one
+        # made with a single colour never shows vertex colours set later (scene B's lines stayed grey).
+        neutral, selected = _segment_colors(colors.NEUTRAL), _segment_colors(SELECTED)
+        self.coarse = scene.add_line_segments(f"{root}/coarse_matches", dummy_segments, neutral, **lines)
+        self.fine = scene.add_line_segments(f"{root}/fine_matches", dummy_segments, neutral, **lines)
+        self.inliers = scene.add_line_segments(f"{root}/inliers", dummy_segments, neutral, **lines)
         self.selection = scene.add_line_segments(
-            f"{root}/selected_patch_matches", dummy_segments, SELECTED, thickness=2.5,
+            f"{root}/selected_patch_matches", dummy_segments, selected, thickness=2.5,
             thickness_units="screen", visible=False,
         )  # fmt: skip
         self.labels = [
