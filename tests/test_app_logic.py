@@ -189,6 +189,32 @@ def test_colour_modes(app, view):
     view.controls.color.value = view.controls.color.options[0]
 
 
+def test_a_flat_variance_map_shows_its_range_and_is_marked_flat(viz_trace):
+    import copy
+
+    from viz.app.panels import FLAT, FLAT_VARIANCE_SPREAD, stage_legend, variance_strip
+    from viz.app.scene import TraceGeometry
+    from viz.trace.stages import VARIANCE
+
+    trace = copy.deepcopy(viz_trace)
+    maps = trace.output.uhmm.variance_maps
+    rng = np.random.default_rng(0)
+    # Scale 0 as an untrained model's: 0.00994 .. 0.00997 (0.3 %); scale 1 spans a factor of 20.
+    maps[0] = rng.uniform(0.00994, 0.00997, size=np.shape(maps[0])).astype(np.float32)
+    maps[1] = rng.uniform(0.003, 0.06, size=np.shape(maps[1])).astype(np.float32)
+    maps[1].flat[:2] = (0.003, 0.06)
+    assert (0.00997 - 0.00994) / 0.009955 < FLAT_VARIANCE_SPREAD < (0.06 - 0.003) / 0.03
+    geometry = TraceGeometry.from_trace(trace)
+    image, ranges = variance_strip(geometry)
+    assert ranges[0].startswith("scale 0: 0.00994 .. 0.00997") and FLAT in ranges[0]
+    assert ranges[1] == "scale 1: 0.003 .. 0.06"  # not flat: no mark
+    assert image.shape[0] > geometry.variance_textures[0].shape[0] // 3  # a band under the maps
+    band = image[geometry.variance_textures[0].shape[0] // 3 :]
+    assert (band < 128).any()  # the ranges are written under the maps
+    legend = stage_legend(trace, VARIANCE)
+    assert f"scale 0 0.00994 .. 0.00997 ({FLAT})" in legend and "scale 1 0.003 .. 0.06;" in legend
+
+
 # -------------------------------------------------------------------------------- patch clicks
 
 
@@ -230,6 +256,44 @@ def test_click_on_the_image_plane_selects_the_patch_and_its_matches(app, view):
     assert view.state.selected_token == token and scene.highlight.visible
     view.controls.clear_selection.value = True
     assert view.state.selected_token is None and not scene.highlight.visible
+    view.controls.scale.value = view.controls.scale.options[0]
+
+
+def test_score_maps_have_a_block_per_scale_a_colour_bar_and_mark_ground_truth_matches(app, view):
+    from viz.app.scores import SCORE_BAR, SCORE_BLOCK, SCORE_HEIGHT, token_column
+    from viz.trace import colors
+
+    geometry = show(app, view, stage=4)
+    trace = geometry.trace
+    truth, coarse, offsets = trace.truth, trace.output.coarse, trace.layout.offsets
+    # The kept ground-truth patch pairs judge each coarse match as its own correctness does.
+    for k in range(len(coarse.scores)):
+        pair = truth.patch_pair(int(coarse.image_indices[k]), coarse.node_indices[k : k + 1])
+        assert pair[0] == truth.coarse_correct[k]
+    # The coarsest scale's few tokens spread over a block as wide as the finest's many.
+    spans = [token_column(offsets[s + 1] - 1, offsets) - token_column(offsets[s], offsets) for s in range(3)]
+    assert min(spans) > SCORE_BLOCK // 2 and offsets[3] - offsets[2] < (offsets[1] - offsets[0]) / 4
+    image = view.panels.scores.maps[-1].image
+    bar = image[:SCORE_HEIGHT, image.shape[1] - SCORE_BAR + 13]  # the colour bar, high on top
+    np.testing.assert_array_equal(bar, colors.similarity_colors(np.linspace(1.0, 0.0, SCORE_HEIGHT)))
+    # A clicked patch: its column marked, and its best point patches said to be ground-truth matches or not.
+    token = int(coarse.image_indices[0])
+    view.controls.scale.value = view.controls.scale.options[int(trace.layout.token_scales[token])]
+    view.select_pixel(trace.layout.token_centers[token])
+    assert view.state.selected_token == token
+    marked = view.panels.scores.maps[-1].image
+    assert tuple(marked[0, token_column(token, offsets)]) == (255, 220, 0)
+    content = view.panels.scores.selection.content
+    assert "| rank | node | score | ground-truth match |" in content
+    rows = [line for line in content.splitlines() if line[:3] in {f"| {i}" for i in range(1, 6)}]
+    expected = patch_matches(trace, token)
+    flags = truth.patch_pair(token, expected.nodes)
+    assert len(rows) == len(expected.nodes) > 0
+    for row, node, flag in zip(rows, expected.nodes, flags, strict=True):
+        assert row.startswith(f"| {rows.index(row) + 1} | {node} |") and row.endswith(
+            f"{'yes' if flag else 'no'} |"
+        )
+    view.select_pixel(None)
     view.controls.scale.value = view.controls.scale.options[0]
 
 
@@ -314,6 +378,26 @@ def test_compare_side_by_side_then_toggled(app, view):
     view.controls.compare_layout.value = view.controls.compare_layout.options[0]
     view.controls.compare.value = NO_COMPARISON
     assert not b.frame.visible and not view.panels.image.variances[1].visible and a.title.text == ""
+
+
+def test_status_and_rerun_messages_follow_what_is_on_screen(app, view):
+    show(app, view, compare=OTHER)
+    status = view.controls.status.content
+    assert f"A: {GOOD}: " in status and f"B: {OTHER}: " in status  # both scenes' lines, A's first
+    view.controls.compare.value = NO_COMPARISON  # B's line goes with B
+    status = view.controls.status.content
+    assert status.startswith(f"{GOOD}: ") and "B: " not in status and "on pair 0" in status
+    view.controls.record.value = True
+    assert app.wait_idle(120)
+    assert f"(pair 0, {GOOD})" in view.controls.record_text.content  # names what it wrote
+    show(app, view, pair=1)
+    assert view.controls.record_text.content == ""  # not the pair on screen any more
+    estimated = 0
+    for pair in (1, 2, 4):  # not 3: test_progress_bar_reports_the_running_job needs it not yet traced
+        geometry = show(app, view, pair=pair)
+        assert f"on pair {pair}" in view.controls.status.content  # success or not, the pair is named
+        estimated += bool(geometry.trace.metrics["pose_success"])
+    assert estimated, "no pose was estimated: the success messages were not checked"
 
 
 # ------------------------------------------------------------------------------------- errors
@@ -401,6 +485,25 @@ def test_demo_set_metrics_aggregate_every_pair(app, view):
     row = next(line for line in content.splitlines() if line.startswith(f"| {GOOD} "))
     assert f"| {len(app.results.pairs)} / {len(app.results.pairs)} |" in row
     assert f"| {100 * expected.mean.inlier_ratio:.1f} |" in row
+
+
+def test_demo_set_metrics_show_pir_and_the_n_of_every_figure(app, view):
+    from b23d.metrics import PairMetrics, aggregate
+
+    show(app, view)
+    with app.lock:
+        app.results.request_demo(0)
+    assert app.wait_idle(180)
+    per_pair = [app.jobs.metrics(0, p)[1:] for p in range(len(app.results.pairs))]  # from the cache now
+    expected = aggregate((scene, PairMetrics(**metrics)) for scene, metrics in per_pair)
+    registered = sum(bool(metrics["registered"]) for _, metrics in per_pair)
+    content = view.panels.metrics.demo.content
+    assert "| checkpoint | IR % | FMR % | RR % | PIR % | RRE deg | RTE m | n |" in content
+    row = next(line for line in content.splitlines() if line.startswith(f"| {GOOD} "))
+    cells = [cell.strip() for cell in row.split("|")[1:-1]]
+    assert cells[4] == f"{100 * expected.mean.patch_inlier_ratio:.1f}"
+    assert cells[5].endswith(f"(n {registered})") and cells[6].endswith(f"(n {registered})")
+    assert cells[7] == f"{len(per_pair)} / {len(per_pair)}"
 
 
 def test_modality_gap_plots_tsne_and_mmd_across_checkpoints(app, view):

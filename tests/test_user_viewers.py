@@ -183,6 +183,24 @@ def test_app_without_ground_truth_shows_no_ground_truth_metrics(app, view):
     assert "prepared data set" in view.panels.gap.info.content
 
 
+def test_the_gap_tab_says_your_pairs_need_a_prepared_data_set(app, view):
+    gap = view.panels.gap
+    assert app.wait_idle(60)
+    assert "needs a prepared data set" in gap.info.content and "--data" in gap.info.content
+    assert "| error |" not in gap.info.content  # no error row per checkpoint
+    assert not gap.tsne.visible and not gap.mmd.visible  # no plot that says "computing..." for ever
+
+
+def test_the_atlas_tab_says_it_needs_ground_truth(app, view):
+    tab = view.panels.atlas
+    view.request_atlas()  # as its button would; the app runs with background work, which asked too
+    assert app.wait_idle(60)
+    assert "needs ground truth" in tab.status.content and "--data" in tab.status.content
+    assert "NoneType" not in tab.status.content and "measured" not in tab.status.content
+    assert not tab.compute.visible and not tab.table.visible and not tab.open.visible
+    assert not app.results.atlas.requested and not app.results.atlas.errors  # nothing was run
+
+
 def test_app_with_the_pose_alone_draws_the_gt_frustum_and_pose_errors(app, view):
     geometry = show(app, view, 1, FINE)
     scene = view.scenes[0]
@@ -191,6 +209,15 @@ def test_app_with_the_pose_alone_draws_the_gt_frustum_and_pose_errors(app, view)
     table = view.panels.metrics.pair.content
     assert "| RMSE (m) |" in table and "Not computed (no depth for this pair): IR, PIR." in table
     assert "no depth" in view.panels.image.legend.content
+
+
+def test_look_through_names_the_camera_it_goes_to(app, view):
+    show(app, view, 1, INPUTS)
+    button = view.controls.look_through
+    assert button.label == "Look through the ground-truth camera" and not button.disabled
+    show(app, view, 0, INPUTS)  # no ground truth: the picture hangs on the estimate, and so does the view
+    assert "estimated camera" in button.label and "ground-truth" not in button.label
+    assert not button.disabled
 
 
 def test_app_patch_click_on_a_pair_without_ground_truth(app, view):
@@ -420,6 +447,7 @@ def test_a_pair_with_no_camera_at_all(demo_assets, files, tiny_model_overrides, 
         assert scene.frame.visible  # the fragment is drawn
         view.controls.stage.value = INPUTS
         assert "no camera is known" in view.controls.stage_text.content
+        assert view.controls.look_through.disabled and "no camera" in view.controls.look_through.label
         view.look_through()
         view.reset_view()
         assert any("not registered" in m for m in view.messages)

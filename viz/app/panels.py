@@ -1,4 +1,4 @@
-"""The GUI panels beside the 3D view: the image with its overlays, score maps, modality gap, metrics.
+"""The GUI panels beside the 3D view: the image with its overlays, modality gap, metrics (scores: scores.py).
 
 Each panel creates its handles once (in the GUI container that is current when it is built) and
 updates their properties afterwards. Images are the same textures the 3D image plane shows
@@ -13,7 +13,6 @@ from typing import TYPE_CHECKING, Any
 import cv2
 import numpy as np
 
-from viz.app.state import PatchMatches
 from viz.trace import colors
 from viz.trace.stages import (
     COARSE,
@@ -33,10 +32,15 @@ if TYPE_CHECKING:
     from viz.app.scene import TraceGeometry
     from viz.trace.trace import Trace
 
-SCORE_WIDTH = 480  # score-map images are resized to this width (columns: image tokens)
-SCORE_HEIGHT = 160  # and at most this height (rows: point nodes)
+VARIANCE_BAND = 28  # px under each variance map for its range (two lines)
 _BLANK = np.full((8, 8, 3), 255, dtype=np.uint8)
 SLOT_NAMES = ("A", "B")
+# A variance map whose (max - min) / mean is below this is "flat": each map's colours span its own range,
+# so a flat one is painted green to red all the same. Measured on demo pair 0 at scales 0 / 1 / 2: untrained
+# 0.3 / 0.6 / 0.6 % (0.00994 .. 0.00997 at scale 0), in-training (step 1000) 130 / 121 / 206 %, trained
+# (step 10430) 195 / 177 / 251 %. 5 % sits about 10x above the untrained maps and 25x below the others.
+FLAT_VARIANCE_SPREAD = 0.05
+FLAT = "flat: no uncertainty signal"
 
 
 class ImagePanel:
@@ -47,7 +51,8 @@ class ImagePanel:
         self.legend = gui.add_markdown("")  # what the colours of the stage on screen mean
         gui.add_markdown(
             "**Per-patch variance** (Figure 1a), scales 0 | 1 | 2: green = certain, yellow, red = "
-            "uncertain; each scale normalised to its own range."
+            "uncertain; each scale normalised to its own range, written under it (a map spreading under "
+            f"{FLAT_VARIANCE_SPREAD:.0%} of its mean is marked flat)."
         )
         self.variances = [gui.add_image(_BLANK, label=name, format="jpeg") for name in SLOT_NAMES]
         for slot in range(len(SLOT_NAMES)):
@@ -73,49 +78,6 @@ class ImagePanel:
         self.variances[slot].visible = False
 
 
-class ScorePanel:
-    """The three initial score maps and the final one (rows: point nodes, columns: image tokens)."""
-
-    def __init__(self, gui: viser.GuiApi) -> None:
-        gui.add_markdown(
-            "Cosine similarity of every image token (columns, scale 0 | 1 | 2) with every point node "
-            "(rows): f_p1, f_p2, f_p3 and their element-wise max, the final map. A clicked patch is "
-            "marked in yellow."
-        )
-        self.maps = [gui.add_image(_BLANK, label=f"initial score map {k + 1}") for k in range(3)]
-        self.maps.append(gui.add_image(_BLANK, label="final score map"))
-        self.selection = gui.add_markdown("Click an image patch (on the image plane or a frustum).")
-        self._images: list[np.ndarray] = []
-        self._geometry: TraceGeometry | None = None
-
-    def show(self, geometry: TraceGeometry) -> None:
-        uhmm, layout = geometry.trace.output.uhmm, geometry.trace.layout
-        maps = [*uhmm.initial_scores, uhmm.scores]
-        self._images = [score_map_image(m, layout.offsets) for m in maps]
-        self._geometry = geometry
-        for k, handle in enumerate(self.maps):
-            handle.visible = k < len(maps)
-            if k < len(maps):
-                handle.image = self._images[k]
-
-    def select(self, matches: PatchMatches | None, name: str) -> None:
-        geometry = self._geometry
-        if geometry is None:
-            return
-        if matches is None:
-            for handle, image in zip(self.maps, self._images, strict=False):
-                handle.image = image
-            self.selection.content = "Click an image patch (on the image plane or a frustum)."
-            return
-        num_tokens = geometry.trace.layout.num_tokens
-        for handle, image in zip(self.maps, self._images, strict=False):
-            marked = image.copy()
-            column = int((matches.token + 0.5) / num_tokens * marked.shape[1])
-            marked[:, max(column - 1, 0) : column + 2] = (255, 220, 0)
-            handle.image = marked
-        self.selection.content = patch_markdown(geometry.trace, matches, name)
-
-
 class GapPanel:
     """The modality gap (Figure 1b): t-SNE of f_i' vs f_p' for one checkpoint, MMD across checkpoints."""
 
@@ -124,12 +86,31 @@ class GapPanel:
         self.tsne = gui.add_plotly(_empty_figure("t-SNE"), aspect=1.0)
         self.mmd = gui.add_plotly(_empty_figure("MMD"), aspect=1.6)
 
-    def show(self, results: dict[int, Any], names: list[str], selected: int, errors: dict[int, str]) -> None:
-        """``results``: checkpoint index -> :class:`viz.analysis.gap.GapResult` (those computed so far)."""
+    def show(
+        self,
+        results: dict[int, Any],
+        names: list[str],
+        selected: int,
+        errors: dict[int, str],
+        refused: str | None = None,
+        background: bool = True,
+    ) -> None:
+        """``results``: checkpoint index -> :class:`viz.analysis.gap.GapResult` (those computed so far);
+        ``refused``: why no checkpoint can have a gap (your own pairs), shown instead of any table;
+        ``background``: whether the gaps are computed at all (not with ``--no-background``)."""
         import plotly.graph_objects as go
 
+        # Nothing will ever be computed: say why, instead of error rows under a "computing" plot.
+        self.tsne.visible = self.mmd.visible = refused is None
+        if refused is not None:
+            self.info.content = f"**The modality gap needs a prepared data set:** it {refused}."
+            return
         lines = []
         current = results.get(selected)
+        if current is None and selected in errors:
+            self.tsne.figure = _empty_figure(f"t-SNE, {names[selected]}", "failed (see the table)")
+        elif current is None and not background:
+            self.tsne.figure = _empty_figure("t-SNE", "not computed (--no-background)")
         if current is not None:
             traces = []
             for label, name, rgb in ((1, "image f_i'", colors.IMAGE), (0, "point f_p'", colors.POINT)):
@@ -166,8 +147,12 @@ class GapPanel:
             lines.append(f"| {names[i]} | error | {message} |")
         waiting = len(names) - len(done) - len(errors)
         table = "| checkpoint | MMD | image / point features |\n|---|---|---|\n" + "\n".join(lines)
-        note = f"\n\n{waiting} checkpoint(s) still to compute." if waiting > 0 else ""
-        self.info.content = (table if lines else "The modality gap is computed in the background.") + note
+        if not background:
+            note = f"\n\n{waiting} checkpoint(s) not computed: the app runs with --no-background."
+        else:
+            note = f"\n\n{waiting} checkpoint(s) still to compute." if waiting > 0 else ""
+        empty = "The modality gap is computed in the background." if background else ""
+        self.info.content = (table if lines else empty) + note
 
 
 class MetricsPanel:
@@ -190,22 +175,28 @@ class MetricsPanel:
         if summaries and all(total == 0 for *_, total in summaries):
             self.demo.content = "**Over the demo set**: only for a prepared data set (`--data`)."
             return
-        header = (
-            "| checkpoint | IR % | FMR % | RR % | RRE deg | RTE m | pairs |\n|---|---|---|---|---|---|---|"
-        )
+        header = "| checkpoint | IR % | FMR % | RR % | PIR % | RRE deg | RTE m | n |\n" + "|---" * 8 + "|"
         rows = []
         for name, summary, done, failed, total in summaries:
             count = f"{done} / {total}" + (f", {failed} failed" if failed else "")
             if summary is None:
-                rows.append(f"| {name} | | | | | | {count} |")
+                rows.append(f"| {name} | | | | | | | {count} |")
                 continue
             m = summary.mean
+            # RRE / RTE average the registered pairs only: their own n, which is often 0 early in training.
+            registered = sum(round(s.registration_recall * s.pairs) for s in summary.scenes.values())
             rows.append(
                 f"| {name} | {_pct(m.inlier_ratio)} | {_pct(m.feature_matching_recall)} | "
-                f"{_pct(m.registration_recall)} | {_num(m.rre, 2)} | {_num(m.rte, 3)} | {count} |"
+                f"{_pct(m.registration_recall)} | {_pct(m.patch_inlier_ratio)} | "
+                f"{_num(m.rre, 2)} (n {registered}) | {_num(m.rte, 3)} (n {registered}) | {count} |"
             )
         self.demo.content = (
-            "**Over the demo set** (per scene, then averaged)\n\n" + header + "\n" + "\n".join(rows)
+            "**Over the demo set** (per scene, then averaged)\n\n"
+            + header
+            + "\n"
+            + "\n".join(rows)
+            + "\n\nn: the pairs IR, FMR, RR and PIR average (run so far / in the demo set); RRE and RTE "
+            "average the registered ones only, n in brackets."
         )
 
 
@@ -216,30 +207,37 @@ def variance_strip(geometry: TraceGeometry, gap: int = 6) -> tuple[np.ndarray, l
     """The per-scale variance textures side by side at a third of their width, and each one's range."""
     textures, ranges = [], []
     for s, texture in enumerate(geometry.variance_textures):
-        variance = geometry.trace.output.uhmm.variance_maps[s]
         if texture is None:  # no layer, or one variance for the level: nothing per patch to draw
             texture = np.full_like(geometry.stage_textures[0], 255)
             ranges.append(f"scale {s}: {geometry.trace.level_variance_text(s)}")
+            band = ""
         else:
-            ranges.append(f"scale {s}: {variance.min():.3g} .. {variance.max():.3g}")
+            band = variance_range(geometry.trace.patch_variance(s))
+            ranges.append(f"scale {s}: {band}")
         height, width = texture.shape[:2]
-        textures.append(cv2.resize(texture, (width // 3, height // 3), interpolation=cv2.INTER_AREA))
-        textures.append(np.full((height // 3, gap, 3), 255, dtype=np.uint8))
+        thumb = cv2.resize(texture, (width // 3, height // 3), interpolation=cv2.INTER_AREA)
+        # The range under each map, where the eye is: the colours mean nothing without it.
+        under = np.full((VARIANCE_BAND, width // 3, 3), 255, dtype=np.uint8)
+        for row, text in enumerate(band.replace(" (", "\n(").split("\n")):
+            cv2.putText(
+                under, text, (2, 11 + 12 * row), cv2.FONT_HERSHEY_SIMPLEX, 0.33, (0, 0, 0), 1, cv2.LINE_AA
+            )
+        textures.append(np.concatenate([thumb, under], axis=0))
+        textures.append(np.full((height // 3 + VARIANCE_BAND, gap, 3), 255, dtype=np.uint8))
     return np.concatenate(textures[:-1], axis=1), ranges
 
 
-def score_map_image(scores: np.ndarray, offsets: tuple[int, ...]) -> np.ndarray:
-    """(h, w, 3) uint8 picture of a (T, M) score map: rows = nodes, columns = tokens, scales split."""
-    matrix = np.asarray(scores, dtype=np.float64).T  # (M, T)
-    if matrix.size == 0:
-        return _BLANK
-    rgb = colors.similarity_colors(colors.normalize(matrix))
-    height = min(SCORE_HEIGHT, max(matrix.shape[0], 16))
-    image = cv2.resize(rgb, (SCORE_WIDTH, height), interpolation=cv2.INTER_AREA)
-    for offset in offsets[1:-1]:  # scale boundaries
-        column = int(offset / offsets[-1] * SCORE_WIDTH)
-        image[:, column] = (255, 150, 30)
-    return image
+def variance_spread(variance: np.ndarray) -> float:
+    """(max - min) / mean of a variance map: how much its patches differ, relative to their level."""
+    values = np.asarray(variance, dtype=np.float64)
+    mean = abs(float(values.mean()))
+    return float(values.max() - values.min()) / mean if mean > 0 else 0.0
+
+
+def variance_range(variance: np.ndarray) -> str:
+    """ "0.0024 .. 0.0573", with "(flat: no uncertainty signal)" for a map under FLAT_VARIANCE_SPREAD."""
+    text = f"{float(np.min(variance)):.3g} .. {float(np.max(variance)):.3g}"
+    return text + (f" ({FLAT})" if variance_spread(variance) < FLAT_VARIANCE_SPREAD else "")
 
 
 def pair_metrics_table(rows: list[tuple[str, dict[str, Any], int]]) -> str:
@@ -270,34 +268,6 @@ def pair_metrics_table(rows: list[tuple[str, dict[str, Any], int]]) -> str:
     if absent:
         missing = "no depth" if any("rmse" in m for _, m, _ in rows) else "no ground truth"
         lines += ["", f"Not computed ({missing} for this pair): {', '.join(absent)}."]
-    return "\n".join(lines)
-
-
-def patch_markdown(trace, matches: PatchMatches, name: str) -> str:
-    """What a clicked patch matches, as markdown."""
-    layout = trace.layout
-    s = matches.scale
-    local = matches.token - layout.offsets[s]
-    cols = layout.grid_shapes[s][1]
-    variance = trace.patch_variance(s)
-    var_text = trace.level_variance_text(s) if variance is None else f"variance {variance.ravel()[local]:.4g}"
-    lines = [
-        f"**{name}: patch {matches.token}** (scale {s}, row {local // cols}, column {local % cols}; "
-        f"{var_text})",
-        "",
-        "| rank | node | score |",
-        "|---|---|---|",
-    ]
-    ranked = enumerate(zip(matches.nodes, matches.scores, strict=True))
-    lines += [f"| {i + 1} | {n} | {c:.3f} |" for i, (n, c) in ranked]
-    if trace.truth is None:
-        judged = "correctness unknown: no ground truth"
-    else:
-        judged = f"{int(trace.truth.fine_correct[matches.fine].sum()) if len(matches.fine) else 0} correct"
-    lines += [
-        "",
-        f"{len(matches.coarse)} coarse match(es), {len(matches.fine)} fine match(es) ({judged}).",
-    ]
     return "\n".join(lines)
 
 
@@ -345,6 +315,10 @@ def stage_legend(trace: Trace, stage: int) -> str:
     if stage == VARIANCE and per_level:
         scales = ", ".join(str(s) for s in per_level)
         return f"**Variance, scale {scales}:** {PER_LEVEL_VARIANCE}, no per-patch map to draw."
+    if stage == VARIANCE:
+        maps = [(s, trace.patch_variance(s)) for s in range(trace.layout.num_scales)]
+        ranges = "; ".join(f"scale {s} {variance_range(v)}" for s, v in maps if v is not None)
+        return f"**Variance** (green .. red spans each scale's own range): {ranges}."
     if not trace.has_ground_truth:
         missing = "no depth" if trace.gt_pose is not None else "no ground truth"
         return f"**This pair has {missing}:** matches are coloured by score, not correctness."
@@ -364,20 +338,46 @@ def registration_message(name: str, trace: Trace, pair: int) -> tuple[str, bool]
     if metrics.get("rmse") is None:
         inliers = int(trace.ransac_inliers.sum())
         return (
-            f"{name}: pose estimated from {count} fine matches ({inliers} RANSAC inliers); "
+            f"{name}: pose estimated on pair {pair} from {count} fine matches ({inliers} RANSAC inliers); "
             "no ground-truth pose to check it against.",
             False,
         )
     if not metrics.get("registered"):
-        return f"{name}: pose estimated but not registered (RMSE {metrics['rmse']:.3f} m).", False
-    return f"{name}: registered (RMSE {metrics['rmse']:.3f} m).", False
+        return (
+            f"{name}: pose estimated on pair {pair} but not registered (RMSE {metrics['rmse']:.3f} m).",
+            False,
+        )
+    return f"{name}: registered on pair {pair} (RMSE {metrics['rmse']:.3f} m).", False
 
 
-def _empty_figure(title: str):
+def registration_status(drawn: list[tuple[str, Trace]], pair: int) -> str:
+    """The status line of the (name, trace) scenes drawn: one :func:`registration_message` line each."""
+    return "  \n".join(registration_message(name, trace, pair)[0] for name, trace in drawn)
+
+
+def show_look_through(button, geometry: TraceGeometry | None) -> None:
+    """Name the camera the "look through" ``button`` goes to, and disable it when the pair has none."""
+    if geometry is not None:
+        label, disabled = look_through_label(geometry)
+        if (button.label, button.disabled) != (label, disabled):
+            button.label, button.disabled = label, disabled
+
+
+def look_through_label(geometry: TraceGeometry) -> tuple[str, bool]:
+    """(label, disabled) of the "look through" button: the camera it goes to, the picture's (the ground
+    truth, else the estimate), or disabled when the pair has neither."""
+    if geometry.gt_camera is not None:
+        return "Look through the ground-truth camera", False
+    if geometry.view_camera is not None:
+        return "Look through the estimated camera (no ground truth)", False
+    return "Look through: no camera is known for this pair", True
+
+
+def _empty_figure(title: str, state: str = "computing..."):
     import plotly.graph_objects as go
 
     figure = go.Figure()
-    figure.update_layout(title=f"{title}: computing...", margin=dict(l=10, r=10, t=40, b=10))
+    figure.update_layout(title=f"{title}: {state}", margin=dict(l=10, r=10, t=40, b=10))
     return figure
 
 
@@ -397,11 +397,13 @@ __all__ = [
     "GapPanel",
     "ImagePanel",
     "MetricsPanel",
-    "ScorePanel",
+    "look_through_label",
+    "registration_status",
+    "show_look_through",
     "pair_metrics_table",
-    "patch_markdown",
     "registration_message",
-    "score_map_image",
+    "variance_range",
+    "variance_spread",
     "variance_strip",
     "stage_legend",
     "stage_markdown",
