@@ -23,7 +23,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-CACHE_VERSION = 2  # 2: keyed by the loaded bytes' digest; traces of format 2
+CACHE_VERSION = 3  # 2: keyed by the loaded bytes' digest; 3: traces keep the ground-truth patch pairs
 DEFAULT_MAX_BYTES = 2 << 30  # of traces on disk
 MEMORY_TRACES = 64  # traces the in-memory fallback keeps
 

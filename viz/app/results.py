@@ -137,6 +137,10 @@ class SharedResults:
         """The pairs are a user's own (``--image`` / ``--pairs``), not a prepared split."""
         return bool(self.jobs.sources.user_pairs)
 
+    def pair_index(self, label: str) -> int | None:
+        """The pair the selector lists as ``label`` (:attr:`PairEntry.label`), None for another label."""
+        return next((entry.index for entry in self.pairs if entry.label == label), None)
+
     def pairs_description(self) -> str:
         """ "12 pairs in prepared (test)." / "2 pairs of your own.": the status line once they are read."""
         if self.user_pairs:

@@ -100,6 +100,7 @@ class App:
         self.lock = threading.RLock()
         self.sessions: dict[int, Session] = {}  # by viser client id; -1: the local session
         self.refused: list[int] = []  # client ids turned away for a missing or wrong token
+        self.cameras_seen: set[int] = set()  # clients whose camera has reported its state
         self.started = time.perf_counter()
         self.cache_warnings: list[str] = []
 
@@ -181,8 +182,9 @@ class App:
             raise RuntimeError("App.local_session: not with a token (every tab, token or not, would see it)")
         with self.lock:
             if -1 not in self.sessions:
+                clients = self.server.get_clients
                 self.sessions[-1] = self._session(
-                    self.server, lambda: list(self.server.get_clients().values())
+                    self.server, lambda: [c for c in clients().values() if c.client_id in self.cameras_seen]
                 )
             return self.sessions[-1]
 
@@ -208,9 +210,23 @@ class App:
                 "**Access denied.** This app needs the address it printed at start, token included."
             )
             return
-        session = self._session(client, lambda: [client])
+        # Before a tab's first camera message viser's camera handle has no state to move from (setting
+        # its position raised, and the first view was never framed): cameras are moved once they report.
+        client.camera.on_update(lambda _: self._camera_reported(client.client_id))
+        session = self._session(client, lambda: [client] if client.client_id in self.cameras_seen else [])
         with self.lock:
             self.sessions[client.client_id] = session
+            if client.client_id in self.cameras_seen:  # reported while the session was being built
+                session.camera_ready()
+
+    def _camera_reported(self, client_id: int) -> None:
+        with self.lock:
+            if client_id in self.cameras_seen:
+                return
+            self.cameras_seen.add(client_id)
+            for key in (client_id, -1):  # its own session, and the local one that moves every tab
+                if (session := self.sessions.get(key)) is not None:
+                    session.camera_ready()
 
     def _on_disconnect(self, client: viser.ClientHandle) -> None:
         with self.lock:

@@ -126,7 +126,7 @@ class Session:
     # ============================================================================== callbacks
 
     def _on_pair(self) -> None:
-        index = self._pair_index(self.controls.pair.value)
+        index = self.results.pair_index(self.controls.pair.value)
         if index is None or index == self.state.pair:
             return
         self.state.pair = index
@@ -232,6 +232,11 @@ class Session:
                     client.camera.look_at = view.look_at
                     client.camera.up_direction = view.up
                     client.camera.fov = view.fov
+
+    def camera_ready(self) -> None:
+        """A tab's camera reported its state: frame what is drawn (framing before that moved nothing)."""
+        if self._framed is not None:
+            self._guarded(self.reset_view)
 
     def reset_view(self) -> None:
         """A view from behind and above the ground-truth camera, on everything on screen."""
@@ -488,12 +493,6 @@ class Session:
         checkpoint = self.state.slots[slot] if slot < len(self.state.slots) else self.state.checkpoint
         prefix = "" if self.state.compare is None else f"{'AB'[slot]}: "
         return prefix + self.names[checkpoint]
-
-    def _pair_index(self, label: str) -> int | None:
-        for entry in self.results.pairs:
-            if entry.label == label:
-                return entry.index
-        return None
 
 
 __all__ = ["Session", "Shown"]
