@@ -358,6 +358,49 @@ def test_switching_checkpoint_draws_its_trace_and_keeps_the_stage(app, view):
     assert not np.array_equal(first, view.scenes[0].fragment.colors)
 
 
+def test_switching_checkpoint_keeps_the_old_view_and_says_what_the_new_one_waits_behind(app, view):
+    import threading
+
+    show(app, view, stage=1)
+    before = view.shown[0].geometry
+    with app.lock:  # not in memory: the switch must go through the worker
+        app.results.geometries.pop((app.results.content(1), 0), None)
+    gate, order = threading.Event(), []
+    app.worker.submit("t-SNE of BL", lambda progress: gate.wait(30), priority=BACKGROUND)
+    for n in range(3):  # background work queued before the tab asks: it must not run first
+        app.worker.submit(
+            f"bg {n}", lambda p, n=n: order.append((n, view.shown[0].geometry)), priority=BACKGROUND
+        )
+    try:
+        assert _wait_for(lambda: app.worker.status.label == "t-SNE of BL")
+        view.controls.checkpoint.value = OTHER
+        # The previous view stays on screen, scene and Image tab, until the new trace is drawn.
+        assert view.scenes[0].frame.visible and view.panels.image.main[0].visible
+        assert view.shown[0].geometry is before and view.shown[0].kept
+        status = view.controls.status.content
+        assert status.startswith(f"{OTHER}: loading pair 0") and "waiting behind: t-SNE of BL" in status
+        assert "1st in the queue" in status  # ahead of the three background jobs queued before it
+        assert "registered" not in status  # not the previous checkpoint's line any more
+    finally:
+        gate.set()
+    assert app.wait_idle(120)
+    assert [n for n, _ in order] == [0, 1, 2]
+    assert all(g.trace.info.checkpoint == OTHER for _, g in order)  # drawn before any of them ran
+    assert not view.shown[0].kept and view.shown[0].geometry.trace.info.checkpoint == OTHER
+    assert "loading" not in view.controls.status.content and "on pair 0" in view.controls.status.content
+
+
+def _wait_for(condition, seconds: float = 30.0) -> bool:
+    import time
+
+    end = time.monotonic() + seconds
+    while not condition():
+        if time.monotonic() > end:
+            return False
+        time.sleep(0.02)
+    return True
+
+
 def test_compare_side_by_side_then_toggled(app, view):
     show(app, view, stage=2, compare=OTHER)
     a, b = view.scenes
@@ -550,6 +593,27 @@ def test_progress_bar_reports_the_running_job(app, view):
 
 
 # ------------------------------------------------------------------------------------- worker
+
+
+def test_worker_says_where_a_job_stands_in_the_queue():
+    import threading
+
+    gate = threading.Event()
+    worker = Worker()
+    try:
+        worker.submit("blocker", lambda progress: gate.wait(10), key="run")
+        assert _wait_for(lambda: worker.status.busy)
+        worker.submit("bg", lambda p: None, priority=BACKGROUND, key="bg")
+        worker.submit("mine", lambda p: None, key="mine")
+        assert (worker.place("run"), worker.place("mine"), worker.place("bg"), worker.place("no")) == (
+            0,
+            1,
+            2,
+            None,
+        )
+    finally:
+        gate.set()
+        worker.close()
 
 
 def test_worker_runs_by_priority_and_dedupes_keys():

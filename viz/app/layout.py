@@ -103,6 +103,16 @@ def through_gt_camera(geometry: TraceGeometry, offset: np.ndarray, aspect: float
     )
 
 
+def move_camera(client, view: CameraView) -> None:
+    """Put a viser client's camera at ``view`` in one message (its field of view too, when it has one)."""
+    with client.atomic():
+        client.camera.position = view.position
+        client.camera.look_at = view.look_at
+        client.camera.up_direction = view.up
+        if view.fov is not None:
+            client.camera.fov = view.fov
+
+
 def _camera_rotation(geometry: TraceGeometry) -> np.ndarray:
     """(3, 3) camera -> cloud rotation of the picture's camera; the identity (the cloud frame taken as a
     camera frame) when the pair has none."""
@@ -110,4 +120,4 @@ def _camera_rotation(geometry: TraceGeometry) -> np.ndarray:
     return np.eye(3) if camera is None else rotation(camera.wxyz)
 
 
-__all__ = ["CameraView", "overview", "place_scenes", "rotation", "through_gt_camera"]
+__all__ = ["CameraView", "move_camera", "overview", "place_scenes", "rotation", "through_gt_camera"]

@@ -202,6 +202,10 @@ class SharedResults:
         )
         self.reprioritize()
 
+    def trace_place(self, checkpoint: int, pair: int) -> int | None:
+        """Where the trace job of (checkpoint, pair) stands in the worker's queue (:meth:`Worker.place`)."""
+        return self.worker.place(("trace", self.content(checkpoint), pair))
+
     def _save_later(self, save: Callable[[], None]) -> None:
         """Write a computed trace to the cache as the next job, once it is drawn (not before drawing)."""
         key = ("save", next(self._saves))
@@ -301,7 +305,7 @@ class SharedResults:
             return
         self._submit_once(
             ("gap", content),
-            f"modality gap of {self.names[checkpoint]}",
+            f"modality gap (t-SNE, MMD) of {self.names[checkpoint]}",
             lambda progress: self.jobs.gap(checkpoint, progress),
             BACKGROUND,
             lambda future: self._gap_done(checkpoint, content, future),

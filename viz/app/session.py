@@ -14,19 +14,19 @@ from __future__ import annotations
 import threading
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from viz.app import layout
 from viz.app.controls import NEXT, NO_COMPARISON, PREVIOUS, build_gui
-from viz.app.panels import registration_status, show_look_through, stage_markdown
+from viz.app.loading import show_progress, status_text
+from viz.app.panels import show_look_through, stage_markdown
 from viz.app.recording import RecordingBox
 from viz.app.results import USER_PAIRS_GAP, SharedResults
 from viz.app.scene import CheckpointScene, TraceGeometry
 from viz.app.selection import Selection
-from viz.app.state import SIDE_BY_SIDE, PatchMatches, ViewState
+from viz.app.state import SIDE_BY_SIDE, Shown, ViewState
 from viz.app.worker import one_line
 from viz.trace.stages import VIEW_STAGES
 
@@ -35,16 +35,6 @@ if TYPE_CHECKING:
 
     from viz.app.assets import Sources
     from viz.app.worker import Worker, WorkerStatus
-
-
-@dataclass
-class Shown:
-    """What one checkpoint scene of a session currently holds."""
-
-    checkpoint: int | None = None
-    pair: int | None = None
-    geometry: TraceGeometry | None = None
-    matches: PatchMatches | None = None
 
 
 class Session:
@@ -178,7 +168,7 @@ class Session:
         self._refresh()
         self._frame()
         if self.state.compare is None:
-            self._registration_status()  # B's line goes with B, and A's name loses its "A: "
+            self._status_line()  # B's line goes with B, and A's name loses its "A: "
         self.atlas_changed()
 
     def _on_compare_show(self, which: str) -> None:
@@ -206,8 +196,8 @@ class Session:
         with self.lock:
             start = time.perf_counter()
             geometry = self.shown[slot].geometry
-            if uv is not None and geometry is None:
-                return
+            if uv is not None and (geometry is None or self.shown[slot].kept):
+                return  # nothing to click, or a previous view about to be replaced
             self.selection.select(uv, geometry)
             self._redraw_stage()
             self.timings["click"] = time.perf_counter() - start
@@ -226,12 +216,8 @@ class Session:
             if geometry is None:
                 return
             for client in self._cameras():
-                view = layout.through_gt_camera(geometry, self.scenes[slot].offset, client.camera.aspect)
-                with client.atomic():
-                    client.camera.position = view.position
-                    client.camera.look_at = view.look_at
-                    client.camera.up_direction = view.up
-                    client.camera.fov = view.fov
+                offset = self.scenes[slot].offset
+                layout.move_camera(client, layout.through_gt_camera(geometry, offset, client.camera.aspect))
 
     def reset_view(self) -> None:
         """A view from behind and above the ground-truth camera, on everything on screen."""
@@ -242,10 +228,7 @@ class Session:
             both = self._side_by_side and self.shown[1].geometry is not None
             view = layout.overview(first, self.scenes[1].offset if both else None)
             for client in self._cameras():
-                with client.atomic():
-                    client.camera.position = view.position
-                    client.camera.look_at = view.look_at
-                    client.camera.up_direction = view.up
+                layout.move_camera(client, view)
 
     def open_pair(self, pair: int, stage: str) -> None:
         """Show ``pair`` at the stepper stage named ``stage``, as a row of the Atlas tab opens it."""
@@ -295,11 +278,15 @@ class Session:
             return
         key = (checkpoint, pair)
         if key in self.results.errors:
+            for slot, shown in enumerate(self.shown):
+                if (shown.checkpoint, shown.pair) == key and shown.kept:  # the previous view goes now
+                    self._blank(slot, Shown(checkpoint, pair))
             self._message(self.results.errors[key], error=True)
             return
         geometry = self.results.geometry(checkpoint, pair)
         for slot, shown in enumerate(self.shown):
-            stale = shown.geometry is None or not self.results.is_current(checkpoint, shown.geometry)
+            current = shown.geometry is not None and self.results.is_current(checkpoint, shown.geometry)
+            stale = shown.kept or not current
             if shown.checkpoint == checkpoint and shown.pair == pair and stale:
                 self._draw(slot, geometry)
         self._place_scenes()
@@ -310,7 +297,7 @@ class Session:
         rows = [
             (self._slot_name(slot), s.geometry.trace.metrics, int(s.geometry.trace.ransac_inliers.sum()))
             for slot, s in enumerate(self.shown)
-            if s.geometry is not None
+            if s.geometry is not None and not s.kept
         ]
         self.panels.metrics.show_pair(rows)
         self.panels.metrics.show_demo(self.results.demo_summaries())
@@ -348,12 +335,9 @@ class Session:
     def worker_status(self, status: WorkerStatus) -> None:
         if self._closed:
             return
-        bar, text = self.controls.progress, self.controls.progress_text
-        bar.visible = text.visible = status.busy
-        if status.busy:
-            bar.value = round(100.0 * status.fraction, 1)
-            queued = f" ({status.queued} more queued)" if status.queued else ""
-            text.content = f"{status.label}: {status.message}{queued}"
+        show_progress(self.controls.progress, self.controls.progress_text, status)
+        if any(s.kept or s.geometry is None for s in self.shown[: len(self.state.slots)]):
+            self._status_line(status)  # what the loading slots wait behind now
 
     def wanted(self) -> set[tuple[int, int]]:
         """The (checkpoint, pair) traces this view shows."""
@@ -368,9 +352,7 @@ class Session:
         slots = self.state.slots
         for slot in range(2):
             if slot >= len(slots):
-                self.shown[slot] = Shown()
-                self.scenes[slot].hide()
-                self.panels.image.hide(slot)
+                self._blank(slot, Shown())
                 continue
             checkpoint, pair = slots[slot], self.state.pair
             shown = self.shown[slot]
@@ -378,6 +360,7 @@ class Session:
                 shown.checkpoint == checkpoint
                 and shown.pair == pair
                 and shown.geometry is not None
+                and not shown.kept
                 and self.results.is_current(checkpoint, shown.geometry)  # not a file replaced since
             ):
                 continue
@@ -385,16 +368,26 @@ class Session:
             if geometry is not None:
                 self._draw(slot, geometry)
                 continue
-            self.shown[slot] = Shown(checkpoint, pair)
-            self.scenes[slot].hide()
-            self.panels.image.hide(slot)
             if (checkpoint, pair) in self.results.errors:
+                self._blank(slot, Shown(checkpoint, pair))
                 self._message(self.results.errors[(checkpoint, pair)], error=True)
                 continue
+            if shown.geometry is None:
+                self._blank(slot, Shown(checkpoint, pair))
+            else:  # the previous view stays (without its selection) until the new trace is drawn
+                self.shown[slot] = Shown(checkpoint, pair, shown.geometry, kept=True)
             self.results.request_trace(checkpoint, pair)
         self.results.reprioritize()
+        if any(shown.kept for shown in self.shown):
+            self._redraw_stage()
         self._place_scenes()
+        self._status_line()
         self.metrics_changed()
+
+    def _blank(self, slot: int, shown: Shown) -> None:
+        self.shown[slot] = shown
+        self.scenes[slot].hide()
+        self.panels.image.hide(slot)
 
     def _draw(self, slot: int, geometry: TraceGeometry) -> None:
         """Put ``geometry`` on ``slot``'s scene and panels at the current stage."""
@@ -408,7 +401,7 @@ class Session:
             self._draw_stage(slot)
         self.first_drawn.set()
         self._frame()
-        self._registration_status()
+        self._status_line()
         self._update_look_through()
         self.metrics_changed()
 
@@ -425,7 +418,7 @@ class Session:
             state.selected_token = None if shown.matches is None else shown.matches.token
         scene = self.scenes[slot]
         scene.set_stage(state.stage, state.color_mode, state.scale, shown.matches)
-        name = self._slot_name(slot)
+        name = self._slot_name(slot, drawn=True)
         self.panels.image.show_texture(slot, scene.texture, f"{name}: {VIEW_STAGES[state.stage]}")
         if slot == 0:
             # Without ground truth the stage text and the legend say what the colours show instead.
@@ -437,7 +430,7 @@ class Session:
         """Reset the view once per pair and per side-by-side layout, when all its scenes are drawn;
         otherwise leave the user's camera alone (toggling A / B keeps it identical)."""
         key = (self.state.pair, self.state.compare if self._side_by_side else None)
-        ready = all(shown.geometry is not None for shown in self.shown[: len(self.state.slots)])
+        ready = all(s.geometry is not None and not s.kept for s in self.shown[: len(self.state.slots)])
         if key != self._framed and ready:
             self._framed = key
             self._place_scenes()
@@ -447,7 +440,7 @@ class Session:
         geometries = [shown.geometry for shown in self.shown]
         for slot, scene in enumerate(self.scenes):
             if geometries[slot] is not None:
-                scene.set_title(self._slot_name(slot) if self.state.compare is not None else "")
+                scene.set_title(self._slot_name(slot, drawn=True) if self.state.compare is not None else "")
         layout.place_scenes(
             self.scenes,
             geometries,
@@ -467,13 +460,19 @@ class Session:
         """Comparing in the toggle layout with B on screen."""
         return self.state.compare is not None and not self._side_by_side and self.state.show_second
 
-    def _registration_status(self) -> None:
-        """The status line: every drawn scene's registration, A's first (B's alone would hide A's, and
+    def _status_line(self, status: WorkerStatus | None = None) -> None:
+        """Every scene's registration, or what it is loading, A's first (B's alone would hide A's, and
         outlive B when the comparison ends)."""
-        shown = enumerate(self.shown[: len(self.state.slots)])
-        drawn = [(self._slot_name(i), s.geometry.trace) for i, s in shown if s.geometry is not None]
-        if drawn:
-            self._message(registration_status(drawn, self.state.pair))
+        errors, shown = self.results.errors, self.shown[: len(self.state.slots)]
+        slots = [
+            (self._slot_name(i), s.geometry, s.kept, self.results.trace_place(s.checkpoint, s.pair),
+             (s.checkpoint, s.pair) in errors)
+            for i, s in enumerate(shown)
+            if s.checkpoint is not None
+        ]  # fmt: skip
+        text = status_text(slots, self.state.pair, status or self.worker.status)
+        if text and text != self.controls.status.content:
+            self._message(text)
 
     def _update_look_through(self) -> None:
         show_look_through(
@@ -484,16 +483,17 @@ class Session:
         self.messages.append(text)
         self.controls.status.content = f"**Error:** {text}" if error else text
 
-    def _slot_name(self, slot: int) -> str:
+    def _slot_name(self, slot: int, drawn: bool = False) -> str:
+        """ "A: trained": the slot's checkpoint; ``drawn``: the one on screen (the previous while loading)."""
         checkpoint = self.state.slots[slot] if slot < len(self.state.slots) else self.state.checkpoint
         prefix = "" if self.state.compare is None else f"{'AB'[slot]}: "
+        shown = self.shown[slot]
+        if drawn and shown.kept and shown.geometry is not None:
+            return prefix + shown.geometry.trace.info.checkpoint
         return prefix + self.names[checkpoint]
 
     def _pair_index(self, label: str) -> int | None:
-        for entry in self.results.pairs:
-            if entry.label == label:
-                return entry.index
-        return None
+        return next((entry.index for entry in self.results.pairs if entry.label == label), None)
 
 
 __all__ = ["Session", "Shown"]

@@ -117,6 +117,18 @@ class Worker:
                 heapq.heapify(self._heap)
         return len(changed)
 
+    def place(self, key: Hashable) -> int | None:
+        """Where the job with ``key`` stands: 0 while it runs, ``n`` >= 1 while ``n - 1`` waiting jobs
+        run before it, None when no such job is queued or running."""
+        with self._cond:
+            running = self._running
+            if running is not None and running.key == key:
+                return 0
+            job = self._pending.get(key)
+            if job is None:
+                return None
+            return 1 + sum(1 for other in self._heap if other < job and not other.future.cancelled())
+
     def wait_idle(self, timeout: float | None = None) -> bool:
         """Block until no job is queued or running; False on timeout."""
         with self._cond:
