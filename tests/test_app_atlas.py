@@ -107,6 +107,50 @@ def test_bar_chart_and_table_match_the_command_line_atlas(app, view, reference):
     assert tab.open.options == (CHOOSE, *(row_label(r) for r in tab.rows))
 
 
+def test_the_table_fills_row_by_row_and_the_progress_says_what_it_waits_behind(app, view):
+    import threading
+    import time
+
+    from tests.support.app import NO_POSE
+    from viz.app.worker import BACKGROUND
+
+    tab = view.panels.atlas
+    view.controls.compare.value = NO_COMPARISON
+    view.controls.checkpoint.value = NO_POSE  # no other test measures its atlas
+    assert app.wait_idle(120)
+    tab.filter.value = ALL
+    assert not tab.counts.visible  # nothing measured: no chart with made-up axes
+    gate, seen, shown = threading.Event(), [], view.atlas_changed
+
+    def spy() -> None:
+        shown()
+        seen.append((app.results.atlas.progress(2).done, len(tab.rows), tab.counts.visible))
+
+    view.atlas_changed = spy
+    app.worker.submit("demo-set metrics", lambda progress: gate.wait(30), priority=BACKGROUND)
+    try:
+        while app.worker.status.label != "demo-set metrics":
+            time.sleep(0.01)
+        view.panels.atlas.compute.value = True  # a click
+        assert (
+            "0 / " in tab.status.content
+            and "waiting behind: demo-set metrics, 1st in the queue" in tab.status.content
+        )
+    finally:
+        gate.set()
+    try:
+        assert app.wait_idle(300)
+    finally:
+        del view.atlas_changed
+    total = len(app.results.pairs)
+    partial = [(done, rows, chart) for done, rows, chart in seen if 0 < done < total]
+    assert partial, "no update came between the first and the last pair"
+    assert all(rows == done and chart for done, rows, chart in partial)  # one more row per pair measured
+    assert seen[-1][:2] == (total, total) and "waiting" not in tab.status.content
+    view.controls.checkpoint.value = GOOD
+    assert app.wait_idle(120)
+
+
 def test_sorting_and_filtering_the_pair_table(app, view):
     tab = computed(app, view, GOOD)
     tab.sort.value = "IR, lowest first"

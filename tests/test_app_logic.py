@@ -564,6 +564,36 @@ def test_modality_gap_plots_tsne_and_mmd_across_checkpoints(app, view):
     assert f"| {BROKEN} | error |" in view.panels.gap.info.content
 
 
+def test_the_gap_tab_says_how_far_it_is_instead_of_drawing_empty_axes(app, view):
+    import threading
+
+    show(app, view, checkpoint=NO_POSE)  # a checkpoint no other test computes the gap of
+    gap = view.panels.gap
+    assert not gap.tsne.visible  # no plot, with made-up axes, until there is data
+    assert (
+        gap.tsne_note.visible
+        and "**t-SNE of no-pose**: not computed (--no-background)" in gap.tsne_note.content
+    )
+    gate = threading.Event()
+    app.worker.submit("t-SNE of BL", lambda progress: gate.wait(30), priority=BACKGROUND)
+    try:
+        assert _wait_for(lambda: app.worker.status.label == "t-SNE of BL")
+        with app.lock:
+            app.results.request_gap(2)
+            view.gap_changed()
+        done = len(app.results.gap)
+        note = gap.tsne_note.content
+        assert f"computing ({done} of {len(app.names)} checkpoints done)" in note
+        assert "waiting behind: t-SNE of BL, 1st in the queue" in note and not gap.tsne.visible
+        assert gap.mmd.visible == (done > 0) and gap.mmd_note.visible == (done == 0)
+    finally:
+        gate.set()
+    assert app.wait_idle(240)
+    assert gap.tsne.visible and not gap.tsne_note.visible and gap.mmd.visible and not gap.mmd_note.visible
+    view.controls.checkpoint.value = GOOD
+    assert app.wait_idle(60)
+
+
 def test_recording_button_writes_the_rrd_and_says_how_to_open_it(app, view):
     show(app, view, pair=0)
     view.controls.record.value = True

@@ -19,7 +19,7 @@ from typing import TYPE_CHECKING, Any, Protocol
 
 from viz.analysis.atlas import AtlasThresholds, CheckpointAtlas, Transition
 from viz.analysis.atlas_measure import CheckpointMeasurements, MeasurementCache
-from viz.app.worker import BACKGROUND, Worker, one_line
+from viz.app.worker import BACKGROUND, Worker, WorkerStatus, one_line, wait_text
 
 if TYPE_CHECKING:
     from concurrent.futures import Future
@@ -49,6 +49,7 @@ class AtlasProgress:
     failed: int = 0
     error: str | None = None  # the first failure's message
     atlas: CheckpointAtlas | None = None  # once every pair has run (built from the pairs that did)
+    partial: CheckpointAtlas | None = None  # of the pairs measured so far, until then
 
     @property
     def finished(self) -> bool:
@@ -80,6 +81,7 @@ class _Run:
     pairs: dict[int, PairMeasurement] = field(default_factory=dict)
     errors: dict[int, str] = field(default_factory=dict)
     atlas: CheckpointAtlas | None = None
+    partial: CheckpointAtlas | None = None  # the pairs measured so far: the tab's table fills row by row
 
 
 class SharedAtlas:
@@ -143,7 +145,15 @@ class SharedAtlas:
             failed=len(failures),
             error=next(iter(failures.values()), None),
             atlas=run.atlas if run else None,
+            partial=run.partial if run else None,
         )
+
+    def wait(self, checkpoint: int, status: WorkerStatus) -> str:
+        """What ``checkpoint``'s next pair job waits for (:func:`viz.app.worker.wait_text`)."""
+        place = self.results.worker.first_place(
+            lambda k: isinstance(k, tuple) and k[:2] == ("atlas", checkpoint)
+        )
+        return wait_text(place, status)
 
     def view(self, checkpoints: tuple[int, ...]) -> AtlasView:
         """The Atlas tab's content for the checkpoints a session shows."""
@@ -197,13 +207,14 @@ class SharedAtlas:
                 listener.atlas_changed()
 
     def _build(self, checkpoint: int) -> None:
-        """The checkpoint's atlas, once every pair of the split has run (or failed)."""
+        """The checkpoint's atlas once every pair of the split has run (or failed), until then the atlas of
+        the pairs measured so far (its table is the tab's, filled row by row)."""
         from viz.analysis.atlas import build_checkpoint_atlas
 
         run, digest = self._run(checkpoint), self.digests.get(checkpoint)
-        total = len(self.results.pairs)
-        if run is None or run.atlas is not None or not run.pairs or len(run.pairs) + len(run.errors) < total:
+        if run is None or run.atlas is not None or not run.pairs:
             return
+        complete = len(run.pairs) + len(run.errors) >= len(self.results.pairs)
         source = self._source(checkpoint)
         measured = CheckpointMeasurements(
             checkpoint=str(source.path),
@@ -213,7 +224,8 @@ class SharedAtlas:
             ablation=source.ablation or "",
             pairs=[run.pairs[p] for p in sorted(run.pairs)],
         )
-        run.atlas = build_checkpoint_atlas(measured, self.thresholds)
+        built = build_checkpoint_atlas(measured, self.thresholds)
+        run.atlas, run.partial = (built, None) if complete else (None, built)
 
 
 __all__ = ["USER_PAIRS_ATLAS", "AtlasHost", "AtlasProgress", "AtlasView", "SharedAtlas"]

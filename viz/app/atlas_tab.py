@@ -63,8 +63,9 @@ class AtlasPanel:
         self.compute = gui.add_button("Compute the atlas of the checkpoints on screen")
         self.progress = gui.add_progress_bar(0.0, visible=False)
         self.status = gui.add_markdown("")
-        self.counts = gui.add_plotly(_empty_figure("pairs per class"), aspect=0.6)
-        self.transition = gui.add_plotly(_empty_figure("transition A -> B"), aspect=0.8, visible=False)
+        # Plots stay hidden until they have data: an empty Plotly figure draws made-up axes.
+        self.counts = gui.add_plotly(_blank_figure(), aspect=0.6, visible=False)
+        self.transition = gui.add_plotly(_blank_figure(), aspect=0.8, visible=False)
         self.transition_text = gui.add_markdown("", visible=False)
         self.sort = gui.add_dropdown("Sort by", tuple(SORTS))
         self.filter = gui.add_dropdown("Show", (ALL, *CLASSES))
@@ -72,6 +73,7 @@ class AtlasPanel:
         self.open = gui.add_dropdown("Open pair", (CHOOSE,))
         self.uncertainty = gui.add_markdown("")
         self.view: AtlasView | None = None
+        self.waits: list[str] = []  # per slot: what its next pair job waits behind (:meth:`waiting`)
         self.rows: list[AtlasRow] = []  # the table's rows, in order (what "Open pair" lists)
         self._figures_for: tuple | None = None
 
@@ -88,22 +90,34 @@ class AtlasPanel:
         self.compute.on_click(lambda _: guard(compute))
         self.open.on_update(lambda _: guard(self._on_open, open_pair))
 
+    def waiting(self, waits: list[str]) -> None:
+        """Per slot, what its next pair job waits for ("" when none is queued): said in the progress."""
+        if waits != self.waits:
+            self.waits = waits
+            if self.view is not None and self.view.refused is None:
+                self._render_progress(self.view.slots)
+
     def show(self, view: AtlasView) -> None:
         """Render ``view``: progress always, the figures only when an atlas on screen changed."""
         self.view = view
-        parts = (self.counts, self.sort, self.filter, self.table, self.open, self.uncertainty)
+        parts = (self.sort, self.filter, self.table, self.open, self.uncertainty)
         for part in parts:
             if part.visible != (view.refused is None):  # progress re-renders: send only what changed
                 part.visible = view.refused is None
         if view.refused is not None:  # nothing to compute, measure or open: say why, once
-            self.compute.visible = self.progress.visible = self.transition.visible = False
+            self.compute.visible = self.progress.visible = self.transition.visible = self.counts.visible = (
+                False
+            )
             self.transition_text.visible = False
             self.status.content = f"**The failure atlas needs ground truth:** {view.refused}."
             return
         self.compute.visible = not view.requested
         self._render_progress(view.slots)
         # The atlases are kept by SharedAtlas, so their ids name them; the transition follows from them.
-        figures_for = (tuple((s.name, id(s.atlas)) for s in view.slots), view.transition is not None)
+        figures_for = (
+            tuple((s.name, id(s.atlas), id(s.partial)) for s in view.slots),
+            view.transition is not None,
+        )
         if figures_for != self._figures_for:
             self._figures_for = figures_for
             self._render_counts(view.slots)
@@ -119,7 +133,7 @@ class AtlasPanel:
 
     def _render_progress(self, slots: list[AtlasProgress]) -> None:
         lines, running = [], []
-        for slot, s in zip("AB", slots, strict=False):
+        for i, (slot, s) in enumerate(zip("AB", slots, strict=False)):
             prefix = f"{slot}: " if len(slots) > 1 else ""
             failed = f", {s.failed} failed ({s.error})" if s.failed else ""
             state = "done" if s.atlas is not None else f"{s.done} / {s.total} pairs measured"
@@ -127,7 +141,8 @@ class AtlasPanel:
                 state = "no pair could be measured"
             elif s.total == 0:
                 state = "waiting for the pair list"
-            lines.append(f"{prefix}**{s.name}**: {state}{failed}")
+            wait = self.waits[i] if i < len(self.waits) and s.atlas is None else ""
+            lines.append(f"{prefix}**{s.name}**: {state}{failed}" + (f"; {wait}" if wait else ""))
             if s.total and not s.finished:
                 running.append((s.done + s.failed) / max(s.total, 1))
         self.status.content = "  \n".join(lines)
@@ -138,23 +153,26 @@ class AtlasPanel:
     def _render_counts(self, slots: list[AtlasProgress]) -> None:
         import plotly.graph_objects as go
 
-        done = [(i, s) for i, s in enumerate(slots) if s.atlas is not None]
+        done = [
+            (i, s, s.atlas or s.partial) for i, s in enumerate(slots) if (s.atlas or s.partial) is not None
+        ]
+        self.counts.visible = bool(done)
         if not done:
-            self.counts.figure = _empty_figure("pairs per class")
             return
+        so_far = ", ".join(f"{s.done} of {s.total} so far" for _, s, _ in done if s.atlas is None)
         figure = go.Figure(
             [
                 go.Bar(
                     x=list(CLASSES),
-                    y=[s.atlas.counts[stage] for stage in STAGES],
+                    y=[atlas.counts[stage] for stage in STAGES],
                     name=(f"{'AB'[i]}: " if len(slots) > 1 else "") + s.name,
                     marker_color=SLOT_COLORS[i],
                 )
-                for i, s in done
+                for i, s, atlas in done
             ]
         )
         figure.update_layout(
-            title="pairs per class (first stage that failed)",
+            title="pairs per class (first stage that failed)" + (f": {so_far}" if so_far else ""),
             barmode="group",
             margin=dict(l=10, r=10, t=40, b=10),
             legend=dict(orientation="h"),
@@ -215,7 +233,8 @@ class AtlasPanel:
 
     def _render_table(self) -> None:
         view = self.view
-        first = view.slots[0].atlas if view is not None and view.slots else None
+        slot = view.slots[0] if view is not None and view.slots else None
+        first = slot and (slot.atlas or slot.partial)  # the pairs measured so far, row by row
         if first is None:
             self.rows = []
             self.table.content = ""
@@ -240,10 +259,10 @@ class AtlasPanel:
                 f"{_fixed(r.rmse, 3)} | {r.ransac_inliers} | {_fixed(r.normalised_variance, 2)} |"
             )
         more = f'\n\n{len(rows) - TABLE_ROWS} more in "Open pair".' if len(rows) > TABLE_ROWS else ""
+        so_far = f" (measured so far: {slot.done} of {slot.total})" if slot.atlas is None else ""
         content = (
-            f"{len(rows)} of {len(first.rows)} pairs ({self.filter.value}), sorted by {self.sort.value}:\n\n"
-            + "\n".join(lines)
-            + more
+            f"{len(rows)} of {len(first.rows)} pairs{so_far} ({self.filter.value}), sorted by "
+            f"{self.sort.value}:\n\n" + "\n".join(lines) + more
         )
         options = (CHOOSE, *(row_label(r) for r in rows))
         # Progress of another checkpoint re-renders the tab: send only what changed.
@@ -291,12 +310,10 @@ def _earlier(stage: str, than: str) -> bool:
     return CLASSES.index(stage) < CLASSES.index(than)
 
 
-def _empty_figure(title: str):
+def _blank_figure():
     import plotly.graph_objects as go
 
-    figure = go.Figure()
-    figure.update_layout(title=f"{title}: not computed yet", margin=dict(l=10, r=10, t=40, b=10))
-    return figure
+    return go.Figure()
 
 
 def _pct(value: float | None) -> str:

@@ -82,9 +82,43 @@ class GapPanel:
     """The modality gap (Figure 1b): t-SNE of f_i' vs f_p' for one checkpoint, MMD across checkpoints."""
 
     def __init__(self, gui: viser.GuiApi) -> None:
+        import plotly.graph_objects as go
+
         self.info = gui.add_markdown("The modality gap is computed in the background.")
-        self.tsne = gui.add_plotly(_empty_figure("t-SNE"), aspect=1.0)
-        self.mmd = gui.add_plotly(_empty_figure("MMD"), aspect=1.6)
+        # Each plot is hidden, with a line saying how far it is, until it has data: an empty Plotly
+        # figure draws made-up axes (-1..4, 0..6).
+        self.tsne_note = gui.add_markdown("")
+        self.tsne = gui.add_plotly(go.Figure(), aspect=1.0, visible=False)
+        self.mmd_note = gui.add_markdown("")
+        self.mmd = gui.add_plotly(go.Figure(), aspect=1.6, visible=False)
+        # What the notes say, from the latest show(): (t-SNE's checkpoint or None when drawn or refused,
+        # it failed, checkpoints done, the MMD is drawn, failed, listed, background).
+        self._notes: tuple = (None, False, 0, True, 0, 1, True)
+        self._wait = ""
+
+    def waiting(self, wait: str) -> None:
+        """What the selected checkpoint's gap job waits for (:func:`viz.app.worker.wait_text`)."""
+        if wait != self._wait:
+            self._wait = wait
+            self._render_notes()
+
+    def _render_notes(self) -> None:
+        """The line in place of each plot without data: how far it is, or why nothing comes."""
+        name, failed, done, mmd_drawn, errors, total, background = self._notes
+        wait = f": {self._wait}" if self._wait else ""
+        # A job queued on request is computing even with --no-background.
+        state = f"computing ({done} of {total} checkpoints done){wait}" if background or wait else ""
+        if errors >= total:
+            state = "no checkpoint has a gap (see the table)"
+        state = state or "not computed (--no-background)"
+        tsne = (
+            "" if name is None else f"**t-SNE of {name}**: {'failed (see the table)' if failed else state}."
+        )
+        mmd = "" if mmd_drawn else f"**MMD**: {state}."
+        for handle, text in ((self.tsne_note, tsne), (self.mmd_note, mmd)):
+            handle.visible = bool(text)
+            if handle.content != text:
+                handle.content = text
 
     def show(
         self,
@@ -94,23 +128,27 @@ class GapPanel:
         errors: dict[int, str],
         refused: str | None = None,
         background: bool = True,
+        wait: str = "",
     ) -> None:
         """``results``: checkpoint index -> :class:`viz.analysis.gap.GapResult` (those computed so far);
         ``refused``: why no checkpoint can have a gap (your own pairs), shown instead of any table;
-        ``background``: whether the gaps are computed at all (not with ``--no-background``)."""
+        ``background``: whether the gaps are computed at all (not with ``--no-background``); ``wait``: what
+        the selected checkpoint's gap job waits for, "" when none is queued."""
         import plotly.graph_objects as go
 
-        # Nothing will ever be computed: say why, instead of error rows under a "computing" plot.
-        self.tsne.visible = self.mmd.visible = refused is None
-        if refused is not None:
+        self._wait = wait
+        done = sorted(results)
+        current = results.get(selected)
+        self.tsne.visible, self.mmd.visible = current is not None, bool(done) and refused is None
+        if refused is not None:  # nothing will ever be computed: say why, instead of "computing"
             self.info.content = f"**The modality gap needs a prepared data set:** it {refused}."
+            self._notes = (None, False, 0, True, 0, 1, background)
+            self._render_notes()
             return
         lines = []
-        current = results.get(selected)
-        if current is None and selected in errors:
-            self.tsne.figure = _empty_figure(f"t-SNE, {names[selected]}", "failed (see the table)")
-        elif current is None and not background:
-            self.tsne.figure = _empty_figure("t-SNE", "not computed (--no-background)")
+        name = None if current is not None else names[selected]
+        self._notes = (name, selected in errors, len(done), bool(done), len(errors), len(names), background)
+        self._render_notes()
         if current is not None:
             traces = []
             for label, name, rgb in ((1, "image f_i'", colors.IMAGE), (0, "point f_p'", colors.POINT)):
@@ -133,7 +171,6 @@ class GapPanel:
                 yaxis=dict(visible=False, scaleanchor="x"),
             )
             self.tsne.figure = figure
-        done = sorted(results)
         if done:
             bar_colors = ["rgb(255,150,30)" if i == selected else "rgb(120,120,120)" for i in done]
             figure = go.Figure(go.Bar(x=[names[i] for i in done], y=[results[i].mmd for i in done]))
@@ -371,14 +408,6 @@ def look_through_label(geometry: TraceGeometry) -> tuple[str, bool]:
     if geometry.view_camera is not None:
         return "Look through the estimated camera (no ground truth)", False
     return "Look through: no camera is known for this pair", True
-
-
-def _empty_figure(title: str, state: str = "computing..."):
-    import plotly.graph_objects as go
-
-    figure = go.Figure()
-    figure.update_layout(title=f"{title}: {state}", margin=dict(l=10, r=10, t=40, b=10))
-    return figure
 
 
 def _pct(value) -> str:

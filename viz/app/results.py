@@ -29,7 +29,7 @@ from viz.app.atlas_results import SharedAtlas
 from viz.app.jobs import Jobs, PairEntry
 from viz.app.scene import TraceGeometry
 from viz.app.timeline_results import SharedTimeline
-from viz.app.worker import BACKGROUND, INTERACTIVE, Worker, one_line
+from viz.app.worker import BACKGROUND, INTERACTIVE, Worker, WorkerStatus, one_line, wait_text
 
 if TYPE_CHECKING:
     from concurrent.futures import Future
@@ -310,6 +310,10 @@ class SharedResults:
             BACKGROUND,
             lambda future: self._gap_done(checkpoint, content, future),
         )
+
+    def gap_wait(self, checkpoint: int, status: WorkerStatus) -> str:
+        """What ``checkpoint``'s gap job waits for (:func:`viz.app.worker.wait_text`), "" when not queued."""
+        return wait_text(self.worker.place(("gap", self.content(checkpoint))), status)
 
     def _gap_done(self, checkpoint: int, requested: str, future: Future) -> None:
         if future.cancelled():

@@ -1,12 +1,10 @@
 """One view of the app: a browser tab's own pair, checkpoints, stage, selection, camera, GUI and scenes.
 
-A :class:`Session` builds its controls (:mod:`viz.app.controls`) and two checkpoint scenes
-(:class:`viz.app.scene.CheckpointScene`) in the GUI and scene APIs it is given: a viser client's own
-(``client.gui``, ``client.scene``), so that tabs never see each other's choices, or the server's (what
-tests and benchmarks drive without a browser). A control's callback changes the session's
-:class:`viz.app.state.ViewState` and redraws; traces come from :class:`viz.app.results.SharedResults`,
-computed once for every session. Setting a control's ``.value`` from Python runs the same callback a
-browser does.
+A :class:`Session` builds its controls (:mod:`viz.app.controls`) and two checkpoint scenes in the GUI and
+scene APIs it is given: a viser client's own, so that tabs never see each other's choices, or the
+server's (for tests and benchmarks). A callback changes the :class:`viz.app.state.ViewState` and redraws;
+traces come from :class:`viz.app.results.SharedResults`. Setting a control's ``.value`` from Python runs
+the same callback a browser does.
 """
 
 from __future__ import annotations
@@ -306,8 +304,9 @@ class Session:
         if not self._closed:
             r = self.results
             refused = USER_PAIRS_GAP if r.user_pairs else None
+            wait = r.gap_wait(self.state.checkpoint, self.worker.status)
             self.panels.gap.show(
-                r.gap, self.names, self.state.checkpoint, r.gap_errors, refused, background=r.background
+                r.gap, self.names, self.state.checkpoint, r.gap_errors, refused, r.background, wait
             )
 
     def checkpoints_changed(self) -> None:
@@ -336,6 +335,9 @@ class Session:
         if self._closed:
             return
         show_progress(self.controls.progress, self.controls.progress_text, status)
+        # What the Gap and Atlas tabs' jobs wait behind, as the status line says for the traces.
+        self.panels.gap.waiting(self.results.gap_wait(self.state.checkpoint, status))
+        self.panels.atlas.waiting([self.results.atlas.wait(c, status) for c in self.state.slots])
         if any(s.kept or s.geometry is None for s in self.shown[: len(self.state.slots)]):
             self._status_line(status)  # what the loading slots wait behind now
 
@@ -463,14 +465,8 @@ class Session:
     def _status_line(self, status: WorkerStatus | None = None) -> None:
         """Every scene's registration, or what it is loading, A's first (B's alone would hide A's, and
         outlive B when the comparison ends)."""
-        errors, shown = self.results.errors, self.shown[: len(self.state.slots)]
-        slots = [
-            (self._slot_name(i), s.geometry, s.kept, self.results.trace_place(s.checkpoint, s.pair),
-             (s.checkpoint, s.pair) in errors)
-            for i, s in enumerate(shown)
-            if s.checkpoint is not None
-        ]  # fmt: skip
-        text = status_text(slots, self.state.pair, status or self.worker.status)
+        shown = [(self._slot_name(i), s) for i, s in enumerate(self.shown[: len(self.state.slots)])]
+        text = status_text(shown, self.results, self.state.pair, status or self.worker.status)
         if text and text != self.controls.status.content:
             self._message(text)
 

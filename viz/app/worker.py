@@ -120,14 +120,18 @@ class Worker:
     def place(self, key: Hashable) -> int | None:
         """Where the job with ``key`` stands: 0 while it runs, ``n`` >= 1 while ``n - 1`` waiting jobs
         run before it, None when no such job is queued or running."""
+        return self.first_place(lambda k: k == key)
+
+    def first_place(self, predicate: Callable[[Hashable | None], bool]) -> int | None:
+        """:meth:`place` of the first job (running, else next to run) whose key satisfies ``predicate``."""
         with self._cond:
             running = self._running
-            if running is not None and running.key == key:
+            if running is not None and running.key is not None and predicate(running.key):
                 return 0
-            job = self._pending.get(key)
-            if job is None:
-                return None
-            return 1 + sum(1 for other in self._heap if other < job and not other.future.cancelled())
+            waiting = sorted(job for job in self._heap if not job.future.cancelled())
+            return next(
+                (n for n, job in enumerate(waiting, 1) if job.key is not None and predicate(job.key)), None
+            )
 
     def wait_idle(self, timeout: float | None = None) -> bool:
         """Block until no job is queued or running; False on timeout."""
@@ -206,10 +210,36 @@ class Worker:
             self._report(status)
 
 
+def ordinal(n: int) -> str:
+    """1 -> "1st", 2 -> "2nd", 11 -> "11th"."""
+    suffix = "th" if 10 <= n % 100 <= 20 else {1: "st", 2: "nd", 3: "rd"}.get(n % 10, "th")
+    return f"{n}{suffix}"
+
+
+def wait_text(place: int | None, status: WorkerStatus) -> str:
+    """What a job at ``place`` (:meth:`Worker.place`) waits for: "running: ...", "waiting behind: modality
+    gap of BL, 2nd in the queue", or "" when it is not queued."""
+    if place is None:
+        return ""
+    if place == 0:
+        return f"running: {status.message or 'started'}"
+    behind = f"waiting behind: {status.label}, " if status.busy else ""
+    return f"{behind}{ordinal(place)} in the queue"
+
+
 def one_line(error: BaseException) -> str:
     """A failed job's error as the one line the GUI shows (its type's name when it says nothing)."""
     text = str(error).strip().splitlines()
     return text[0] if text else type(error).__name__
 
 
-__all__ = ["BACKGROUND", "INTERACTIVE", "Progress", "Worker", "WorkerStatus", "one_line"]
+__all__ = [
+    "BACKGROUND",
+    "INTERACTIVE",
+    "Progress",
+    "Worker",
+    "WorkerStatus",
+    "one_line",
+    "ordinal",
+    "wait_text",
+]
