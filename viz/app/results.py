@@ -29,7 +29,7 @@ from viz.app.atlas_results import SharedAtlas
 from viz.app.jobs import Jobs, PairEntry
 from viz.app.scene import TraceGeometry
 from viz.app.timeline_results import SharedTimeline
-from viz.app.worker import BACKGROUND, INTERACTIVE, Worker, one_line
+from viz.app.worker import BACKGROUND, INTERACTIVE, Worker, WorkerStatus, one_line, wait_text
 
 if TYPE_CHECKING:
     from concurrent.futures import Future
@@ -206,6 +206,10 @@ class SharedResults:
         )
         self.reprioritize()
 
+    def trace_place(self, checkpoint: int, pair: int) -> int | None:
+        """Where the trace job of (checkpoint, pair) stands in the worker's queue (:meth:`Worker.place`)."""
+        return self.worker.place(("trace", self.content(checkpoint), pair))
+
     def _save_later(self, save: Callable[[], None]) -> None:
         """Write a computed trace to the cache as the next job, once it is drawn (not before drawing)."""
         key = ("save", next(self._saves))
@@ -305,11 +309,15 @@ class SharedResults:
             return
         self._submit_once(
             ("gap", content),
-            f"modality gap of {self.names[checkpoint]}",
+            f"modality gap (t-SNE, MMD) of {self.names[checkpoint]}",
             lambda progress: self.jobs.gap(checkpoint, progress),
             BACKGROUND,
             lambda future: self._gap_done(checkpoint, content, future),
         )
+
+    def gap_wait(self, checkpoint: int, status: WorkerStatus) -> str:
+        """What ``checkpoint``'s gap job waits for (:func:`viz.app.worker.wait_text`), "" when not queued."""
+        return wait_text(self.worker.place(("gap", self.content(checkpoint))), status)
 
     def _gap_done(self, checkpoint: int, requested: str, future: Future) -> None:
         if future.cancelled():
