@@ -35,7 +35,7 @@ from viz.app.state import (
     ray_to_pixel,
 )
 from viz.app.worker import BACKGROUND, INTERACTIVE, Worker
-from viz.trace.stages import VIEW_STAGES
+from viz.trace.stages import POSE, VIEW_STAGES
 
 pytest_plugins = ["tests.support.viz"]
 pytestmark = pytest.mark.usefixtures("single_thread")
@@ -189,6 +189,97 @@ def test_colour_modes(app, view):
     view.controls.color.value = view.controls.color.options[0]
 
 
+def test_the_controls_keep_their_place_and_say_what_they_show(app, view):
+    from viz.app.assets import COMMAND_CHARS
+    from viz.app.controls import IDLE, show_checkpoint
+    from viz.app.panels import PLOT_CONFIG
+    from viz.app.state import COLOR_MODES
+
+    show(app, view, stage=0)
+    controls = view.controls
+    # The progress line keeps its place when idle: nothing below it moves as jobs come and go.
+    assert (
+        controls.progress.visible
+        and controls.progress_text.visible
+        and controls.progress_text.content == IDLE
+    )
+    # Stage names under the slider at least two stages apart ("score" touched "coarse").
+    positions = [mark.value for mark in controls.stage._impl.props._marks]
+    assert positions[0] == 0 and all(b - a >= 2 for a, b in zip(positions, positions[1:], strict=False))
+    # A long "made by" command: one line, the whole of it in a collapsed folder.
+    command = "b23d train --config configs/full.yaml " + "--set optim.lr=0.0001 " * 12
+    show_checkpoint(controls, CheckpointSource("long", Path("long.pt"), "full", 7, command))
+    made_by = controls.checkpoint_info.content.split("made by ")[1]
+    assert len(made_by) <= COMMAND_CHARS + 2 and made_by.endswith("…`")
+    assert controls.command_folder.visible and command.strip() in controls.checkpoint_command.content
+    show_checkpoint(controls, app.sources.checkpoints[view.state.checkpoint])
+    assert not controls.command_folder.visible  # no command known: no folder
+    # Plotly's toolbar is off on every chart (it covered their titles).
+    for plot in (view.panels.gap.tsne, view.panels.gap.mmd, view.panels.atlas.counts):
+        assert json.loads(plot._plotly_json_str)["config"] == PLOT_CONFIG
+    # Each colour mode says what its colours mean.
+    legends = set()
+    for mode in COLOR_MODES:
+        controls.color.value = mode
+        legends.add(controls.color_legend.content)
+    assert len(legends) == len(COLOR_MODES) and all(legends)
+    controls.color.value = COLOR_MODES[0]
+
+
+def test_looking_through_the_camera_keeps_near_points_small(app, view):
+    geometry = show(app, view, stage=POSE)
+    view.look_through()
+    fragment = view.scenes[0].fragment
+    assert view.scenes[0].est_frustum.image is None  # the photo once, not again offset by the pose error
+    assert fragment.point_size == geometry.through_point_size <= geometry.point_size
+    camera = (
+        geometry.trace.points @ geometry.gt_camera.cloud_to_camera[:3, :3].T
+        + geometry.gt_camera.cloud_to_camera[:3, 3]
+    )
+    near = np.percentile(camera[camera[:, 2] > 0, 2], 5)
+    fx = geometry.trace.sample.intrinsics[0, 0]
+    assert fragment.point_size * fx / near <= 2.0 + 1e-6  # image pixels wide, at the near points' depth
+    view.reset_view()
+    assert fragment.point_size == geometry.point_size
+    assert view.scenes[0].est_frustum.image is not None
+
+
+def _in_view(view, points: np.ndarray, aspect: float) -> np.ndarray:
+    """(P, 2) where ``points`` land on a canvas of ``aspect`` seen from camera ``view``: -1..1 across."""
+    forward = view.look_at - view.position
+    forward /= np.linalg.norm(forward)
+    right = np.cross(forward, view.up)
+    right /= np.linalg.norm(right)
+    up = np.cross(right, forward)
+    rel = points - view.position
+    depth = rel @ forward
+    assert np.all(depth > 0), "a point is behind the camera"
+    tan = np.tan(view.fov / 2.0)
+    return np.stack([rel @ right / (depth * tan * aspect), rel @ up / (depth * tan)], 1)
+
+
+@pytest.mark.parametrize("aspect", [16 / 9, 0.8])
+def test_reset_view_fits_the_fragment_and_both_cameras(app, view, aspect):
+    from viz.app import layout
+
+    geometry = show(app, view, pair=0)
+    assert geometry.est_camera is not None and geometry.gt_camera is not None
+    points = np.clip(geometry.points, *np.percentile(geometry.points, [1, 99], axis=0))
+    cameras = np.stack([geometry.gt_camera.position, geometry.est_camera.position])
+    fitted = layout.overview([(geometry, np.zeros(3))], aspect, estimate=True)
+    on_canvas = _in_view(fitted, np.concatenate([points, cameras]), aspect)
+    assert np.abs(on_canvas).max() <= 1.0  # the estimated camera too (it was off-screen)
+    # ... and no farther back than fitting needs: something touches the margin on one axis.
+    assert np.abs(on_canvas).max() >= 1.0 / layout.FIT_MARGIN - 0.02
+    # Side by side, the two scenes together span at least 40 % of the canvas's width (the fixed distance
+    # gave 30 % here on a wide canvas, and cut scene B on a narrow one).
+    offset = np.array([2.0, 0.0, 0.0]) * geometry.extent.max()
+    both = layout.overview([(geometry, np.zeros(3)), (geometry, offset)], aspect)
+    left, right = _in_view(both, points, aspect), _in_view(both, points + offset, aspect)
+    assert max(np.abs(left).max(), np.abs(right).max()) <= 1.0
+    assert np.ptp(left[:, 0]) + np.ptp(right[:, 0]) >= 0.8  # widths in -1..1 units: 2 is the canvas
+
+
 def test_a_flat_variance_map_shows_its_range_and_is_marked_flat(viz_trace):
     import copy
 
@@ -241,11 +332,19 @@ def test_click_on_the_image_plane_selects_the_patch_and_its_matches(app, view):
     assert len(expected.fine) > 0  # APP_OVERRIDES give every coarse match fine matches
     scene = view.scenes[0]
     assert scene.highlight.visible
-    shown = [label for label in scene.labels if label.visible]
-    assert len(shown) == len(expected.nodes) > 0
-    scores = [float(label.text.rsplit(" ", 1)[1]) for label in shown]
-    assert scores == sorted(scores, reverse=True)
-    np.testing.assert_allclose(scores, expected.scores, atol=5e-4)
+    # Labels: the best first, short, and none piled on a better one's node.
+    from viz.app.scene import LABEL_GAP
+
+    shown = [i for i, label in enumerate(scene.labels) if label.visible]
+    assert shown[0] == 0 and shown[-1] < len(expected.nodes)
+    for i in shown:
+        rank, score = scene.labels[i].text.split()
+        assert rank == f"#{i + 1}" and abs(float(score) - expected.scores[i]) <= 5e-3
+    nodes = trace.nodes[expected.nodes]
+    gap = LABEL_GAP * np.linalg.norm(geometry.extent)
+    assert all(np.linalg.norm(nodes[i] - nodes[j]) >= gap for i in shown for j in shown if i < j)
+    hidden = [i for i in range(len(expected.nodes)) if i not in shown]
+    assert all(min(np.linalg.norm(nodes[i] - nodes[j]) for j in shown if j < i) < gap for i in hidden)
     assert len(scene.selection.points) == len(expected.nodes) + len(expected.fine)
     assert f"patch {token}" in view.panels.scores.selection.content
     # The yellow box is drawn on the picture, and the fragment is coloured by similarity to the patch.
@@ -560,6 +659,10 @@ def test_modality_gap_plots_tsne_and_mmd_across_checkpoints(app, view):
     assert all(len(t.x) > 0 for t in tsne.data)
     bars = view.panels.gap.mmd.figure.data[0]
     assert list(bars.x) == [GOOD, OTHER]
+    from viz.trace import colors
+
+    modalities = {f"rgb({r},{g},{b})" for r, g, b in (colors.IMAGE, colors.POINT)}
+    assert not set(bars.marker.color) & modalities  # the selected checkpoint is not f_i' orange
     assert np.allclose(bars.y, [app.results.gap[0].mmd, app.results.gap[1].mmd])
     assert f"| {BROKEN} | error |" in view.panels.gap.info.content
 
@@ -619,7 +722,8 @@ def test_progress_bar_reports_the_running_job(app, view):
     finally:
         app.worker._on_status = original
     assert any(busy and label.endswith("pair 3") for busy, _, label in seen)
-    assert seen[-1][0] is False and not view.controls.progress.visible
+    assert seen[-1][0] is False and view.controls.progress.visible  # kept in place, empty
+    assert view.controls.progress.value == 0.0
 
 
 # ------------------------------------------------------------------------------------- worker

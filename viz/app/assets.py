@@ -29,6 +29,7 @@ if TYPE_CHECKING:
 
 MANIFEST = "manifest.json"
 DEFAULT_ASSETS = Path(__file__).resolve().parents[2] / "assets"
+COMMAND_CHARS = 44  # of the "made by" command beside the checkpoint choice (one line of the controls)
 BUILD_HINT = "pass --data DIR --checkpoints CK... to open your own (docs/APP.md says how to build the demo)"
 
 
@@ -44,13 +45,22 @@ class CheckpointSource:
 
     @property
     def markdown(self) -> str:
-        """What the checkpoint choice says of it: path, ablation, step, how it was made."""
+        """What the checkpoint choice says of it: path, ablation, step, how it was made (cut to one line:
+        a full training command took 8 lines of the controls; :attr:`command_markdown` holds it)."""
         parts = [f"`{self.path}`"]
         if self.ablation:
             parts.append(f"ablation {self.ablation}")
         if self.step is not None:
             parts.append(f"step {self.step}")
-        return ", ".join(parts) + (f"  \nmade by `{self.command}`" if self.command else "")
+        command = self.command
+        if len(command) > COMMAND_CHARS:
+            command = command[: COMMAND_CHARS - 1].rstrip() + "…"
+        return ", ".join(parts) + (f"  \nmade by `{command}`" if command else "")
+
+    @property
+    def command_markdown(self) -> str:
+        """The whole command, for where it is shown on demand ("" when none is known)."""
+        return f"`{self.command}`" if self.command else ""
 
 
 @dataclass(frozen=True)

@@ -14,6 +14,7 @@ from collections.abc import Callable
 from typing import TYPE_CHECKING, Any
 
 from viz.analysis.atlas import STAGES, STEPPER_STAGE, AtlasRow, Stage
+from viz.app.panels import PLOT_CONFIG
 
 if TYPE_CHECKING:
     import viser
@@ -64,8 +65,8 @@ class AtlasPanel:
         self.progress = gui.add_progress_bar(0.0, visible=False)
         self.status = gui.add_markdown("")
         # Plots stay hidden until they have data: an empty Plotly figure draws made-up axes.
-        self.counts = gui.add_plotly(_blank_figure(), aspect=0.6, visible=False)
-        self.transition = gui.add_plotly(_blank_figure(), aspect=0.8, visible=False)
+        self.counts = gui.add_plotly(_blank_figure(), config=PLOT_CONFIG, aspect=0.6, visible=False)
+        self.transition = gui.add_plotly(_blank_figure(), config=PLOT_CONFIG, aspect=0.8, visible=False)
         self.transition_text = gui.add_markdown("", visible=False)
         self.sort = gui.add_dropdown("Sort by", tuple(SORTS))
         self.filter = gui.add_dropdown("Show", (ALL, *CLASSES))

@@ -16,13 +16,15 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from viz.app.scene import PLANE_FRACTION, SIDE_GAP
+from viz.app.scene import SIDE_GAP
 
 if TYPE_CHECKING:
     from viz.app.scene import CheckpointScene, TraceGeometry
 
 
-NO_CAMERA_FOV = math.radians(60.0)  # "look through" on a pair without any camera
+OVERVIEW_FOV = math.radians(50.0)  # vertical; the overview sets it (look-through narrows it)
+FIT_MARGIN = 1.15  # the overview leaves this much room around what it fits
+FIT_POINTS = 4000  # of the fragment's points, enough to find its outline
 
 
 @dataclass(frozen=True)
@@ -66,32 +68,59 @@ def place_scenes(
         scenes[1].place(np.zeros(3), ready[1] and show_second)
 
 
-def overview(first: TraceGeometry, second_offset: np.ndarray | None = None) -> CameraView:
-    """Over the ground-truth camera's shoulder at the fragment's depth; with ``second_offset`` (side by
-    side, scene B drawn) far enough back to see both scenes."""
+def overview(
+    drawn: list[tuple[TraceGeometry, np.ndarray]], aspect: float, *, estimate: bool = False
+) -> CameraView:
+    """From behind and above the picture's camera, just far enough back that everything drawn fits a
+    canvas of ``aspect`` (width / height) at :data:`OVERVIEW_FOV`.
+
+    drawn: (geometry, scene offset) of each scene on screen, A first (its camera sets the direction).
+    estimate: fit the estimated cameras too (the pose stage shows them).
+
+    A fixed distance (1.8 median depths) left the estimated camera off-screen and cut the match lines at
+    the right edge; side by side, each scene filled about a quarter of the canvas.
+    """
+    first = drawn[0][0]
     rot = _camera_rotation(first)
     forward, up = rot[:, 2], -rot[:, 1]
-    if first.view_camera is None:  # no camera: the fragment's centre, from its extent away
-        depth = float(np.linalg.norm(first.extent))
-        look_at = first.centre.astype(np.float64)
-    else:
-        depth = first.plane_distance / PLANE_FRACTION  # the fragment's median depth
-        look_at = first.view_camera.position + forward * depth
-    back = 1.8 * depth  # from the look-at point: 0.8 depth behind the camera
-    if second_offset is not None:
-        look_at = look_at + second_offset / 2.0
-        span = float(np.linalg.norm(second_offset) + first.extent.max())  # both scenes, side to side
-        back = max(back, 1.1 * span)
-    return CameraView(look_at - forward * back + up * 0.3 * depth, look_at, up)
+    direction = _unit(1.8 * forward - 0.3 * up)  # over the camera's shoulder, a little from above
+    right = _unit(np.cross(direction, up))
+    screen_up = np.cross(right, direction)
+    points = np.concatenate([_drawn_points(g, estimate) + offset for g, offset in drawn])  # (P, 3)
+    centre = (points.min(0) + points.max(0)) / 2.0
+    rel = points - centre
+    x, y, z = rel @ right, rel @ screen_up, rel @ direction
+    tan_v = math.tan(OVERVIEW_FOV / 2.0) / FIT_MARGIN
+    tan_h = tan_v * max(aspect, 1e-3)
+    # The nearest distance at which every point is inside the view: |x| <= tan_h * (distance + z), ...
+    distance = float(np.max(np.maximum(np.abs(x) / tan_h, np.abs(y) / tan_v) - z))
+    distance = max(distance, float(np.max(-z)) + 0.05 * float(np.ptp(z) + 1e-3))
+    return CameraView(centre - direction * distance, centre, screen_up, OVERVIEW_FOV)
+
+
+def _drawn_points(geometry: TraceGeometry, estimate: bool) -> np.ndarray:
+    """(P, 3) what a view must keep in sight: the fragment (at most FIT_POINTS of its points, clipped
+    to their 1st-99th percentiles so stray points do not shrink it) and the cameras drawn."""
+    points = geometry.points[:: max(1, len(geometry.points) // FIT_POINTS)].astype(np.float64)
+    if len(points):
+        low, high = np.percentile(points, [1, 99], axis=0)
+        points = np.clip(points, low, high)
+    cameras = [geometry.view_camera] + ([geometry.est_camera] if estimate else [])
+    positions = np.array([c.position for c in cameras if c is not None], dtype=np.float64).reshape(-1, 3)
+    drawn = np.concatenate([points.reshape(-1, 3), positions])
+    return drawn if len(drawn) else np.zeros((1, 3))
+
+
+def _unit(v: np.ndarray) -> np.ndarray:
+    return v / max(float(np.linalg.norm(v)), 1e-12)
 
 
 def through_gt_camera(geometry: TraceGeometry, offset: np.ndarray, aspect: float) -> CameraView:
     """At ``geometry``'s ground-truth camera (moved by its scene's ``offset``), the whole picture in view
     on a canvas of ``aspect`` (width / height), with a little margin."""
     pose = geometry.view_camera
-    if pose is None:  # nothing to look through: the overview, at a common field of view
-        view = overview(geometry)
-        return CameraView(view.position + offset, view.look_at + offset, view.up, NO_CAMERA_FOV)
+    if pose is None:  # nothing to look through: the overview
+        return overview([(geometry, offset)], aspect)
     rot = rotation(pose.wxyz)
     position = pose.position + offset
     k, layout = pose.intrinsics, geometry.trace.layout
@@ -101,6 +130,29 @@ def through_gt_camera(geometry: TraceGeometry, offset: np.ndarray, aspect: float
     return CameraView(
         position, position + rot[:, 2] * geometry.plane_distance * 2.0, -rot[:, 1], 2.0 * math.atan(fit)
     )
+
+
+class Framing:
+    """Where the app last put each tab's camera with :func:`overview`, so that a canvas that changes
+    shape under an untouched view is framed again for its new aspect: the panels dock after a tab's
+    first camera message, and the first view, fitted to the whole window, differed from "Reset view"."""
+
+    def __init__(self) -> None:
+        self._views: dict[int, tuple[float, np.ndarray]] = {}  # client id -> (aspect, camera position)
+
+    def moved(self, client, view: CameraView) -> None:
+        self._views[client.client_id] = (client.camera.aspect, np.asarray(view.position, dtype=np.float64))
+
+    def resized(self, client) -> bool:
+        """Whether ``client``'s canvas changed shape while its camera stayed where the app put it."""
+        if (last := self._views.get(client.client_id)) is None:
+            return False
+        aspect, position = last
+        camera = client.camera
+        untouched = np.allclose(
+            camera.position, position, rtol=0.0, atol=1e-3 * np.linalg.norm(position) + 1e-6
+        )
+        return untouched and abs(camera.aspect - aspect) > 0.01 * aspect
 
 
 def move_camera(client, view: CameraView) -> None:
@@ -120,4 +172,12 @@ def _camera_rotation(geometry: TraceGeometry) -> np.ndarray:
     return np.eye(3) if camera is None else rotation(camera.wxyz)
 
 
-__all__ = ["CameraView", "move_camera", "overview", "place_scenes", "rotation", "through_gt_camera"]
+__all__ = [
+    "CameraView",
+    "Framing",
+    "move_camera",
+    "overview",
+    "place_scenes",
+    "rotation",
+    "through_gt_camera",
+]

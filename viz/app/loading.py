@@ -44,12 +44,15 @@ def status_text(
 
 
 def show_progress(bar: Any, text: Any, status: WorkerStatus) -> None:
-    """The progress bar and line under the status line: the worker's running job."""
-    bar.visible = text.visible = status.busy
-    if status.busy:
-        bar.value = round(100.0 * status.fraction, 1)
-        queued = f" ({status.queued} more queued)" if status.queued else ""
-        text.content = f"{status.label}: {status.message}{queued}"
+    """The progress bar and line under the status line: the worker's running job. Both stay on screen
+    when idle (empty bar, :data:`viz.app.controls.IDLE`), so the controls below never move."""
+    from viz.app.controls import IDLE
+
+    bar.value = round(100.0 * status.fraction, 1) if status.busy else 0.0
+    queued = f" ({status.queued} more queued)" if status.queued else ""
+    content = f"{status.label}: {status.message}{queued}" if status.busy else IDLE
+    if text.content != content:
+        text.content = content
 
 
 __all__ = ["loading_line", "show_progress", "status_text"]

@@ -13,6 +13,7 @@ from typing import TYPE_CHECKING, Any
 import cv2
 import numpy as np
 
+from viz.app.state import COLOR_BY_HEIGHT, COLOR_BY_SCORE, COLOR_BY_STAGE, COLOR_BY_UNCERTAINTY
 from viz.trace import colors
 from viz.trace.stages import (
     COARSE,
@@ -41,6 +42,16 @@ SLOT_NAMES = ("A", "B")
 # (step 10430) 195 / 177 / 251 %. 5 % sits about 10x above the untrained maps and 25x below the others.
 FLAT_VARIANCE_SPREAD = 0.05
 FLAT = "flat: no uncertainty signal"
+PLOT_CONFIG = {"displayModeBar": False}  # Plotly's toolbar covered the charts' titles
+SELECTED_BAR, OTHER_BAR = "rgb(60,60,60)", "rgb(190,190,190)"  # not orange / blue: those are f_i' / f_p'
+COLOR_LEGENDS = {
+    COLOR_BY_STAGE: "grey, but at the features stage their PCA colours, at the variance stage the matched "
+    "patch's uncertainty and at the score stage the point-patch score",
+    COLOR_BY_HEIGHT: "viridis, dark violet (low) -> green -> yellow (high)",
+    COLOR_BY_SCORE: "each node's best final similarity, dark blue (low) -> white (high)",
+    COLOR_BY_UNCERTAINTY: "the variance of the image patch each node matches best, green "
+    "(certain) -> yellow -> red (uncertain)",
+}
 
 
 class ImagePanel:
@@ -88,9 +99,9 @@ class GapPanel:
         # Each plot is hidden, with a line saying how far it is, until it has data: an empty Plotly
         # figure draws made-up axes (-1..4, 0..6).
         self.tsne_note = gui.add_markdown("")
-        self.tsne = gui.add_plotly(go.Figure(), aspect=1.0, visible=False)
+        self.tsne = gui.add_plotly(go.Figure(), config=PLOT_CONFIG, aspect=1.0, visible=False)
         self.mmd_note = gui.add_markdown("")
-        self.mmd = gui.add_plotly(go.Figure(), aspect=1.6, visible=False)
+        self.mmd = gui.add_plotly(go.Figure(), config=PLOT_CONFIG, aspect=1.6, visible=False)
         # What the notes say, from the latest show(): (t-SNE's checkpoint or None when drawn or refused,
         # it failed, checkpoints done, the MMD is drawn, failed, listed, background).
         self._notes: tuple = (None, False, 0, True, 0, 1, True)
@@ -172,7 +183,7 @@ class GapPanel:
             )
             self.tsne.figure = figure
         if done:
-            bar_colors = ["rgb(255,150,30)" if i == selected else "rgb(120,120,120)" for i in done]
+            bar_colors = [SELECTED_BAR if i == selected else OTHER_BAR for i in done]
             figure = go.Figure(go.Bar(x=[names[i] for i in done], y=[results[i].mmd for i in done]))
             figure.update_traces(marker_color=bar_colors)
             figure.update_layout(title="MMD of image vs point features", margin=dict(l=10, r=10, t=40, b=10))
@@ -410,6 +421,11 @@ def look_through_label(geometry: TraceGeometry) -> tuple[str, bool]:
     return "Look through: no camera is known for this pair", True
 
 
+def color_legend(mode: str) -> str:
+    """What the fragment's colours mean in colour ``mode`` (:data:`viz.app.state.COLOR_MODES`)."""
+    return f"*Points:* {COLOR_LEGENDS[mode]}; grey: in no patch." if mode in COLOR_LEGENDS else ""
+
+
 def _pct(value) -> str:
     return "-" if value is None or not math.isfinite(value) else f"{100.0 * value:.1f}"
 
@@ -423,6 +439,9 @@ def _yes(value) -> str:
 
 
 __all__ = [
+    "COLOR_LEGENDS",
+    "PLOT_CONFIG",
+    "color_legend",
     "GapPanel",
     "ImagePanel",
     "MetricsPanel",

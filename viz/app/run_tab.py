@@ -14,6 +14,7 @@ from collections.abc import Callable
 from typing import TYPE_CHECKING, Any
 
 from viz.analysis.atlas import STAGES
+from viz.app.panels import PLOT_CONFIG
 
 if TYPE_CHECKING:
     import viser
@@ -119,9 +120,12 @@ class RunPanel:
         self.open = gui.add_dropdown("Open checkpoint", (CHOOSE,))
         self.classes_of = gui.add_dropdown("Failure classes of", ("(no run yet)",))
         self.figures = [
-            gui.add_plotly(_figure(title, [], None), aspect=1.6, visible=False) for title, _ in FIGURES
+            gui.add_plotly(_figure(title, [], None), config=PLOT_CONFIG, aspect=1.6, visible=False)
+            for title, _ in FIGURES
         ]
-        self.atlas = gui.add_plotly(_figure("Failure classes", [], None), aspect=1.6, visible=False)
+        self.atlas = gui.add_plotly(
+            _figure("Failure classes", [], None), config=PLOT_CONFIG, aspect=1.6, visible=False
+        )
         self._view: RunView | None = None
         self._selected: int | None = None
         self._choices: dict[str, int] = {}

@@ -46,6 +46,10 @@ PLANE_FRACTION = 0.25  # image plane at this fraction of the fragment's median d
 TEXTURE_WIDTH = 640  # textures are upscaled by an integer factor to at least this width
 SELECTED = textures.SELECTED  # the clicked patch and its best point patches
 SIDE_GAP = 0.3  # side-by-side comparison: gap between the two scenes, in scene widths
+# Looking through the camera, points are at most this many image pixels wide at the 5th percentile of
+# their depth: at the overview's size the nearest points were big squares over the picture.
+THROUGH_POINT_PIXELS = 2.0
+LABEL_GAP = 0.06  # of the fragment's diagonal: the least distance between two best-patch labels
 
 
 @dataclass(frozen=True)
@@ -91,6 +95,7 @@ class TraceGeometry:
     centre: np.ndarray  # (3,) of the fragment and the picture's camera
     extent: np.ndarray  # (3,) their bounding-box size (1st to 99th percentile of the points)
     point_size: float  # world units, from the fragment's density
+    through_point_size: float  # world units, looking through the picture's camera (THROUGH_POINT_PIXELS)
     node_scores: np.ndarray  # (M,) best final similarity per node, NaN for invalid nodes
     sha256: str = ""  # the content digest of the checkpoint the trace ran, once the app files it
 
@@ -103,11 +108,12 @@ class TraceGeometry:
         est = None if output.pose is None else CameraPose.from_transform(output.pose, intrinsics)
         view = gt if gt is not None else est
         points = trace.points
-        median = 1.0
+        median, near = 1.0, math.inf
         if view_pose is not None:
             camera_points = apply_transform(view_pose, points.astype(np.float64))
             in_front = camera_points[:, 2] > 0
-            median = float(np.median(camera_points[in_front, 2])) if in_front.any() else 1.0
+            if in_front.any():
+                median, near = np.percentile(camera_points[in_front, 2], [50, 5]).tolist()
         plane = max(PLANE_FRACTION * median, 0.05)
         scale = max(1, math.ceil(TEXTURE_WIDTH / layout.width))
         coarse, fine = output.coarse, output.fine
@@ -165,6 +171,7 @@ class TraceGeometry:
         if view is not None:
             low, high = np.minimum(low, view.position), np.maximum(high, view.position)
         extent = np.maximum(high - low, 1e-3)
+        point_size = float(np.linalg.norm(extent) / 400.0)
         return cls(
             trace=trace,
             points=points.astype(np.float32),
@@ -182,7 +189,8 @@ class TraceGeometry:
             fine_colors=_segment_colors(fine_colors),
             centre=(low + high) / 2.0,
             extent=extent,
-            point_size=float(np.linalg.norm(extent) / 400.0),
+            point_size=point_size,
+            through_point_size=min(point_size, THROUGH_POINT_PIXELS * near / float(intrinsics[0, 0])),
             node_scores=node_scores,
         )
 
@@ -326,6 +334,15 @@ class CheckpointScene:
         self.title.position = tuple(geometry.centre - np.array([0.0, 0.6, 0.0]) * geometry.extent)
         self.frame.visible = True
 
+    def looking_through(self, through: bool) -> None:
+        """Set up for a look through the picture's camera, or for the overview. Through it, points are
+        small (near ones covered the picture) and the estimated frustum shows no picture: at the pose
+        stage it drew the photo a second time, offset by the pose error."""
+        if self.geometry is not None:
+            size = self.geometry.through_point_size if through else self.geometry.point_size
+            self.fragment.point_size, self.highlight.point_size = size, size * 3.0
+            self.est_frustum.image = None if through else self.geometry.stage_textures[0]
+
     def set_title(self, title: str) -> None:
         """A label above the fragment naming the checkpoint ("" hides it)."""
         self.title.text = title
@@ -377,11 +394,12 @@ class CheckpointScene:
             segment_colors = np.concatenate([node_colors, geometry.fine_colors[matches.fine]])
             _set_segments(self.selection, segments, segment_colors)
             self.selection.visible = len(segments) > 0
+        labelled = _spread_out(nodes, LABEL_GAP * float(np.linalg.norm(geometry.extent)))
         for i, label in enumerate(self.labels):
-            if i < len(matches.nodes):
-                label.text = f"#{i + 1} node {int(matches.nodes[i])}: {float(matches.scores[i]):.3f}"
+            if i in labelled:
+                label.text = f"#{i + 1} {float(matches.scores[i]):.2f}"
                 label.position = tuple(nodes[i])
-            label.visible = i < len(matches.nodes)
+            label.visible = i in labelled
 
     def place(self, offset: np.ndarray, visible: bool) -> None:
         """Move this scene by ``offset`` (side by side) and show or hide it (toggle)."""
@@ -415,6 +433,17 @@ class CheckpointScene:
 
 
 # ----------------------------------------------------------------------------------- helpers
+
+
+def _spread_out(positions: np.ndarray, gap: float) -> set[int]:
+    """Indices of ``positions`` (K, 3), best first, that keep ``gap`` from every better one kept: the
+    labels of the top-5 best patches piled up into unreadable text where patches are neighbours (the
+    Scores tab lists all five)."""
+    kept: list[int] = []
+    for i, position in enumerate(positions):
+        if all(np.linalg.norm(position - positions[j]) >= gap for j in kept):
+            kept.append(i)
+    return set(kept)
 
 
 def _set_segments(handle, segments: np.ndarray, segment_colors: np.ndarray) -> None:

@@ -212,21 +212,20 @@ class App:
             return
         # Before a tab's first camera message viser's camera handle has no state to move from (setting
         # its position raised, and the first view was never framed): cameras are moved once they report.
-        client.camera.on_update(lambda _: self._camera_reported(client.client_id))
+        client.camera.on_update(lambda _: self._camera_reported(client))
         session = self._session(client, lambda: [client] if client.client_id in self.cameras_seen else [])
         with self.lock:
             self.sessions[client.client_id] = session
             if client.client_id in self.cameras_seen:  # reported while the session was being built
-                session.camera_ready()
+                session.camera_reported(client, first=True)
 
-    def _camera_reported(self, client_id: int) -> None:
+    def _camera_reported(self, client: viser.ClientHandle) -> None:
         with self.lock:
-            if client_id in self.cameras_seen:
-                return
-            self.cameras_seen.add(client_id)
-            for key in (client_id, -1):  # its own session, and the local one that moves every tab
+            first = client.client_id not in self.cameras_seen
+            self.cameras_seen.add(client.client_id)
+            for key in (client.client_id, -1):  # its own session, and the local one that moves every tab
                 if (session := self.sessions.get(key)) is not None:
-                    session.camera_ready()
+                    session.camera_reported(client, first)
 
     def _on_disconnect(self, client: viser.ClientHandle) -> None:
         with self.lock:

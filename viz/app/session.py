@@ -17,16 +17,16 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from viz.app import layout
-from viz.app.controls import NEXT, NO_COMPARISON, PREVIOUS, build_gui
+from viz.app.controls import NEXT, NO_COMPARISON, PREVIOUS, build_gui, show_checkpoint
 from viz.app.loading import show_progress, status_text
-from viz.app.panels import show_look_through, stage_markdown
+from viz.app.panels import color_legend, show_look_through, stage_markdown
 from viz.app.recording import RecordingBox
 from viz.app.results import USER_PAIRS_GAP, SharedResults
 from viz.app.scene import CheckpointScene, TraceGeometry
 from viz.app.selection import Selection
 from viz.app.state import SIDE_BY_SIDE, Shown, ViewState
 from viz.app.worker import one_line
-from viz.trace.stages import VIEW_STAGES
+from viz.trace.stages import POSE, VIEW_STAGES
 
 if TYPE_CHECKING:
     import viser
@@ -56,9 +56,8 @@ class Session:
         lock: threading.RLock,
         recordings,
     ) -> None:
-        self.host, self._cameras = host, cameras
+        self.host, self._cameras, self.recordings = host, cameras, recordings
         self.sources, self.results, self.worker, self.lock = sources, results, worker, lock
-        self.recordings = recordings
         self.names = results.names
         self.state = ViewState(checkpoint=sources.default_checkpoint)
         self.selection = Selection()
@@ -67,12 +66,13 @@ class Session:
         self.shown = [Shown(), Shown()]
         self.first_drawn = threading.Event()  # set once the first pair is on screen
         self._framed: tuple | None = None  # what the view was last framed for (see _frame)
+        self.framing = layout.Framing()  # where reset_view put each tab's camera
         self._closed = False
         host.scene.set_up_direction("-y")  # the cloud frame is a camera frame: y points down
         self.scenes = [CheckpointScene(host.scene, root, self._on_scene_click) for root in ("/a", "/b")]
         first = self.state.checkpoint
         self.controls, self.panels = build_gui(
-            host.gui, self.names, sources.checkpoints[first].markdown, first, runs=bool(sources.runs)
+            host.gui, self.names, sources.checkpoints[first], first, runs=bool(sources.runs)
         )
         self.rerun = RecordingBox(self.controls.record_text, worker, results.jobs, recordings, lock)
         self._wire()
@@ -125,7 +125,7 @@ class Session:
 
     def _on_checkpoint(self) -> None:
         index = self.names.index(self.controls.checkpoint.value)
-        self.controls.checkpoint_info.content = self.sources.checkpoints[index].markdown
+        show_checkpoint(self.controls, self.sources.checkpoints[index])
         if index == self.state.checkpoint:
             return
         self.state.checkpoint = index
@@ -153,6 +153,7 @@ class Session:
 
     def _on_view(self) -> None:
         self.state.color_mode = self.controls.color.value
+        self.controls.color_legend.content = color_legend(self.state.color_mode)
         self.state.scale = int(self.controls.scale.value[0])
         self._redraw_stage()
 
@@ -177,8 +178,7 @@ class Session:
     def _on_scene_click(self, scene: CheckpointScene, camera: str, origin, direction) -> None:
         self._guarded(self.click_ray, self.scenes.index(scene), camera, origin, direction)
 
-    # ================================================================================ actions
-    # Public so that tests and benchmarks drive exactly what the callbacks do.
+    # ============================== actions: public, tests and benchmarks drive what the callbacks do
 
     def set_stage(self, stage: int) -> None:
         """Show ``stage`` (0-7, clamped) in every scene on screen, as the stage slider does."""
@@ -213,25 +213,33 @@ class Session:
             geometry = self.shown[slot].geometry
             if geometry is None:
                 return
+            for scene in self.scenes:
+                scene.looking_through(True)
             for client in self._cameras():
                 offset = self.scenes[slot].offset
                 layout.move_camera(client, layout.through_gt_camera(geometry, offset, client.camera.aspect))
 
-    def camera_ready(self) -> None:
-        """A tab's camera reported its state: frame what is drawn (framing before that moved nothing)."""
-        if self._framed is not None:
+    def camera_reported(self, client: viser.ClientHandle, first: bool) -> None:
+        """A tab's camera reported: frame it at its first report (framing before that moved nothing), and
+        again when its canvas changed shape under the app's framing (the panels dock after it)."""
+        if self._framed is not None and (first or self.framing.resized(client)):
             self._guarded(self.reset_view)
 
     def reset_view(self) -> None:
-        """A view from behind and above the ground-truth camera, on everything on screen."""
+        """A view from behind and above the picture's camera that fits everything on screen."""
         with self.lock:
             first = self.shown[0].geometry
             if first is None:
                 return
-            both = self._side_by_side and self.shown[1].geometry is not None
-            view = layout.overview(first, self.scenes[1].offset if both else None)
+            drawn = [(first, self.scenes[0].offset)]
+            if self._side_by_side and self.shown[1].geometry is not None:
+                drawn.append((self.shown[1].geometry, self.scenes[1].offset))
+            for scene in self.scenes:
+                scene.looking_through(False)
             for client in self._cameras():
+                view = layout.overview(drawn, client.camera.aspect, estimate=self.state.stage == POSE)
                 layout.move_camera(client, view)
+                self.framing.moved(client, view)
 
     def open_pair(self, pair: int, stage: str) -> None:
         """Show ``pair`` at the stepper stage named ``stage``, as a row of the Atlas tab opens it."""
@@ -449,12 +457,9 @@ class Session:
             if geometries[slot] is not None:
                 scene.set_title(self._slot_name(slot, drawn=True) if self.state.compare is not None else "")
         layout.place_scenes(
-            self.scenes,
-            geometries,
-            comparing=self.state.compare is not None,
-            side_by_side=self._side_by_side,
-            show_second=self.state.show_second,
-        )
+            self.scenes, geometries, comparing=self.state.compare is not None,
+            side_by_side=self._side_by_side, show_second=self.state.show_second,
+        )  # fmt: skip
 
     # ================================================================================ helpers
 
@@ -476,9 +481,7 @@ class Session:
             self._message(text)
 
     def _update_look_through(self) -> None:
-        show_look_through(
-            self.controls.look_through, self.shown[1 if self._toggled_to_second else 0].geometry
-        )
+        show_look_through(self.controls.look_through, self.shown[int(self._toggled_to_second)].geometry)
 
     def _message(self, text: str, error: bool = False) -> None:
         self.messages.append(text)
