@@ -9,7 +9,9 @@
    second visit). Headless Chromium, when installed, is
    started beforehand (as a user's browser would be) and opens the page as soon as the URL is printed:
    time until its controls show and until its 3D view shows the pair.
-2. Latency, server-side, traces in memory: a stage change (every stage, in turn) and a patch click
+2. Checkpoint switch: in a new app with an empty cache, each other checkpoint chosen in turn as soon as
+   the first pair is drawn, while the background jobs run: time until its trace is on screen.
+3. Latency, server-side, traces in memory: a stage change (every stage, in turn) and a patch click
    (random pixels) in one session, with one checkpoint on screen and with two side by side. Targets:
    < 100 ms each.
 
@@ -165,6 +167,37 @@ def latency(assets: Path, cache: Path, threads: int, repeats: int) -> None:
         app.close()
 
 
+def checkpoint_switch(assets: Path, cache: Path, threads: int) -> None:
+    """Switch to each other checkpoint in turn, none of them cached, as soon as the first pair is drawn:
+    the time until its trace is on screen, with the background jobs (demo-set metrics, modality gap)
+    queued behind. Target: < 3 s while they run."""
+    from viz.app.assets import read_manifest
+    from viz.app.server import App, AppOptions
+
+    app = App(read_manifest(assets), AppOptions(port=0, cache=cache, threads=threads, background=True))
+    try:
+        view = app.local_session()
+        if not view.first_drawn.wait(600):
+            raise SystemExit("bench_app: the first pair was not drawn within 600 s")
+        others = [i for i in range(len(app.names)) if i != view.state.checkpoint]
+        for index in others:
+            status = app.worker.status
+            behind = f"{status.label or 'nothing'} running, {status.queued} queued"
+            start = time.perf_counter()
+            view.controls.checkpoint.value = app.names[index]
+            while True:
+                shown = view.shown[0]
+                if shown.checkpoint == index and shown.geometry is not None and not shown.kept:
+                    break
+                if time.perf_counter() - start > 600:
+                    raise SystemExit(f"bench_app: checkpoint {app.names[index]} was not drawn in 600 s")
+                time.sleep(0.005)
+            seconds = time.perf_counter() - start
+            print(f"checkpoint switch to {app.names[index]} ({behind}): {seconds:.2f} s (target < 3 s)")
+    finally:
+        app.close()
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--assets", type=Path, default=REPO / "assets", help="folder with manifest.json")
@@ -197,6 +230,7 @@ def main() -> None:
                 if page is not None:
                     parts.append(f"3D view drawn in Chromium {t.get('page', math.nan):.1f} s")
                 print(f"launch, {visit}: " + ", ".join(parts) + " (target < 10 s)")
+        checkpoint_switch(assets, work / "switch-cache", args.threads)
         latency(assets, cache, args.threads, args.repeats)
 
 

@@ -147,6 +147,37 @@ def test_checkpoint_b_draws_its_coarse_matches_in_their_colours(served, browser,
         page.close()
 
 
+def test_at_the_pose_stage_reset_view_keeps_the_estimated_camera_in_the_canvas(served, browser, tmp_path):
+    """Reset view once left the estimated camera off-screen: its frustum's pixels (those that change when
+    only it is hidden) must be on the canvas, clear of its edges."""
+    app = served
+    page, session, canvas = _open(browser, app)
+    try:
+        before = settled_shot(canvas, None)
+        for _ in range(len(VIEW_STAGES) - 1):
+            page.get_by_role("button", name=NEXT).click()
+        wait(lambda: session.state.stage == len(VIEW_STAGES) - 1, 30, "the pose stage on the server")
+        page.get_by_role("button", name="Reset view").click()
+        shown = settled_shot(canvas, before)
+        page.screenshot(path=str(tmp_path / "pose-reset.png"))
+        scene = session.scenes[0]
+        assert scene.est_frame.visible and session.shown[0].geometry.est_camera is not None
+        with app.lock:
+            scene.est_frame.visible = False
+        hidden = settled_shot(canvas, shown)
+        with app.lock:
+            scene.est_frame.visible = True
+        estimate = np.abs(shown.astype(int) - hidden.astype(int)).max(axis=-1) > 30  # (H, W)
+        assert estimate.sum() > 50, "the estimated camera is not on screen"
+        rows, cols = np.nonzero(estimate)
+        height, width = estimate.shape
+        assert rows.min() > 2 and cols.min() > 2 and rows.max() < height - 3 and cols.max() < width - 3, (
+            "the estimated camera runs off the canvas"
+        )
+    finally:
+        page.close()
+
+
 def test_two_tabs_keep_their_own_views(served, browser, tmp_path):
     app = served
     first, one, canvas_one = _open(browser, app)
