@@ -9,6 +9,8 @@ Screenshots go to pytest's temporary folder. Needs ``bash setup.sh --dev`` (it i
 
 from __future__ import annotations
 
+import threading
+
 import numpy as np
 import pytest
 
@@ -17,7 +19,7 @@ from tests.support.browser import CHROMIUM, CHROMIUM_ARGS, VIEWPORT, changed, se
 from viz.analysis.atlas import STEPPER_STAGE
 from viz.app.assets import read_manifest
 from viz.app.atlas_tab import row_label
-from viz.app.controls import NEXT
+from viz.app.controls import IDLE, NEXT
 from viz.app.server import App
 from viz.app.state import token_at
 from viz.trace.stages import VIEW_STAGES
@@ -175,6 +177,33 @@ def test_at_the_pose_stage_reset_view_keeps_the_estimated_camera_in_the_canvas(s
             "the estimated camera runs off the canvas"
         )
     finally:
+        page.close()
+
+
+def test_the_controls_keep_their_place_while_a_job_comes_and_goes(served, browser, tmp_path):
+    """The progress line appeared with a job and went with it, moving every control below by 17 px."""
+    app = served
+    page, session, _ = _open(browser, app)
+    release = threading.Event()
+
+    def job(progress) -> None:
+        progress(0.5, "half way")
+        release.wait(30)
+
+    try:
+        checkpoint = page.get_by_label("Checkpoint")
+        idle = checkpoint.bounding_box()
+        app.worker.submit("a slow job", job)
+        page.get_by_text("a slow job: half way").wait_for(timeout=30_000)
+        busy = checkpoint.bounding_box()
+        release.set()
+        assert app.wait_idle(30)
+        page.get_by_text(IDLE).wait_for(timeout=30_000)
+        again = checkpoint.bounding_box()
+        page.screenshot(path=str(tmp_path / "idle-again.png"))
+        assert idle["y"] == busy["y"] == again["y"], (idle["y"], busy["y"], again["y"])
+    finally:
+        release.set()
         page.close()
 
 
