@@ -249,6 +249,9 @@ def test_transition_matrix_fixed_broken_moved_unchanged():
     assert t.matrix["coarse"] == {"no_overlap": 0, "coarse": 1, "fine": 0, "pose": 0, "registered": 1}
     assert t.matrix["fine"]["pose"] == 1 and t.matrix["registered"]["pose"] == 1
     assert sum(sum(row.values()) for row in t.matrix.values()) == 5
+    assert t.regressed == 0  # fine -> pose got further
+    back = transition(after, before)  # pose -> fine is a regression
+    assert back.moved == [2] and back.regressed == 1
 
 
 def test_transition_refuses_atlases_of_different_pairs():

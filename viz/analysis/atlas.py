@@ -290,6 +290,13 @@ class Transition:
     moved: list[int]  # failing in both, at another stage
     unchanged: int  # pairs in the same class in both
 
+    @property
+    def regressed(self) -> int:
+        """Of ``moved``, the pairs failing at an earlier stage after than before (fine -> coarse): a
+        regression, where a later stage (coarse -> fine) means the pair got further."""
+        order = [stage.value for stage in STAGES if stage != Stage.REGISTERED]
+        return sum(self.matrix[a][b] for i, a in enumerate(order) for b in order[:i])
+
 
 def transition(before: CheckpointAtlas, after: CheckpointAtlas) -> Transition:
     """The class-to-class transition matrix of two atlases of the same pairs."""
@@ -461,7 +468,8 @@ def format_atlas(atlas: Atlas) -> str:
         for name in names:
             lines.append(f"{name:<{width}}" + "".join(f"{t.matrix[name][m]:>{width}}" for m in names))
         lines.append(
-            f"fixed {len(t.fixed)}, broken {len(t.broken)}, moved between failures {len(t.moved)}, "
+            f"fixed {len(t.fixed)}, broken {len(t.broken)}, regressed {t.regressed} (failing at an earlier "
+            f"stage), got further {len(t.moved) - t.regressed} (failing at a later stage), "
             f"unchanged {t.unchanged}"
         )
     return "\n".join(lines[1:])

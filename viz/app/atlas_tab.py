@@ -201,9 +201,7 @@ class AtlasPanel:
             yaxis=dict(title="A", autorange="reversed"),
         )
         self.transition.figure = figure
-        # Between two failures the direction matters: failing earlier in the pipeline is a regression.
-        before, after = (s.atlas.stages() for s in view.slots)
-        regressed = sum(_earlier(after[i], before[i]) for i in t.moved)
+        regressed = t.regressed  # between two failures, failing earlier in the pipeline
         self.transition_text.content = (
             f"**{len(t.fixed)} fixed**, **{len(t.broken)} broken**, **{regressed} regressed** (B fails at "
             f"an earlier stage than A), {len(t.moved) - regressed} got further (B fails at a later stage), "
