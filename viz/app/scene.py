@@ -233,6 +233,19 @@ class TraceGeometry:
         )
 
 
+@dataclass
+class Shown:
+    """What one checkpoint scene of a session currently holds."""
+
+    checkpoint: int | None = None
+    pair: int | None = None
+    geometry: TraceGeometry | None = None
+    matches: PatchMatches | None = None
+    # The geometry is the previous view's, kept on screen until (checkpoint, pair)'s trace is drawn:
+    # blanking the view while the worker is busy elsewhere left nothing to look at for seconds.
+    kept: bool = False
+
+
 class CheckpointScene:
     """The viser handles of one checkpoint's scene under ``root``; created once, updated in place.
 
@@ -483,4 +496,4 @@ def _height_colors(points: np.ndarray) -> np.ndarray:
     return bgr[:, ::-1].copy()
 
 
-__all__ = ["PLANE_FRACTION", "CameraPose", "CheckpointScene", "TraceGeometry"]
+__all__ = ["PLANE_FRACTION", "CameraPose", "CheckpointScene", "Shown", "TraceGeometry"]

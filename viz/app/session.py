@@ -22,9 +22,9 @@ from viz.app.loading import show_progress, status_text
 from viz.app.panels import color_legend, show_look_through, stage_markdown
 from viz.app.recording import RecordingBox
 from viz.app.results import USER_PAIRS_GAP, SharedResults
-from viz.app.scene import CheckpointScene, TraceGeometry
+from viz.app.scene import CheckpointScene, Shown, TraceGeometry
 from viz.app.selection import Selection
-from viz.app.state import SIDE_BY_SIDE, Shown, ViewState
+from viz.app.state import SIDE_BY_SIDE, ViewState
 from viz.app.worker import one_line
 from viz.trace.stages import POSE, VIEW_STAGES
 

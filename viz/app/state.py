@@ -17,7 +17,6 @@ import numpy as np
 from b23d.geometry import apply_transform, project
 
 if TYPE_CHECKING:
-    from viz.app.scene import TraceGeometry
     from viz.trace.trace import Trace
 
 # How the fragment's points are coloured.
@@ -32,19 +31,6 @@ TOGGLE = "toggle (same camera)"
 COMPARE_LAYOUTS = (SIDE_BY_SIDE, TOGGLE)
 
 BEST_NODES = 5  # point patches highlighted for a clicked image patch
-
-
-@dataclass
-class Shown:
-    """What one checkpoint scene of a session currently holds."""
-
-    checkpoint: int | None = None
-    pair: int | None = None
-    geometry: TraceGeometry | None = None
-    matches: PatchMatches | None = None
-    # The geometry is the previous view's, kept on screen until (checkpoint, pair)'s trace is drawn:
-    # blanking the view while the worker is busy elsewhere left nothing to look at for seconds.
-    kept: bool = False
 
 
 @dataclass
@@ -143,7 +129,6 @@ __all__ = [
     "COLOR_MODES",
     "COMPARE_LAYOUTS",
     "SIDE_BY_SIDE",
-    "Shown",
     "TOGGLE",
     "ViewState",
     "PatchMatches",
