@@ -229,7 +229,7 @@ def main() -> None:
                 parts.append(f"first pair ready {t.get('drawn', math.nan):.1f} s")
                 if page is not None:
                     parts.append(f"3D view drawn in Chromium {t.get('page', math.nan):.1f} s")
-                print(f"launch, {visit}: " + ", ".join(parts) + " (target < 10 s)")
+                print(f"launch, {visit}: " + ", ".join(parts) + " (target: drawn <= 5 s)")
         checkpoint_switch(assets, work / "switch-cache", args.threads)
         latency(assets, cache, args.threads, args.repeats)
 
