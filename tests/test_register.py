@@ -269,12 +269,12 @@ def test_argument_errors_are_one_line(checkpoints, files, tmp_path, capsys):
 
 def test_trained_checkpoint_matches_the_generated_pair_better_than_untrained(tmp_path, capsys):
     """The bundled synth-small checkpoints on demo pair 1 (a generated test room never trained on), given
-    as PNG + PLY + intrinsics with --gt and --depth. The bundled trained weights (full at step 10430,
-    three sittings) do not register this pair yet: measured PIR 0.07 untrained (no correspondence) vs
-    0.61 trained (32 correspondences above the fine threshold, IR 0.06, a pose that misses by 1.65 m
-    RMSE). What they must show is
-    learning through the user-file path: more correct patch matches than the untrained weights. Exact
-    pose recovery from the same files is tested above with exact correspondences."""
+    as PNG + PLY + intrinsics with --gt and --depth. The bundled trained weights (full at step 15535,
+    four sittings) do not register this pair yet: measured PIR 0.07 untrained (no correspondence) vs
+    0.77 trained (46 correspondences above the fine threshold, IR 0.09, a pose that misses by 0.81 m
+    RMSE). What they must show is learning through the user-file path: more correct patch matches than
+    the untrained weights. Exact pose recovery from the same files is tested above with exact
+    correspondences."""
     demo = write_user_files(ASSETS / "demo", "test", 1, tmp_path / "pair")
     extra = ("--gt", str(demo["gt"]), "--depth", str(demo["depth"]))
     results = {}
