@@ -138,21 +138,29 @@ class Framing:
     first camera message, and the first view, fitted to the whole window, differed from "Reset view"."""
 
     def __init__(self) -> None:
-        self._views: dict[int, tuple[float, np.ndarray]] = {}  # client id -> (aspect, camera position)
+        self._views: dict[int, tuple[float, np.ndarray]] = {}  # client id -> (aspect, _distances)
 
     def moved(self, client, view: CameraView) -> None:
-        self._views[client.client_id] = (client.camera.aspect, np.asarray(view.position, dtype=np.float64))
+        self._views[client.client_id] = (client.camera.aspect, _distances(view.position, view.look_at))
 
     def resized(self, client) -> bool:
         """Whether ``client``'s canvas changed shape while its camera stayed where the app put it."""
         if (last := self._views.get(client.client_id)) is None:
             return False
-        aspect, position = last
+        aspect, distances = last
         camera = client.camera
-        untouched = np.allclose(
-            camera.position, position, rtol=0.0, atol=1e-3 * np.linalg.norm(position) + 1e-6
-        )
+        # Compared by distances, which a turn of the whole frame keeps: a tab's first camera reports can
+        # come in a frame turned by the scene's up direction (seen in 1 of 4 cold launches of a second tab),
+        # and compared coordinate by coordinate they read as the user's move, so the docked canvas kept
+        # the view fitted to the whole window.
+        untouched = np.allclose(_distances(camera.position, camera.look_at), distances, rtol=1e-3, atol=1e-6)
         return untouched and abs(camera.aspect - aspect) > 0.01 * aspect
+
+
+def _distances(position, look_at) -> np.ndarray:
+    """(3,) |position|, |look_at| and |position - look_at|: a camera placement up to a turn of the frame."""
+    position, look_at = np.asarray(position, dtype=np.float64), np.asarray(look_at, dtype=np.float64)
+    return np.array([np.linalg.norm(position), np.linalg.norm(look_at), np.linalg.norm(position - look_at)])
 
 
 def move_camera(client, view: CameraView) -> None:
