@@ -150,7 +150,7 @@ class Framing:
         aspect, distances = last
         camera = client.camera
         # Compared by distances, which a turn of the whole frame keeps: a tab's first camera reports can
-        # come in a frame turned by the scene's up direction (seen in 1 of 4 cold launches of a second tab),
+        # come in a frame turned by the scene's up direction (about half the cold launches of a 2nd tab),
         # and compared coordinate by coordinate they read as the user's move, so the docked canvas kept
         # the view fitted to the whole window.
         untouched = np.allclose(_distances(camera.position, camera.look_at), distances, rtol=1e-3, atol=1e-6)
