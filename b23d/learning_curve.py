@@ -25,6 +25,15 @@ from b23d.collapse import CollapseMeter, collapse_meter, mean_meter
 
 
 @dataclass(frozen=True)
+class PatchChoices:
+    """Per correspondence with a positive candidate in its patch (R of them): the in-patch choice."""
+
+    rows: torch.Tensor  # (R,) int64 indices into the fine correspondences
+    hits: torch.Tensor  # (R,) bool: the most similar candidate is a positive
+    chance: torch.Tensor  # (R,) float32 positives / candidates
+
+
+@dataclass(frozen=True)
 class CurvePoint:
     step: int
     pairs: int
@@ -42,9 +51,9 @@ class CurvePoint:
 
 
 @torch.no_grad()
-def patch_recall(pixel_features, point_features, fine, candidates, loss) -> tuple[float, float] | None:
-    """(recall, chance) of the in-patch choice over one pair's correspondences, None if none has a
-    positive candidate. ``fine`` / ``candidates``: :func:`b23d.losses.targets.build_fine_targets` and
+def patch_choices(pixel_features, point_features, fine, candidates, loss) -> PatchChoices | None:
+    """The in-patch choice of each correspondence that has a positive candidate, None if none has.
+    ``fine`` / ``candidates``: :func:`b23d.losses.targets.build_fine_targets` and
     :func:`~b23d.losses.targets.build_patch_candidates`; ``loss``: the radii (:class:`LossConfig`)."""
     positive = (
         candidates.masks
@@ -59,9 +68,18 @@ def patch_recall(pixel_features, point_features, fine, candidates, loss) -> tupl
     points = F.normalize(point_features.float(), dim=-1)[index]  # (R, K, C)
     similarity = torch.einsum("rc,rkc->rk", pixels, points).masked_fill(~candidates.masks[rows], -2.0)
     best = similarity.argmax(dim=1)  # (R,)
-    recall = float(positive[rows][torch.arange(len(best)), best].float().mean())
-    chance = float((positive[rows].sum(1) / candidates.masks[rows].sum(1)).float().mean())
-    return recall, chance
+    hits = positive[rows][torch.arange(len(best)), best]
+    chance = positive[rows].sum(1) / candidates.masks[rows].sum(1)
+    return PatchChoices(rows.nonzero().flatten(), hits, chance.float())
+
+
+def patch_recall(pixel_features, point_features, fine, candidates, loss) -> tuple[float, float] | None:
+    """(recall, chance) of the in-patch choice over one pair's correspondences (:func:`patch_choices`),
+    None if none has a positive candidate."""
+    choices = patch_choices(pixel_features, point_features, fine, candidates, loss)
+    if choices is None:
+        return None
+    return float(choices.hits.float().mean()), float(choices.chance.mean())
 
 
 def fine_diagnostics(
@@ -122,4 +140,11 @@ def measure_checkpoint(
     )
 
 
-__all__ = ["CurvePoint", "fine_diagnostics", "measure_checkpoint", "patch_recall"]
+__all__ = [
+    "CurvePoint",
+    "PatchChoices",
+    "fine_diagnostics",
+    "measure_checkpoint",
+    "patch_choices",
+    "patch_recall",
+]

@@ -67,6 +67,7 @@ RESUME_FIXED = (
     "optim.lr_decay",
     "optim.grad_clip",
     "optim.warmup_steps",
+    "optim.fine_lr_scale",
 )
 
 
@@ -82,6 +83,9 @@ class OptimConfig:
     # Linear warm-up over the first N optimiser steps of a run (0: off, the reference): lr * (k + 1) / N
     # at the run's k-th step, then the per-epoch decay as before.
     warmup_steps: int = 0
+    # lr multiplier of the fine heads (B23DNet.fine_head_parameters: the backbones' decoders below the
+    # coarse level and their output projections, which only the fine features depend on); 1: one group.
+    fine_lr_scale: float = 1.0
 
 
 # Per-preset optimiser defaults; the paper presets keep the reference's. synth-small: the reference's lr and
@@ -225,7 +229,7 @@ class Trainer:
         self.model = self.precision.prepare(B23DNet(self.model_config).to(self.device))
         self.criterion = B23DLoss(self.model_config)
         self.optimizer = torch.optim.Adam(
-            self.model.parameters(), lr=config.optim.lr, weight_decay=config.optim.weight_decay
+            self._parameter_groups(), lr=config.optim.lr, weight_decay=config.optim.weight_decay
         )
         self.scheduler = torch.optim.lr_scheduler.StepLR(
             self.optimizer, step_size=1, gamma=config.optim.lr_decay
@@ -289,6 +293,22 @@ class Trainer:
                 + "); the run's own would stay in force: drop those flags, or train into another --out"
             )
 
+    def _parameter_groups(self) -> list[dict[str, Any]]:
+        """One Adam group, or two when ``optim.fine_lr_scale`` != 1: the rest, then the fine heads."""
+        scale = self.config.optim.fine_lr_scale
+        if not scale > 0:
+            raise ValueError(f"--fine-lr-scale must be > 0, got {scale}")
+        if scale == 1.0:
+            return [{"params": list(self.model.parameters()), "lr_scale": 1.0}]
+        fine = {id(p) for p in self.model.fine_head_parameters()}
+        rest = [p for p in self.model.parameters() if id(p) not in fine]
+        heads = [p for p in self.model.parameters() if id(p) in fine]
+        lr = self.config.optim.lr
+        return [
+            {"params": rest, "lr": lr, "lr_scale": 1.0},
+            {"params": heads, "lr": lr * scale, "lr_scale": scale},
+        ]
+
     def _refuse_fresh_start_over_checkpoints(self) -> None:
         """A fresh start would interleave its checkpoints with an older run's; --resume is meant."""
         latest = latest_checkpoint(self.run_dir)
@@ -344,6 +364,13 @@ class Trainer:
                 "start from a training checkpoint, <run>/checkpoints/step-<number>.pt"
             )
         load_model_state(self.model, checkpoint)
+        saved_groups = len(checkpoint.extra["optimizer"].get("param_groups", ()))
+        if saved_groups != len(self.optimizer.param_groups):
+            raise CheckpointError(
+                f"{checkpoint.path}: its optimiser has {saved_groups} parameter group(s), this run "
+                f"{len(self.optimizer.param_groups)} (--fine-lr-scale changes the groups); start from its "
+                "weights in a new --out instead (a .safetensors export, or --fine-lr-scale as saved)"
+            )
         self.optimizer.load_state_dict(checkpoint.extra["optimizer"])
         self.scheduler.load_state_dict(checkpoint.extra["scheduler"])
         # Each rank restores its own RNG stream when one was saved for it.
@@ -480,7 +507,7 @@ class Trainer:
             return
         scheduled = self.config.optim.lr * self.config.optim.lr_decay**self.scheduler.last_epoch
         for group in self.optimizer.param_groups:
-            group["lr"] = scheduled * min(done + 1, warmup) / warmup
+            group["lr"] = scheduled * group.get("lr_scale", 1.0) * min(done + 1, warmup) / warmup
 
     def fit(self) -> Path | None:
         """Train until ``max_steps`` or the last epoch; returns the final checkpoint's path."""

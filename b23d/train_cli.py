@@ -39,6 +39,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--warmup", type=int, default=None, metavar="STEPS", help="linear lr warm-up over this many steps"
     )
     parser.add_argument("--grad-clip", type=float, default=None, help="gradient norm clip (0: off)")
+    parser.add_argument(
+        "--fine-lr-scale",
+        type=float,
+        default=None,
+        metavar="K",
+        help="lr multiplier of the fine heads, the backbone decoders only the fine features use (1: off)",
+    )
     parser.add_argument("--resume", action="store_true", help="continue from the newest checkpoint in --out")
     parser.add_argument(
         "--init-from",
@@ -104,13 +111,14 @@ def main(args: argparse.Namespace) -> int:
         "--lr-decay": ("lr_decay", "lr_decay"),
         "--warmup": ("warmup", "warmup_steps"),
         "--grad-clip": ("grad_clip", "grad_clip"),
+        "--fine-lr-scale": ("fine_lr_scale", "fine_lr_scale"),
     }
     for flag, (dest, name) in optim_flags.items():
         value = getattr(args, dest)
         if value is None:
             continue
-        if value < 0 or (flag == "--lr" and value == 0):
-            kind = "positive" if flag == "--lr" else "non-negative"
+        if value < 0 or (flag in ("--lr", "--fine-lr-scale") and value == 0):
+            kind = "positive" if flag in ("--lr", "--fine-lr-scale") else "non-negative"
             raise ValueError(f"{flag} must be {kind}, got {value}")
         optim = replace(optim, **{name: value})
     for name, value in (

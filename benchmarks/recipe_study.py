@@ -58,6 +58,10 @@ WARMUP = ("--lr", "5e-4", "--lr-decay", "0.9", "--grad-clip", "0", "--warmup", "
 ACTIVE_NEGATIVES = ("loss__fine__negative_margin=2.0", "loss__fine__negative_optimal=2.0")
 HARD_NEGATIVES = ("loss__fine_patch_weight=1.0",)
 MORE_SAMPLES = ("loss__fine_num_correspondences=2048",)
+# The fourth sitting's levers on top of the chosen recipe (b + e + f, synth-small's since the third).
+FINE_LR = ("--fine-lr-scale", "5")
+FINE_LR_HIGH = ("--fine-lr-scale", "20")
+PATCH_HEAVY = ("loss__fine_patch_weight=4.0",)
 VARIANTS = {
     v.name: v
     for v in (
@@ -75,6 +79,17 @@ VARIANTS = {
         Variant("bcf", "b + c + f", REFERENCE, (*HARD_NEGATIVES, *MORE_SAMPLES, *ACTIVE_NEGATIVES)),
         Variant("ef", "e + f", CLIP, ACTIVE_NEGATIVES),
         Variant("bef", "b + e + f", CLIP, (*HARD_NEGATIVES, *ACTIVE_NEGATIVES)),
+        Variant(
+            "g", "b + e + f, fine heads at 5x the lr", (*CLIP, *FINE_LR), (*HARD_NEGATIVES, *ACTIVE_NEGATIVES)
+        ),
+        Variant(
+            "g20",
+            "b + e + f, fine heads at 20x the lr",
+            (*CLIP, *FINE_LR_HIGH),
+            (*HARD_NEGATIVES, *ACTIVE_NEGATIVES),
+        ),
+        Variant("p", "b + e + f, L_fine_patch at weight 4", CLIP, (*PATCH_HEAVY, *ACTIVE_NEGATIVES)),
+        Variant("gp", "g + p", (*CLIP, *FINE_LR), (*PATCH_HEAVY, *ACTIVE_NEGATIVES)),
     )
 }
 

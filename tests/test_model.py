@@ -403,3 +403,20 @@ def test_overfitting_one_pair_lowers_the_loss_and_improves_patch_matches(overfit
 def test_overfitting_one_pair_raises_the_fine_inlier_ratio(overfit_run):
     # Measured: 0.0 -> 0.09 in 150 steps (it stayed at 0 while L_sig's floor noise was std 0.26).
     assert overfit_run["fine_ir"][1] > overfit_run["fine_ir"][0] + 0.02, overfit_run
+
+
+@pytest.mark.parametrize("variant", ["paper", "released"])
+def test_fine_heads_are_exactly_the_parameters_only_the_fine_features_depend_on(sample, variant):
+    """What ``--fine-lr-scale`` speeds up: found by autograd, not by name."""
+    model = tiny_model(variant=variant).train()
+    backbone = model(sample).backbone
+    params = dict(model.named_parameters())
+
+    def reached(total: torch.Tensor) -> set[str]:
+        grads = torch.autograd.grad(total, list(params.values()), retain_graph=True, allow_unused=True)
+        return {name for name, g in zip(params, grads, strict=True) if g is not None and bool(g.any())}
+
+    fine = reached(backbone.image_fine.sum() + backbone.point_fine.sum())
+    coarse = reached(backbone.image_coarse.sum() + backbone.point_coarse.sum())
+    heads = {name for name, p in params.items() if any(p is q for q in model.fine_head_parameters())}
+    assert heads and heads == fine - coarse

@@ -271,10 +271,36 @@ def test_warmup_ramps_the_learning_rate_linearly_then_holds(tiny_prepared, tmp_p
     assert rates == pytest.approx([2.5e-4, 5e-4, 7.5e-4, 1e-3, 1e-3, 1e-3])
 
 
+def test_fine_lr_scale_trains_the_fine_heads_at_k_times_the_schedule(tiny_prepared, tmp_path):
+    optim = OptimConfig(lr=1e-3, lr_decay=1.0, warmup_steps=2, fine_lr_scale=5.0)
+    out = tmp_path / "fine-lr"
+    trainer = Trainer(_config(tiny_prepared, out, max_steps=3, optim=optim, checkpoint_every=3))
+    rest, heads = trainer.optimizer.param_groups
+    head_ids = {id(p) for p in trainer.model.fine_head_parameters()}
+    assert {id(p) for p in heads["params"]} == head_ids and not head_ids & {id(p) for p in rest["params"]}
+    rates = []
+
+    class Recorder:
+        def on_step(self, trainer, record, output, sample) -> None:
+            rates.append(tuple(group["lr"] for group in trainer.optimizer.param_groups))
+
+    trainer.callbacks.append(Recorder())
+    trainer.fit()
+    assert rates == [pytest.approx(r) for r in ((5e-4, 2.5e-3), (1e-3, 5e-3), (1e-3, 5e-3))]
+    # The optimiser's groups are part of a run: resuming with another scale is refused in one line.
+    with pytest.raises(CheckpointError, match="fine_lr_scale 5.0 -> 1.0"):
+        Trainer(_config(tiny_prepared, out, max_steps=4, resume=True))
+    # and a training checkpoint whose groups differ cannot seed this run's optimiser.
+    checkpoint = latest_checkpoint(out)
+    with pytest.raises(CheckpointError, match="parameter group"):
+        Trainer(_config(tiny_prepared, tmp_path / "other", max_steps=4, init_from=checkpoint))
+
+
 @pytest.mark.parametrize(
     ("flag", "value", "message"),
     [("--lr", "0", "--lr must be positive"), ("--warmup", "-1", "--warmup must be non-negative"),
-     ("--lr-decay", "-0.5", "--lr-decay must be non-negative"), ("--grad-clip", "-1", "--grad-clip must be")],
+     ("--lr-decay", "-0.5", "--lr-decay must be non-negative"), ("--grad-clip", "-1", "--grad-clip must be"),
+     ("--fine-lr-scale", "0", "--fine-lr-scale must be positive")],
 )  # fmt: skip
 def test_bad_optimiser_flags_are_one_line(tmp_path, capsys, flag, value, message):
     assert cli.main(_cli(tmp_path, tmp_path / "run", flag, value)) != 0

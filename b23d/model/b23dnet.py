@@ -21,6 +21,7 @@ gives AMAM the pyramid tokens (:meth:`B23DNet.amam_inputs`); everything else is 
 
 from __future__ import annotations
 
+from collections.abc import Iterator
 from typing import Any
 
 import torch
@@ -107,6 +108,12 @@ class B23DNet(nn.Module):
         # Patch-grid constants, as buffers so they follow the model to its device.
         self.register_buffer("token_coords", grid_coordinates(*config.coarse_shape), persistent=False)
         self.register_buffer("token_scales", torch.from_numpy(layout.token_scales), persistent=False)
+
+    def fine_head_parameters(self) -> Iterator[nn.Parameter]:
+        """The parameters only the fine features depend on (the backbones' decoders below the coarse
+        level and their output projections): what ``OptimConfig.fine_lr_scale`` trains faster."""
+        yield from self.image_backbone.fine_head_parameters()
+        yield from self.point_backbone.fine_head_parameters()
 
     @property
     def device(self) -> torch.device:

@@ -18,6 +18,8 @@ state dict loads with the prefix stripped. Reference details that a state dict d
 
 from __future__ import annotations
 
+from collections.abc import Iterator
+
 import torch
 import torch.nn.functional as F
 from torch import nn
@@ -154,6 +156,12 @@ class ImageBackbone(nn.Module):
         d0 = _resize(d1 + self.decoder1_1(e1), image.shape[-2:])  # (1, C1, H, W)
         fine = self.out_proj(self.decoder1_2(d0))  # (1, C_f, H, W)
         return [fine, d1, d2, d3]
+
+    def fine_head_parameters(self) -> Iterator[nn.Parameter]:
+        """The parameters only the fine map depends on: the decoder below 1/8 and the output projection."""
+        for name, module in self.named_children():
+            if name == "out_proj" or (name.startswith("decoder") and not name.startswith("decoder4")):
+                yield from module.parameters()
 
     def forward(
         self, image: torch.Tensor, coarse_shape: tuple[int, int]

@@ -18,7 +18,7 @@ stripped.
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 
 import torch
@@ -113,6 +113,12 @@ class KPConvFPN(nn.Module):
     def decoder(self, level: int) -> UnaryBlock:
         """The decoder unary whose output lives on ``level`` (0-based, < num_stages - 1)."""
         return getattr(self, f"decoder{level + 1}")
+
+    def fine_head_parameters(self) -> Iterator[nn.Parameter]:
+        """The parameters only the fine output depends on: the decoder and the output projection."""
+        for name, module in self.named_children():
+            if name == "out_proj" or name.startswith("decoder"):
+                yield from module.parameters()
 
     def forward(self, features: Tensor, pyramid: PointPyramid) -> PointFeatures:
         """
