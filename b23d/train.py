@@ -231,6 +231,7 @@ class Trainer:
         self.optimizer = torch.optim.Adam(
             self._parameter_groups(), lr=config.optim.lr, weight_decay=config.optim.weight_decay
         )
+        self._fine_group = len(self.optimizer.param_groups) == 2  # --fine-lr-scale: its lr is logged too
         self.scheduler = torch.optim.lr_scheduler.StepLR(
             self.optimizer, step_size=1, gamma=config.optim.lr_decay
         )
@@ -558,6 +559,7 @@ class Trainer:
                     step=self.step,
                     epoch=self.epoch,
                     lr=self.optimizer.param_groups[0]["lr"],
+                    **({"lr_fine": self.optimizer.param_groups[1]["lr"]} if self._fine_group else {}),
                     world_size=self.world_size,
                     bad_steps=self.bad_steps_total,
                 )

@@ -287,6 +287,8 @@ def test_fine_lr_scale_trains_the_fine_heads_at_k_times_the_schedule(tiny_prepar
     trainer.callbacks.append(Recorder())
     trainer.fit()
     assert rates == [pytest.approx(r) for r in ((5e-4, 2.5e-3), (1e-3, 5e-3), (1e-3, 5e-3))]
+    logged = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
+    assert [(r["lr"], r["lr_fine"]) for r in logged] == rates
     # The optimiser's groups are part of a run: resuming with another scale is refused in one line.
     with pytest.raises(CheckpointError, match="fine_lr_scale 5.0 -> 1.0"):
         Trainer(_config(tiny_prepared, out, max_steps=4, resume=True))
