@@ -62,6 +62,8 @@ MORE_SAMPLES = ("loss__fine_num_correspondences=2048",)
 FINE_LR = ("--fine-lr-scale", "5")
 FINE_LR_HIGH = ("--fine-lr-scale", "20")
 PATCH_HEAVY = ("loss__fine_patch_weight=4.0",)
+FINE_LR_LOW = ("--fine-lr-scale", "0.2")
+LOW_LR = ("--lr", "3e-5", *CLIP[2:])
 VARIANTS = {
     v.name: v
     for v in (
@@ -90,6 +92,14 @@ VARIANTS = {
         ),
         Variant("p", "b + e + f, L_fine_patch at weight 4", CLIP, (*PATCH_HEAVY, *ACTIVE_NEGATIVES)),
         Variant("gp", "g + p", (*CLIP, *FINE_LR), (*PATCH_HEAVY, *ACTIVE_NEGATIVES)),
+        Variant(
+            "q",
+            "b + e + f, fine heads at 0.2x the lr",
+            (*CLIP, *FINE_LR_LOW),
+            (*HARD_NEGATIVES, *ACTIVE_NEGATIVES),
+        ),
+        Variant("l", "b + e + f at lr 3e-5", LOW_LR, (*HARD_NEGATIVES, *ACTIVE_NEGATIVES)),
+        Variant("lp", "l + p", LOW_LR, (*PATCH_HEAVY, *ACTIVE_NEGATIVES)),
     )
 }
 
