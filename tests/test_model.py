@@ -263,7 +263,7 @@ def test_hooks_see_what_the_output_holds(model, sample):
         for name in names
     ]
     try:
-        out = model(sample)
+        out = model(sample, match_fine=True)  # training mode skips fine matching unless asked
     finally:
         for handle in handles:
             handle.remove()
@@ -420,3 +420,13 @@ def test_fine_heads_are_exactly_the_parameters_only_the_fine_features_depend_on(
     coarse = reached(backbone.image_coarse.sum() + backbone.point_coarse.sum())
     heads = {name for name, p in params.items() if any(p is q for q in model.fine_head_parameters())}
     assert heads and heads == fine - coarse
+
+
+def test_training_mode_skips_fine_matching_unless_asked(model, sample):
+    model.train()
+    try:
+        skipped, asked = model(sample), model(sample, match_fine=True)
+    finally:
+        model.eval()
+    assert len(skipped.fine) == 0 and skipped.fine.pixels.shape == (0, 2)
+    assert len(asked.fine) > 0 and len(model.predict(sample).fine) > 0

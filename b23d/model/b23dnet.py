@@ -34,7 +34,7 @@ from b23d.model.coarse_matching import CoarseMatching
 from b23d.model.fine_matching import FineMatching
 from b23d.model.image_backbone import ImageBackbone
 from b23d.model.image_patches import token_depth_masks
-from b23d.model.outputs import B23DOutput, BackboneFeatures, TransformerFeatures
+from b23d.model.outputs import B23DOutput, BackboneFeatures, FineMatches, TransformerFeatures
 from b23d.model.point_backbone import KPConvFPN
 from b23d.model.point_patches import point_to_node_partition
 from b23d.model.point_pyramid import PointPyramid, build_point_pyramid
@@ -129,7 +129,9 @@ class B23DNet(nn.Module):
             return torch.cat([level[0].flatten(1).T for level in uhmm.pyramid]), transformer.points
         return transformer.image, transformer.points
 
-    def forward(self, sample: PairSample, pyramid: PointPyramid | None = None) -> B23DOutput:
+    def forward(
+        self, sample: PairSample, pyramid: PointPyramid | None = None, match_fine: bool | None = None
+    ) -> B23DOutput:
         """Register one pair.
 
         Args:
@@ -138,9 +140,12 @@ class B23DNet(nn.Module):
                 the cloud frame; intrinsics (3, 3) (used by the pose step only).
             pyramid: the point pyramid of ``sample.points``, when built beforehand (a data-loader worker,
                 or the reference's own pyramid); built here when None.
+            match_fine: run step 6, fine matching; None: in eval mode only (no loss reads the fine
+                matches, and they cost ~3 % of a synth-small training step).
 
         Returns:
-            :class:`B23DOutput`; ``amam`` only in training mode, ``pose`` only in eval mode.
+            :class:`B23DOutput`; ``amam`` only in training mode, ``pose`` only in eval mode, ``fine``
+            empty when fine matching did not run.
         """
         config, layout = self.config, self.config.layout
         sample = self._check(sample).to(self.device)
@@ -194,14 +199,16 @@ class B23DNet(nn.Module):
         )
 
         # 6. Fine matching.
-        fine = self.fine_matching(
-            coarse,
-            image_fine.detach(),
-            point_feats.fine.detach(),
-            points,
-            patches.knn_indices,
-            patches.knn_masks,
-        )
+        fine = FineMatches.empty(self.device)
+        if match_fine or (match_fine is None and not self.training):
+            fine = self.fine_matching(
+                coarse,
+                image_fine.detach(),
+                point_feats.fine.detach(),
+                points,
+                patches.knn_indices,
+                patches.knn_masks,
+            )
 
         # 7. Pose (eval only).
         pose_estimate, pose = None, None
