@@ -19,6 +19,11 @@ every variant from the same weights (a weights-only export starts a fresh
 optimiser, see ``b23d train --init-from``); without it they train from scratch. A variant whose run
 folder already holds its last checkpoint is not retrained, and each checkpoint's measurement is cached
 as JSON beside it, so a rerun only does what is missing. Prints one table; ``--json`` writes it.
+
+``--baseline NAME`` adds a second table, from the runs' own ``metrics.jsonl``: every other variant minus
+NAME, step by step on the training pairs past the first ``--every`` steps (mean +- standard error). The
+variants see the same pair at the same step, so this paired difference resolves changes of a few
+thousandths in in-patch recall that the val split's checkpoint-to-checkpoint noise hides.
 """
 
 from __future__ import annotations
@@ -134,6 +139,33 @@ def train(variant: Variant, args: argparse.Namespace) -> Path:
     return out
 
 
+PAIRED_TERMS = ("fine_patch_recall", "fine_recall", "fine_patch", "fine", "coarse")
+
+
+def paired_differences(run: Path, baseline: Path, after: int) -> dict[str, tuple[float, float, int]]:
+    """Per logged term, the mean and standard error of ``run`` minus ``baseline`` over the training steps
+    past ``after`` that both logged. Variants start from the same weights and seed, so step k trains on
+    the same pair in both runs: the per-step difference cancels the pair's own difficulty, which the val
+    split's 21 pairs cannot."""
+
+    def records(folder: Path) -> dict[int, dict[str, Any]]:
+        rows = (json.loads(line) for line in (folder / "metrics.jsonl").read_text().splitlines() if line)
+        return {row["step"]: row for row in rows}
+
+    mine, theirs = records(run), records(baseline)
+    steps = sorted(step for step in mine.keys() & theirs.keys() if step > after)
+    out = {}
+    for term in PAIRED_TERMS:
+        diffs = [mine[k][term] - theirs[k][term] for k in steps if term in mine[k] and term in theirs[k]]
+        diffs = [d for d in diffs if math.isfinite(d)]
+        if len(diffs) < 2:
+            continue
+        mean = sum(diffs) / len(diffs)
+        spread = math.sqrt(sum((d - mean) ** 2 for d in diffs) / (len(diffs) - 1))
+        out[term] = (mean, spread / math.sqrt(len(diffs)), len(diffs))
+    return out
+
+
 def measure(
     checkpoint: Path, data: Path, split: str, pair_every: int, cache: Path | None = None
 ) -> dict[str, Any]:
@@ -169,6 +201,12 @@ def main() -> None:
     parser.add_argument("--split", default="val")
     parser.add_argument("--pair-every", type=int, default=2, help="measure every N-th pair of the split")
     parser.add_argument("--parallel", type=int, default=2, help="variants trained at once (one thread each)")
+    parser.add_argument(
+        "--baseline",
+        default=None,
+        help="a variant (trained under --out) to pair every other one with, step by step, on the training "
+        "pairs past the first --every steps",
+    )
     parser.add_argument("--json", type=Path, default=None)
     args = parser.parse_args()
     args.data, args.out = args.data.resolve(), args.out.resolve()
@@ -207,10 +245,29 @@ def main() -> None:
     print()
     for name in names:
         print(f"{name:<6} {names[name]}")
+    paired = {}
+    if args.baseline is not None:
+        baseline = args.out / args.baseline
+        after = args.start_step + args.every
+        print(f"\ntraining pairs, steps > {after}: variant minus {args.baseline}, mean +- standard error")
+        print(f"{'variant':<6} " + " ".join(f"{term:>22}" for term in PAIRED_TERMS))
+        for name, out in runs.items():
+            if out == baseline:
+                continue
+            paired[name] = paired_differences(out, baseline, after)
+            cells = [paired[name].get(term) for term in PAIRED_TERMS]
+            print(f"{name:<6} " + " ".join(f"{_pm(cell):>22}" for cell in cells))
     if args.json is not None:
         args.json.write_text(
-            json.dumps({"variants": names, "rows": [{"variant": n, **r} for n, r in rows]}, indent=1)
+            json.dumps(
+                {"variants": names, "rows": [{"variant": n, **r} for n, r in rows], "paired": paired},
+                indent=1,
+            )
         )
+
+
+def _pm(cell: tuple[float, float, int] | None) -> str:
+    return "-" if cell is None else f"{cell[0]:+.4f} +- {cell[1]:.4f}"
 
 
 def _fmt(value: Any) -> str:
