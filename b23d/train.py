@@ -92,7 +92,11 @@ class OptimConfig:
 # decay with gradient clipping at norm 10 (benchmarks/recipe_study.py, docs/RESULTS.md: from the collapsed
 # step-8008 weights, 600 steps, val PIR 0.487 -> 0.522 with clipping, and with it fine IR 0.043 -> 0.061 on
 # top of the loss changes in b23d.config; lr 5e-4 with warm-up lost PIR, 0.433, and fine IR). Its earlier
-# lr 5e-4 was chosen for a from-scratch start, which these figures do not cover.
+# lr 5e-4 was chosen for a from-scratch start, which these figures do not cover. Continuing a run past
+# step 15.5k (the fifth sitting), --lr 3e-5 beat 1e-4: paired over the same 300 training pairs, in-patch
+# recall +0.0053 +- 0.0011 and L_coarse -0.0023 +- 0.0002, and val PIR 0.596 against 0.531; the fine heads
+# at 5x or 20x the lr (--fine-lr-scale) lost in-patch recall (-0.008, -0.022). The lr is left at 1e-4 for a
+# run from scratch, which that study does not cover; the continuation passes --lr (docs/RESULTS.md).
 OPTIM_PRESETS: dict[str, OptimConfig] = {
     "paper-rgbdv2": OptimConfig(),
     "paper-7scenes": OptimConfig(),
