@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import sys
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -22,7 +23,7 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from b23d.checkpoint import model_from_checkpoint  # noqa: E402
+from b23d.checkpoint import load_checkpoint, model_from_checkpoint  # noqa: E402
 from b23d.data import PairDataset  # noqa: E402
 from b23d.metrics import MetricThresholds, pose_errors  # noqa: E402
 from b23d.model.pose import PnPRansac  # noqa: E402
@@ -50,9 +51,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--thresholds", type=float, nargs="+", default=[4.0, 8.0, 16.0, 32.0])
     args = parser.parse_args(argv)
     torch.set_grad_enabled(False)
+    own_threshold = load_checkpoint(args.checkpoint).config.matching.fine_min_similarity
     model, ckpt = model_from_checkpoint(args.checkpoint, "cpu", {"matching__fine_min_similarity": 0.0})
     config = ckpt.config
-    own_threshold = load_threshold(args.checkpoint)
+    solvers = {t: PnPRansac.from_config(replace(config.pose, reprojection_error=t)) for t in args.thresholds}
     dataset = PairDataset(
         args.data, args.split, image_size=config.image_size, max_points=config.point_backbone.max_points
     )
@@ -71,13 +73,7 @@ def main(argv: list[str] | None = None) -> int:
             for threshold in args.thresholds:
                 if len(pixels) < config.pose.min_correspondences:
                     continue
-                solver = PnPRansac(
-                    reprojection_error=threshold,
-                    iterations=config.pose.iterations,
-                    confidence=config.pose.confidence,
-                    solver=config.pose.solver,
-                )
-                estimate = solver(pixels.float(), points.float(), sample.intrinsics.float())
+                estimate = solvers[threshold](pixels.float(), points.float(), sample.intrinsics.float())
                 if estimate.success:
                     transform = estimate.transform.double().numpy()
                     rmse = pose_errors(sample.points.numpy(), sample.cloud_to_image.numpy(), transform)[0]
@@ -98,13 +94,6 @@ def main(argv: list[str] | None = None) -> int:
         cells = " | ".join(f"{registered[(name, t)] / max(pairs, 1):.1%}" for t in args.thresholds)
         print(f"| {name} | {cells} |")
     return 0
-
-
-def load_threshold(checkpoint: Path) -> float:
-    """The fine threshold the checkpoint itself was saved with (before this script's override)."""
-    from b23d.checkpoint import load_checkpoint
-
-    return float(load_checkpoint(checkpoint).config.matching.fine_min_similarity)
 
 
 if __name__ == "__main__":

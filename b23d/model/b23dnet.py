@@ -199,7 +199,6 @@ class B23DNet(nn.Module):
         )
 
         # 6. Fine matching.
-        fine = FineMatches.empty(self.device)
         if match_fine or (match_fine is None and not self.training):
             fine = self.fine_matching(
                 coarse,
@@ -209,6 +208,8 @@ class B23DNet(nn.Module):
                 patches.knn_indices,
                 patches.knn_masks,
             )
+        else:
+            fine = FineMatches.empty(self.device)
 
         # 7. Pose (eval only).
         pose_estimate, pose = None, None
