@@ -69,6 +69,17 @@ FINE_LR_HIGH = ("--fine-lr-scale", "20")
 PATCH_HEAVY = ("loss__fine_patch_weight=4.0",)
 FINE_LR_LOW = ("--fine-lr-scale", "0.2")
 LOW_LR = ("--lr", "3e-5", *CLIP[2:])
+# The sixth sitting's lever: the reference's point scale (level-1 voxels 0.05 m, level-0 radius 0.0625 m)
+# with a fifth stage, so the nodes stay 0.4 m wide. Changes tensor shapes: from scratch only. Limits:
+# calibrate_neighbor_limits_on_root on the generated benchmark's train split.
+FINE_PYRAMID = (
+    "point_backbone__num_stages=5",
+    "point_backbone__voxel_size=0.05",
+    "point_backbone__init_radius=0.0625",
+    "point_backbone__init_sigma=0.05",
+    "point_backbone__widths=[64,64,128,256,512]",
+    "point_backbone__neighbor_limits=[9,25,36,36,34]",
+)
 VARIANTS = {
     v.name: v
     for v in (
@@ -105,6 +116,12 @@ VARIANTS = {
         ),
         Variant("l", "b + e + f at lr 3e-5", LOW_LR, (*HARD_NEGATIVES, *ACTIVE_NEGATIVES)),
         Variant("lp", "l + p", LOW_LR, (*PATCH_HEAVY, *ACTIVE_NEGATIVES)),
+        Variant(
+            "v5",
+            "b + e + f, 5 point stages at the reference's scale (0.05 m voxels, 0.0625 m radius)",
+            CLIP,
+            (*HARD_NEGATIVES, *ACTIVE_NEGATIVES, *FINE_PYRAMID),
+        ),
     )
 }
 
