@@ -23,7 +23,8 @@ as JSON beside it, so a rerun only does what is missing. Prints one table; ``--j
 ``--baseline NAME`` adds a second table, from the runs' own ``metrics.jsonl``: every other variant minus
 NAME, step by step on the training pairs past the first ``--every`` steps (mean +- standard error). The
 variants see the same pair at the same step, so this paired difference resolves changes of a few
-thousandths in in-patch recall that the val split's checkpoint-to-checkpoint noise hides.
+thousandths in in-patch recall that the val split's checkpoint-to-checkpoint noise hides. ``--window W``
+repeats it for every W steps: from scratch, the variants' difference drifts as they train.
 """
 
 from __future__ import annotations
@@ -159,18 +160,20 @@ def train(variant: Variant, args: argparse.Namespace) -> Path:
 PAIRED_TERMS = ("fine_patch_recall", "fine_recall", "fine_patch", "fine", "coarse")
 
 
-def paired_differences(run: Path, baseline: Path, after: int) -> dict[str, tuple[float, float, int]]:
+def paired_differences(
+    run: Path, baseline: Path, after: int, until: float = math.inf
+) -> dict[str, tuple[float, float, int]]:
     """Per logged term, the mean and standard error of ``run`` minus ``baseline`` over the training steps
-    past ``after`` that both logged. Variants start from the same weights and seed, so step k trains on
-    the same pair in both runs: the per-step difference cancels the pair's own difficulty, which the val
-    split's 21 pairs cannot."""
+    in (``after``, ``until``] that both logged. Variants start from the same weights and seed, so step k
+    trains on the same pair in both runs: the per-step difference cancels the pair's own difficulty,
+    which the val split's 21 pairs cannot."""
 
     def records(folder: Path) -> dict[int, dict[str, Any]]:
         rows = (json.loads(line) for line in (folder / "metrics.jsonl").read_text().splitlines() if line)
         return {row["step"]: row for row in rows}
 
     mine, theirs = records(run), records(baseline)
-    steps = sorted(step for step in mine.keys() & theirs.keys() if step > after)
+    steps = sorted(step for step in mine.keys() & theirs.keys() if after < step <= until)
     out = {}
     for term in PAIRED_TERMS:
         diffs = [mine[k][term] - theirs[k][term] for k in steps if term in mine[k] and term in theirs[k]]
@@ -224,6 +227,12 @@ def main() -> None:
         help="a variant (trained under --out) to pair every other one with, step by step, on the training "
         "pairs past the first --every steps",
     )
+    parser.add_argument(
+        "--window",
+        type=int,
+        default=None,
+        help="with --baseline: also pair every W steps apart (from scratch the difference drifts)",
+    )
     parser.add_argument("--json", type=Path, default=None)
     args = parser.parse_args()
     args.data, args.out = args.data.resolve(), args.out.resolve()
@@ -262,7 +271,8 @@ def main() -> None:
     print()
     for name in names:
         print(f"{name:<6} {names[name]}")
-    paired = {}
+    paired: dict[str, Any] = {}
+    windows: dict[str, dict[str, Any]] = {}
     if args.baseline is not None:
         baseline = args.out / args.baseline
         after = args.start_step + args.every
@@ -274,10 +284,28 @@ def main() -> None:
             paired[name] = paired_differences(out, baseline, after)
             cells = [paired[name].get(term) for term in PAIRED_TERMS]
             print(f"{name:<6} " + " ".join(f"{_pm(cell):>22}" for cell in cells))
+        if args.window is not None:
+            print(f"\nthe same, every {args.window} steps")
+            print(f"{'variant':<6} {'steps':>13} " + " ".join(f"{term:>22}" for term in PAIRED_TERMS))
+            last = args.start_step + args.steps
+            for name, out in runs.items():
+                for low in range(args.start_step, last, args.window):
+                    high = min(low + args.window, last)
+                    window = paired_differences(out, baseline, low, high)
+                    cells = [window.get(term) for term in PAIRED_TERMS]
+                    if out != baseline and any(cells):
+                        steps = f"{low + 1}-{high}"
+                        windows.setdefault(name, {})[steps] = window
+                        print(f"{name:<6} {steps:>13} " + " ".join(f"{_pm(cell):>22}" for cell in cells))
     if args.json is not None:
         args.json.write_text(
             json.dumps(
-                {"variants": names, "rows": [{"variant": n, **r} for n, r in rows], "paired": paired},
+                {
+                    "variants": names,
+                    "rows": [{"variant": n, **r} for n, r in rows],
+                    "paired": paired,
+                    "paired_windows": windows,
+                },
                 indent=1,
             )
         )
