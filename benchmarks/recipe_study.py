@@ -14,11 +14,13 @@ pair, eval mode, the checkpoint's own settings):
     .venv/bin/python benchmarks/recipe_study.py --data runs/synth-bench/prepared --out runs/recipes \\
         [--init-from assets/trained.safetensors] [--steps 800] [--every 400] [--variants a f ...]
 
-Checkpoints are saved at multiples of ``--every`` (absolute steps) and at the end. ``--init-from`` starts
-every variant from the same weights (a weights-only export starts a fresh
-optimiser, see ``b23d train --init-from``); without it they train from scratch. A variant whose run
-folder already holds its last checkpoint is not retrained, and each checkpoint's measurement is cached
-as JSON beside it, so a rerun only does what is missing. Prints one table; ``--json`` writes it.
+Checkpoints are saved at multiples of ``--every`` (absolute steps) and at the end. ``--time-limit MIN``
+stops each variant's training after MIN minutes, with a checkpoint. ``--init-from`` starts every variant
+from the same weights (a weights-only export starts a fresh optimiser, see ``b23d train --init-from``);
+without it they train from scratch. A variant whose run folder already holds a checkpoint at or past the
+last step is not retrained (a rerun with ``--steps`` no more than each variant reached only measures),
+and each checkpoint's measurement is cached as JSON beside it, so a rerun only does what is missing.
+Prints one table; ``--json`` writes it.
 
 ``--baseline NAME`` adds a second table, from the runs' own ``metrics.jsonl``: every other variant minus
 NAME, step by step on the training pairs past the first ``--every`` steps (mean +- standard error). The
@@ -132,6 +134,8 @@ def train_command(variant: Variant, args: argparse.Namespace, out: Path) -> list
     command += ["--data", str(args.data), "--out", str(out), "--seed", "0", "--threads", "1"]
     command += ["--max-steps", str(args.start_step + args.steps), "--checkpoint-every", str(args.every)]
     command += ["--no-progress", *variant.flags]
+    if args.time_limit is not None:
+        command += ["--time-limit", str(args.time_limit)]
     if args.init_from is not None:
         command += ["--init-from", str(args.init_from)]
     for override in variant.overrides:
@@ -143,8 +147,7 @@ def train_command(variant: Variant, args: argparse.Namespace, out: Path) -> list
 
 def train(variant: Variant, args: argparse.Namespace) -> Path:
     out = args.out / variant.name
-    last = out / "checkpoints" / f"step-{args.start_step + args.steps:07d}.pt"
-    if last.is_file():
+    if any(step >= args.start_step + args.steps for step, _ in checkpoint_files(out)):
         return out
     out.mkdir(parents=True, exist_ok=True)
     env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONPATH": str(ROOT)}
@@ -218,6 +221,13 @@ def main() -> None:
     )
     parser.add_argument("--steps", type=int, default=800, help="optimiser steps per variant")
     parser.add_argument("--every", type=int, default=400, help="checkpoint (and measure) every N steps")
+    parser.add_argument(
+        "--time-limit",
+        type=float,
+        default=None,
+        metavar="MIN",
+        help="each variant's b23d train stops after MIN minutes (checkpointed); what it saved is measured",
+    )
     parser.add_argument("--split", default="val")
     parser.add_argument("--pair-every", type=int, default=2, help="measure every N-th pair of the split")
     parser.add_argument("--parallel", type=int, default=2, help="variants trained at once (one thread each)")
