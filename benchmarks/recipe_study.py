@@ -72,6 +72,11 @@ FINE_LR_HIGH = ("--fine-lr-scale", "20")
 PATCH_HEAVY = ("loss__fine_patch_weight=4.0",)
 FINE_LR_LOW = ("--fine-lr-scale", "0.2")
 LOW_LR = ("--lr", "3e-5", *CLIP[2:])
+LOWER_LR = ("--lr", "1e-5", *CLIP[2:])
+# A sharper circle loss on the fine features (both L_fine and L_fine_patch): in-patch neighbours sit at
+# cosines of 0.99 (benchmarks/fine_feature_smoothness.py), so at log-scale 24 their logits barely differ.
+SHARP_48 = ("loss__fine__log_scale=48.0",)
+SHARP_96 = ("loss__fine__log_scale=96.0",)
 # The sixth sitting's lever: the reference's point scale (level-1 voxels 0.05 m, level-0 radius 0.0625 m)
 # with a fifth stage, so the nodes stay 0.4 m wide. Changes tensor shapes: from scratch only. Limits:
 # calibrate_neighbor_limits_on_root on the generated benchmark's train split.
@@ -119,6 +124,9 @@ VARIANTS = {
         ),
         Variant("l", "b + e + f at lr 3e-5", LOW_LR, (*HARD_NEGATIVES, *ACTIVE_NEGATIVES)),
         Variant("lp", "l + p", LOW_LR, (*PATCH_HEAVY, *ACTIVE_NEGATIVES)),
+        Variant("l1", "b + e + f at lr 1e-5", LOWER_LR, (*HARD_NEGATIVES, *ACTIVE_NEGATIVES)),
+        Variant("ls48", "l, fine log-scale 48", LOW_LR, (*HARD_NEGATIVES, *ACTIVE_NEGATIVES, *SHARP_48)),
+        Variant("ls96", "l, fine log-scale 96", LOW_LR, (*HARD_NEGATIVES, *ACTIVE_NEGATIVES, *SHARP_96)),
         Variant(
             "v5",
             "b + e + f, 5 point stages at the reference's scale (0.05 m voxels, 0.0625 m radius)",
