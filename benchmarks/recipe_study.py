@@ -125,6 +125,13 @@ VARIANTS = {
         Variant("l", "b + e + f at lr 3e-5", LOW_LR, (*HARD_NEGATIVES, *ACTIVE_NEGATIVES)),
         Variant("lp", "l + p", LOW_LR, (*PATCH_HEAVY, *ACTIVE_NEGATIVES)),
         Variant("l1", "b + e + f at lr 1e-5", LOWER_LR, (*HARD_NEGATIVES, *ACTIVE_NEGATIVES)),
+        Variant("l1p", "l1 + p", LOWER_LR, (*PATCH_HEAVY, *ACTIVE_NEGATIVES)),
+        Variant(
+            "l1q",
+            "l1, fine heads at 0.2x the lr",
+            (*LOWER_LR, *FINE_LR_LOW),
+            (*HARD_NEGATIVES, *ACTIVE_NEGATIVES),
+        ),
         Variant("ls48", "l, fine log-scale 48", LOW_LR, (*HARD_NEGATIVES, *ACTIVE_NEGATIVES, *SHARP_48)),
         Variant("ls96", "l, fine log-scale 96", LOW_LR, (*HARD_NEGATIVES, *ACTIVE_NEGATIVES, *SHARP_96)),
         Variant(
