@@ -123,6 +123,7 @@ def main() -> None:
             f"{lo * unit:g}-{hi * unit:g} {'cm' if unit == 100 else 'px'}"
             for lo, hi in zip(bins[:-1], bins[1:], strict=True)
         ]
+        print()
         print(f"| {label} | " + " | ".join(heads) + (" | cm per px |" if label == "pixels" else " |"))
         print("|---" * (len(heads) + 1 + (label == "pixels")) + "|")
         for row in rows:
