@@ -96,7 +96,9 @@ class OptimConfig:
 # step 15.5k (the fifth sitting), --lr 3e-5 beat 1e-4: paired over the same 300 training pairs, in-patch
 # recall +0.0053 +- 0.0011 and L_coarse -0.0023 +- 0.0002, and val PIR 0.596 against 0.531; the fine heads
 # at 5x or 20x the lr (--fine-lr-scale) lost in-patch recall (-0.008, -0.022). The lr is left at 1e-4 for a
-# run from scratch, which that study does not cover; the continuation passes --lr (docs/RESULTS.md).
+# run from scratch, which that study does not cover; the continuation passes --lr (docs/RESULTS.md). From
+# step 20.5k (the sixth sitting), --lr 1e-5 beat 3e-5 by +0.0020 +- 0.0008 in-patch recall, and
+# L_fine_patch at weight 4 added +0.0017 +- 0.0005 on top (--override loss__fine_patch_weight=4.0).
 OPTIM_PRESETS: dict[str, OptimConfig] = {
     "paper-rgbdv2": OptimConfig(),
     "paper-7scenes": OptimConfig(),
