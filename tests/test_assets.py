@@ -74,6 +74,6 @@ def test_trained_checkpoint_matches_patches_better_than_untrained(manifest, entr
         return result.summary.mean.patch_inlier_ratio
 
     untrained, trained = pir("untrained"), pir("trained")
-    # Measured on the bundled assets: 0.025 untrained, 0.637 trained (full at step 20552, the fifth
-    # sitting; 0.708 at step 15535, 0.645 at step 10430, 0.582 at step 8008).
+    # Measured on the bundled assets: 0.025 untrained, 0.676 trained (full at step 22320, the sixth
+    # sitting; 0.637 at step 20552, 0.708 at step 15535, 0.645 at step 10430, 0.582 at step 8008).
     assert trained > untrained + 0.2, (untrained, trained)

@@ -343,9 +343,9 @@ def test_transition_of_two_small_models(viz_checkpoints, tiny_prepared, single_t
 
 def test_trained_checkpoint_moves_untrained_coarse_failures_on(single_thread, tmp_path):
     """The bundled untrained and trained checkpoints on two demo pairs: the trained one's coarse matches
-    are right far more often (full at step 20552, the atlas on the demo split: PIR 0.51 / 0.69 on
+    are right far more often (full at step 22320, the atlas on the demo split: PIR 0.59 / 0.73 on
     these two pairs, above the coarse threshold 0.5, so both move on from coarse to fine failures; at step
-    15535 it was 0.62 / 0.79, at 8008 0.53 / 0.74, untrained 0.01 / 0.05)."""
+    20552 0.51 / 0.69, at 15535 it was 0.62 / 0.79, at 8008 0.53 / 0.74, untrained 0.01 / 0.05)."""
     atlas = build_atlas(
         [ASSETS / "untrained.safetensors", ASSETS / "trained.safetensors"],
         ASSETS / "demo",

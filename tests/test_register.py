@@ -269,9 +269,9 @@ def test_argument_errors_are_one_line(checkpoints, files, tmp_path, capsys):
 
 def test_trained_checkpoint_matches_the_generated_pair_better_than_untrained(tmp_path, capsys):
     """The bundled synth-small checkpoints on demo pair 1 (a generated test room never trained on), given
-    as PNG + PLY + intrinsics with --gt and --depth. The bundled trained weights (full at step 20552,
-    five sittings) do not register this pair yet: measured PIR 0.07 untrained (no correspondence) vs
-    0.69 trained (56 correspondences above the fine threshold, IR 0.04, a pose that misses by 0.30 m
+    as PNG + PLY + intrinsics with --gt and --depth. The bundled trained weights (full at step 22320,
+    six sittings) do not register this pair yet: measured PIR 0.07 untrained (no correspondence) vs
+    0.75 trained (92 correspondences above the fine threshold, IR 0.11, a pose that misses by 0.44 m
     RMSE). What they must show is learning through the user-file path: more correct patch matches than
     the untrained weights. Exact pose recovery from the same files is tested above with exact
     correspondences."""

@@ -39,7 +39,7 @@ SLOT_NAMES = ("A", "B")
 # A variance map whose (max - min) / mean is below this is "flat": each map's colours span its own range,
 # so a flat one is painted green to red all the same. Measured on demo pair 0 at scales 0 / 1 / 2: untrained
 # 0.3 / 0.6 / 0.6 % (0.00994 .. 0.00997 at scale 0), in-training (step 1000) 130 / 121 / 206 %, trained
-# (step 20552) 155 / 105 / 303 %. 5 % sits about 10x above the untrained maps and 20x below the others.
+# (step 22320) 153 / 120 / 271 %. 5 % sits about 10x above the untrained maps and 20x below the others.
 FLAT_VARIANCE_SPREAD = 0.05
 FLAT = "flat: no uncertainty signal"
 PLOT_CONFIG = {"displayModeBar": False}  # Plotly's toolbar covered the charts' titles
