@@ -314,11 +314,13 @@ def main() -> None:
             print(f"{'variant':<6} {'steps':>13} " + " ".join(f"{term:>22}" for term in PAIRED_TERMS))
             last = args.start_step + args.steps
             for name, out in runs.items():
+                if out == baseline:
+                    continue
                 for low in range(args.start_step, last, args.window):
                     high = min(low + args.window, last)
                     window = paired_differences(out, baseline, low, high)
                     cells = [window.get(term) for term in PAIRED_TERMS]
-                    if out != baseline and any(cells):
+                    if any(cells):
                         steps = f"{low + 1}-{high}"
                         windows.setdefault(name, {})[steps] = window
                         print(f"{name:<6} {steps:>13} " + " ".join(f"{_pm(cell):>22}" for cell in cells))
